@@ -1,0 +1,213 @@
+"""The common powertrain step: written once, vectorized, used by every strategy.
+
+The step is split in two pure functions so that Dynamic Programming can evaluate the
+SOC-independent part once per (time step, control):
+
+* :func:`mechanics` turns (wheel speed, wheel demand, engine torque request, clutch) into the
+  operating points of engine, generator, drive motor and brake, the fuel rate and the battery
+  terminal power. It does not depend on SOC except through the flag ``regen_ok``.
+* :func:`battery` integrates the Rint battery over one step at a given SOC.
+
+:func:`step` composes them. All inputs broadcast, all outputs are arrays of the broadcast shape.
+Speeds in rad/s, torques in N m, powers in W, SOC in [0, 1], time in s.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from ..units import G_PER_KG, J_PER_KWH
+from ..vehicle import Vehicle
+
+# Operating modes reported on every step.
+EV, SERIES, PARALLEL, ENGINE_DIRECT, REGEN, MECH_BRAKE = range(6)
+MODE_NAMES = ("ev", "series", "parallel", "engine_direct", "regen", "mech_brake")
+
+TORQUE_TOL_NM = 1e-3
+"""A requested torque more than this above the applied one is reported as infeasible [N m]."""
+DIRECT_DRIVE_TOL_NM = 0.5
+"""With the engine on and clutched, a motor torque below this counts as engine direct drive [N m]."""
+
+
+class Mechanics(NamedTuple):
+    """SOC-independent operating point of one step (all arrays)."""
+
+    engine_speed_rad_per_s: jnp.ndarray
+    engine_torque_nm: jnp.ndarray      # applied (projected into its limits)
+    engine_on: jnp.ndarray
+    clutch: jnp.ndarray                 # 0/1 as float
+    fuel_rate_g_per_s: jnp.ndarray
+    generator_speed_rad_per_s: jnp.ndarray
+    generator_torque_nm: jnp.ndarray    # >= 0 generating
+    generator_power_w: jnp.ndarray      # electrical output, >= 0
+    motor_speed_rad_per_s: jnp.ndarray
+    motor_torque_nm: jnp.ndarray        # > 0 motoring, < 0 generating
+    motor_power_w: jnp.ndarray          # electrical input, < 0 when generating
+    brake_torque_nm: jnp.ndarray        # mechanical brake at the wheel, >= 0
+    shortfall_nm: jnp.ndarray           # positive wheel demand not delivered, >= 0
+    battery_power_w: jnp.ndarray        # terminal power, > 0 discharging (incl. auxiliaries)
+    engine_ok: jnp.ndarray              # request within the engine's speed and torque limits
+    mode: jnp.ndarray
+
+
+def engine_limits(veh: Vehicle, wheel_speed_rad_per_s, engine_torque_nm, clutch):
+    """Engine speed [rad/s] for a request and the largest torque [N m] allowed at that speed.
+
+    Clutch engaged: the engine turns with the wheel, eq. (5), and must be inside
+    [min_engage_speed, max_speed]. Disengaged: the engine runs on the optimal operating line at the
+    requested torque and drives the generator, whose envelope also bounds the engine torque.
+    """
+    e, tr, gen = veh.engine, veh.transmission, veh.generator
+    engaged = clutch > 0.5
+    coupled_speed = wheel_speed_rad_per_s * tr.engine_to_wheel_ratio
+    t_req = jnp.clip(engine_torque_nm, 0.0, e.max_torque_nm)
+    ool_speed = e.ool_speed_rad_per_s(t_req)
+    speed = jnp.where(engaged, coupled_speed, ool_speed)
+    speed_ok = jnp.where(
+        engaged,
+        (coupled_speed >= e.min_engage_speed_rad_per_s) & (coupled_speed <= e.max_speed_rad_per_s),
+        True,
+    )
+    t_max = jnp.where(speed_ok, e.max_torque_curve_nm(speed), 0.0)
+    gen_speed = speed * tr.engine_to_generator_ratio
+    gen_limit = jnp.where(
+        gen_speed <= gen.max_speed_rad_per_s,
+        gen.max_torque_curve_nm(gen_speed) * tr.engine_to_generator_ratio
+        / tr.engine_generator_efficiency,
+        0.0,
+    )
+    t_max = jnp.where(engaged, t_max, jnp.minimum(t_max, gen_limit))
+    return speed, t_max, speed_ok
+
+
+def mechanics(veh: Vehicle, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,
+              regen_ok=True) -> Mechanics:
+    """Operating point of every component for one step (paper eqs. 4-11).
+
+    Parameters
+    ----------
+    wheel_speed_rad_per_s : wheel speed, step mean [rad/s]
+    demand_torque_nm : torque demanded at the wheels, eq. (3) [N m]
+    engine_torque_nm : requested engine torque [N m]; 0 means engine off
+    clutch : 1 engaged (engine coupled to the wheels), 0 open (engine drives the generator)
+    regen_ok : False stops the drive motor from generating (the battery is full); the
+        mechanical brake then takes all negative torque.
+    """
+    tr, mot, gen = veh.transmission, veh.motor, veh.generator
+    wheel = jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
+    demand = jnp.asarray(demand_torque_nm, jnp.float32)
+    t_req = jnp.asarray(engine_torque_nm, jnp.float32)
+    k_c = (jnp.asarray(clutch) > 0.5).astype(jnp.float32)
+
+    # Engine: speed from eq. (5) or the optimal line, torque projected into its limits, eq. (4).
+    speed_req, t_max, speed_ok = engine_limits(veh, wheel, t_req, k_c)
+    t_e = jnp.clip(t_req, 0.0, t_max)
+    on = t_e > 0.0
+    eng_speed = jnp.where(on | (k_c > 0), speed_req, 0.0)
+    fuel = jnp.where(on, veh.engine.fuel_rate_g_per_s(eng_speed, t_e), 0.0)
+    # The clutch may only close inside the engine's speed window, whatever the torque.
+    engine_ok = (t_req <= t_e + TORQUE_TOL_NM) & (t_req >= 0.0) & speed_ok
+
+    # Generator, eqs. (10)-(11) in power-consistent form: omega_g = i_g omega_e, T_g = T_e eta / i_g.
+    gen_speed = eng_speed * tr.engine_to_generator_ratio * (1.0 - k_c)
+    gen_torque = t_e * tr.engine_generator_efficiency / tr.engine_to_generator_ratio * (1.0 - k_c)
+    gen_power = gen_torque * gen_speed * gen.efficiency(gen_speed, gen_torque)
+
+    # Drive motor and brake split, eqs. (6)-(9).
+    t_mb = demand - t_e * tr.engine_to_wheel_ratio * tr.efficiency * k_c  # at the wheel
+    m_speed = wheel * tr.motor_to_wheel_ratio
+    t_env = jnp.where(m_speed <= mot.max_speed_rad_per_s, mot.max_torque_curve_nm(m_speed), 0.0)
+    t_gen_env = jnp.where(regen_ok, t_env, 0.0)
+    drive = t_mb > 0
+    t_m_drive = jnp.minimum(t_mb / (tr.motor_to_wheel_ratio * tr.efficiency), t_env)
+    t_m_regen = jnp.maximum(t_mb * tr.efficiency / tr.motor_to_wheel_ratio, -t_gen_env)
+    t_m = jnp.where(drive, t_m_drive, t_m_regen)
+    shortfall = jnp.where(drive, t_mb - t_m * tr.motor_to_wheel_ratio * tr.efficiency, 0.0)
+    brake = jnp.where(drive, 0.0, t_m * tr.motor_to_wheel_ratio / tr.efficiency - t_mb)
+    eta_m = mot.efficiency(m_speed, t_m)
+    p_mech = t_m * m_speed
+    m_power = jnp.where(p_mech > 0, p_mech / eta_m, p_mech * eta_m)
+
+    p_batt = m_power + veh.battery.aux_power_w - gen_power
+
+    direct = jnp.abs(t_m) < DIRECT_DRIVE_TOL_NM
+    mode = jnp.where(
+        on,
+        jnp.where(k_c > 0, jnp.where(direct, ENGINE_DIRECT, PARALLEL), SERIES),
+        jnp.where(demand < 0, jnp.where(t_m < 0, REGEN, MECH_BRAKE), EV),
+    )
+    return Mechanics(
+        engine_speed_rad_per_s=eng_speed, engine_torque_nm=t_e, engine_on=on, clutch=k_c,
+        fuel_rate_g_per_s=fuel, generator_speed_rad_per_s=gen_speed, generator_torque_nm=gen_torque,
+        generator_power_w=gen_power, motor_speed_rad_per_s=m_speed, motor_torque_nm=t_m,
+        motor_power_w=m_power, brake_torque_nm=brake, shortfall_nm=jnp.maximum(shortfall, 0.0),
+        battery_power_w=p_batt, engine_ok=engine_ok, mode=mode.astype(jnp.int32),
+    )
+
+
+class BatteryStep(NamedTuple):
+    soc_next: jnp.ndarray
+    current_a: jnp.ndarray
+    ocv_v: jnp.ndarray
+    power_w: jnp.ndarray   # terminal power actually drawn (= requested unless infeasible) [W]
+    ok: jnp.ndarray        # within the current limits and the SOC window, power deliverable
+
+
+def battery(veh: Vehicle, soc, power_w, dt_s) -> BatteryStep:
+    """One step of the Rint battery, paper eqs. (12)-(14).
+
+    ``P_b = V_oc I - R I^2`` is solved for the current with the numerically stable root
+    ``I = 2 P_b / (V_oc + sqrt(V_oc^2 - 4 R P_b))``; SOC falls by ``I dt / Q``. A power beyond the
+    maximum deliverable ``V_oc^2 / 4R`` is clipped to it and flagged, so no NaN can appear.
+    """
+    b = veh.battery
+    soc = jnp.asarray(soc, jnp.float32)
+    p = jnp.asarray(power_w, jnp.float32)
+    voc = b.ocv_v(soc)
+    r = jnp.where(p >= 0, b.r_discharge_ohm(soc), b.r_charge_ohm(soc))
+    p_peak = voc * voc / (4.0 * r)
+    p_used = jnp.minimum(p, p_peak)
+    disc = jnp.maximum(voc * voc - 4.0 * r * p_used, 0.0)
+    current = 2.0 * p_used / (voc + jnp.sqrt(disc))
+    soc_next = soc - current * dt_s / b.capacity_c
+    ok = (
+        (p <= p_peak)
+        & (current <= b.max_discharge_current_a)
+        & (current >= -b.max_charge_current_a)
+        & (soc_next >= b.soc_min)
+        & (soc_next <= 1.0)
+    )
+    return BatteryStep(soc_next, current, voc, p_used, ok)
+
+
+def step_cost_cny(veh: Vehicle, fuel_rate_g_per_s, battery_power_w, dt_s):
+    """Cost of one step, paper eq. (26): fuel plus electricity (charging credited alike) [CNY]."""
+    c, e = veh.cost, veh.engine
+    fuel_l = fuel_rate_g_per_s * dt_s / G_PER_KG / e.fuel_density_kg_per_l
+    elec_kwh = battery_power_w * dt_s / J_PER_KWH / (c.battery_efficiency * c.charger_efficiency)
+    return c.fuel_price_cny_per_l * fuel_l + c.electricity_price_cny_per_kwh * elec_kwh
+
+
+class StepOut(NamedTuple):
+    mech: Mechanics
+    batt: BatteryStep
+    cost_cny: jnp.ndarray
+    feasible: jnp.ndarray
+
+
+def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,
+         dt_s) -> StepOut:
+    """The full powertrain step at a given SOC. Regeneration stops at SOC >= ``soc_max``.
+
+    ``feasible`` is True when the engine request is inside its limits, the demand is met
+    (shortfall 0) and the battery stays inside its current limits and SOC window.
+    """
+    regen_ok = jnp.asarray(soc) < veh.battery.soc_max
+    mech = mechanics(veh, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,
+                     regen_ok)
+    batt = battery(veh, soc, mech.battery_power_w, dt_s)
+    cost = step_cost_cny(veh, mech.fuel_rate_g_per_s, batt.power_w, dt_s)
+    feasible = mech.engine_ok & (mech.shortfall_nm <= TORQUE_TOL_NM) & batt.ok
+    return StepOut(mech, batt, cost, feasible)

@@ -1,0 +1,189 @@
+"""Run a strategy over a drive cycle with the common powertrain step (one jitted lax.scan)."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .cycles import DriveCycle
+from .errors import InputError
+from .powertrain import MODE_NAMES, step, wheel_demand
+from .powertrain.step import TORQUE_TOL_NM
+from .strategies import Observation, Strategy, get_strategy
+from .units import G_PER_KG, J_PER_KWH
+from .vehicle import Vehicle
+
+SUMMARY_KEYS = (
+    "strategy", "cycle", "repeat", "soc0", "soc_end", "soc_min", "soc_max", "distance_km",
+    "fuel_l", "fuel_l_per_100km", "electricity_kwh", "cost_cny", "clutch_engaged_pct",
+    "engine_on_pct", "engine_starts", "shortfall_s", "wall_s",
+)
+
+TRAJECTORY_COLUMNS = (
+    "time_s", "speed_mps", "accel_mps2", "demand_torque_nm", "wheel_speed_rad_per_s",
+    "engine_speed_rad_per_s", "engine_torque_nm", "engine_torque_request_nm", "clutch",
+    "generator_speed_rad_per_s", "generator_torque_nm", "generator_power_w",
+    "motor_speed_rad_per_s", "motor_torque_nm", "motor_power_w", "brake_torque_nm",
+    "shortfall_nm", "mode", "battery_power_w", "current_a", "ocv_v", "soc", "soc_next",
+    "fuel_rate_g_per_s", "cost_cny", "feasible",
+)
+
+
+@dataclass(frozen=True)
+class CycleArrays:
+    """Per-step inputs derived from a cycle (length n_steps)."""
+
+    speed_mps: np.ndarray
+    accel_mps2: np.ndarray
+    wheel_speed_rad_per_s: np.ndarray
+    demand_torque_nm: np.ndarray
+    dt_s: float
+
+
+def cycle_arrays(veh: Vehicle, cycle: DriveCycle) -> CycleArrays:
+    """Step-mean speed, acceleration, wheel speed and wheel demand torque of a cycle."""
+    vm, a, w, t, _ = wheel_demand(veh.body, cycle.speed_mps, cycle.grade_rad, cycle.dt_s)
+    return CycleArrays(vm, a, w, t, cycle.dt_s)
+
+
+def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0, dt_s):
+    """The simulation proper, pure and jittable: returns a dict of per-step arrays."""
+
+    def body(carry, x):
+        soc, state = carry
+        t, v, a, w, td = x
+        obs = Observation(t, v, a, w, td, soc)
+        state, act = strategy.act(veh, state, obs)
+        out = step(veh, soc, w, td, act.engine_torque_nm, act.clutch, dt_s)
+        soc_next = out.batt.soc_next
+        m, b = out.mech, out.batt
+        rec = dict(
+            engine_speed_rad_per_s=m.engine_speed_rad_per_s, engine_torque_nm=m.engine_torque_nm,
+            engine_torque_request_nm=jnp.asarray(act.engine_torque_nm, jnp.float32),
+            clutch=m.clutch, generator_speed_rad_per_s=m.generator_speed_rad_per_s,
+            generator_torque_nm=m.generator_torque_nm, generator_power_w=m.generator_power_w,
+            motor_speed_rad_per_s=m.motor_speed_rad_per_s, motor_torque_nm=m.motor_torque_nm,
+            motor_power_w=m.motor_power_w, brake_torque_nm=m.brake_torque_nm,
+            shortfall_nm=m.shortfall_nm, mode=m.mode, battery_power_w=b.power_w,
+            current_a=b.current_a, ocv_v=b.ocv_v, soc=soc, soc_next=soc_next,
+            fuel_rate_g_per_s=m.fuel_rate_g_per_s, cost_cny=out.cost_cny, feasible=out.feasible,
+        )
+        return (soc_next, state), rec
+
+    n = speed.shape[0]
+    xs = (jnp.arange(n), speed, accel, wheel, demand)
+    carry0 = (jnp.asarray(soc0, jnp.float32), strategy.init_state())
+    _, rec = jax.lax.scan(body, carry0, xs, unroll=4)
+    return rec
+
+
+_rollout_jit = jax.jit(rollout)
+batch_rollout = jax.jit(jax.vmap(rollout, in_axes=(None, None, None, None, None, None, 0, None)))
+""":func:`rollout` vmapped over a batch of initial SOC values."""
+
+
+@dataclass
+class SimResult:
+    """Per-step arrays (``trajectory``, SI units, one row per 1-s step) and the ``summary``."""
+
+    summary: dict
+    trajectory: dict[str, np.ndarray]
+    cycle: DriveCycle = field(repr=False)
+    vehicle: Vehicle = field(repr=False)
+    extra: dict = field(default_factory=dict)
+
+    def write(self, out_dir: str | Path, plots: bool = True) -> Path:
+        """Write summary.json, trajectory.csv and (optionally) PNG plots into ``out_dir``."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        _atomic_write(out / "summary.json", json.dumps(self.summary, indent=2) + "\n")
+        cols = list(self.trajectory)
+        data = np.column_stack([np.asarray(self.trajectory[c], float) for c in cols])
+        header = ",".join(cols)
+        tmp = out / "trajectory.csv.tmp"
+        np.savetxt(tmp, data, delimiter=",", header=header, comments="", fmt="%.6g")
+        tmp.replace(out / "trajectory.csv")
+        if plots:
+            from .plots import plot_result
+
+            plot_result(self, out)
+        return out
+
+
+def _atomic_write(path: Path, text: str):
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def check_soc0(soc0) -> float:
+    try:
+        s = float(soc0)
+    except (TypeError, ValueError):
+        raise InputError(f"soc0 must be a number in (0, 1), got {soc0!r}") from None
+    if not np.isfinite(s) or not 0.0 < s < 1.0:
+        raise InputError(f"soc0 must be in (0, 1), got {soc0!r}")
+    return s
+
+
+def simulate(vehicle: Vehicle, cycle: DriveCycle, strategy: str | Strategy, soc0: float
+             ) -> SimResult:
+    """Run ``strategy`` (a name such as ``"cdcs"`` or a :class:`Strategy`) over ``cycle`` from
+    initial SOC ``soc0`` and return the per-step trajectory and the summary."""
+    soc0 = check_soc0(soc0)
+    strat = get_strategy(strategy)
+    t0 = time.perf_counter()
+    ca = cycle_arrays(vehicle, cycle)
+    rec = _rollout_jit(vehicle, strat, jnp.asarray(ca.speed_mps, jnp.float32),
+                       jnp.asarray(ca.accel_mps2, jnp.float32),
+                       jnp.asarray(ca.wheel_speed_rad_per_s, jnp.float32),
+                       jnp.asarray(ca.demand_torque_nm, jnp.float32), soc0, ca.dt_s)
+    rec = jax.device_get(rec)
+    wall = time.perf_counter() - t0
+    traj = {
+        "time_s": np.asarray(cycle.time_s[:-1], float),
+        "speed_mps": ca.speed_mps, "accel_mps2": ca.accel_mps2,
+        "demand_torque_nm": ca.demand_torque_nm, "wheel_speed_rad_per_s": ca.wheel_speed_rad_per_s,
+    }
+    traj.update({k: np.asarray(v) for k, v in rec.items()})
+    traj = {k: traj[k] for k in TRAJECTORY_COLUMNS}
+    summary = summarize(vehicle, cycle, traj, strat.name, soc0, wall)
+    return SimResult(summary, traj, cycle, vehicle)
+
+
+def summarize(veh: Vehicle, cycle: DriveCycle, traj: dict, strategy: str, soc0: float,
+              wall_s: float) -> dict:
+    """The summary of a trajectory (keys :data:`SUMMARY_KEYS`), accumulated in float64."""
+    dt = cycle.dt_s
+    fuel_l = float(np.sum(traj["fuel_rate_g_per_s"], dtype=float) * dt / G_PER_KG
+                   / veh.engine.fuel_density_kg_per_l)
+    dist_km = cycle.distance_m / 1000.0
+    on = np.asarray(traj["engine_torque_nm"]) > 0
+    starts = int(np.sum(on[1:] & ~on[:-1]) + (1 if on.size and on[0] else 0))
+    socs = np.concatenate([np.asarray(traj["soc"], float), np.asarray(traj["soc_next"][-1:], float)])
+    s = dict(
+        strategy=strategy, cycle=cycle.name, repeat=int(cycle.repeat), soc0=soc0,
+        soc_end=float(socs[-1]), soc_min=float(socs.min()), soc_max=float(socs.max()),
+        distance_km=dist_km, fuel_l=fuel_l,
+        fuel_l_per_100km=fuel_l / dist_km * 100.0 if dist_km > 0 else 0.0,
+        electricity_kwh=float(np.sum(traj["battery_power_w"], dtype=float) * dt / J_PER_KWH),
+        cost_cny=float(np.sum(traj["cost_cny"], dtype=float)),
+        clutch_engaged_pct=float(np.mean(np.asarray(traj["clutch"]) > 0.5) * 100.0),
+        engine_on_pct=float(np.mean(on) * 100.0),
+        engine_starts=starts,
+        shortfall_s=float(np.sum(np.asarray(traj["shortfall_nm"]) > TORQUE_TOL_NM) * dt),
+        wall_s=float(wall_s),
+    )
+    return {k: s[k] for k in SUMMARY_KEYS}
+
+
+def mode_shares(traj: dict) -> dict[str, float]:
+    """Share of steps in each operating mode [%]."""
+    m = np.asarray(traj["mode"])
+    return {name: float(np.mean(m == i) * 100.0) for i, name in enumerate(MODE_NAMES)}

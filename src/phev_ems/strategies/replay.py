@@ -1,0 +1,35 @@
+"""A fixed action sequence, e.g. the optimal controls found by Dynamic Programming."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import InputError
+from .base import Action, Observation, Strategy
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ActionSequence(Strategy):
+    """Replays ``engine_torque_nm[t]`` [N m] and ``clutch[t]`` (0/1) on step ``t``."""
+
+    engine_torque_nm: jax.Array
+    clutch: jax.Array
+    name: str = field(default="replay", metadata=dict(static=True))
+
+    @classmethod
+    def from_arrays(cls, engine_torque_nm, clutch, name: str = "replay") -> "ActionSequence":
+        t = np.asarray(engine_torque_nm, np.float32)
+        k = np.asarray(clutch, np.float32)
+        if t.ndim != 1 or t.shape != k.shape:
+            raise InputError("action sequence: torque and clutch must be 1-D of equal length")
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(k))):
+            raise InputError("action sequence: NaN or infinite values")
+        return cls(jnp.asarray(t), jnp.asarray(k), name=name)
+
+    def act(self, veh, state, obs: Observation):
+        return state, Action(self.engine_torque_nm[obs.t], self.clutch[obs.t])
