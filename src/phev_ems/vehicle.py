@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .errors import InputError
@@ -75,6 +76,9 @@ class Engine:
     """Optimal operating line: best-efficiency speed [rad/s] by torque [N m]."""
     ool_torque_by_power_nm: Table1D
     """Optimal operating line inverted: torque [N m] by mechanical power [W]."""
+    series_torque_by_power_nm: Table1D | None
+    """Series operation on the optimal line: engine torque [N m] by generator electric output [W]
+    (through the engine-generator gear and the generator map; capped by the generator envelope)."""
     best_efficiency_torque_nm: float
     """Torque of the map's peak-efficiency point [N m] (the "optimal torque" of the CD-CS rules)."""
     best_efficiency_speed_rad_per_s: float
@@ -130,9 +134,14 @@ class Cost:
 
 
 @jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Vehicle:
-    """A DM-i style PHEV: every parameter the common powertrain step needs."""
+    """A DM-i style PHEV: every parameter the common powertrain step needs.
+
+    Compared and hashed by identity, so that jitted functions take it as a static argument: its
+    maps and parameters become compile-time constants, which XLA:CPU folds into the step (about
+    20x faster scans than passing them as traced arguments).
+    """
 
     body: Body
     transmission: Transmission
@@ -253,12 +262,16 @@ def load_vehicle(path: str | Path | None = None) -> Vehicle:
             raise InputError(f"{label}: cannot read {name}: {exc}") from None
         return {n: np.asarray(arr[n], float) for n in arr.dtype.names}
 
+    transmission = Transmission(**cfg["transmission"])
+    generator = _build_generator(cfg["generator"], read_csv)
+    engine = _build_engine(cfg["engine"], read_csv)
+    engine = replace(engine, series_torque_by_power_nm=_series_table(engine, generator, transmission))
     return Vehicle(
         body=Body(**cfg["body"]),
-        transmission=Transmission(**cfg["transmission"]),
-        engine=_build_engine(cfg["engine"], read_csv),
+        transmission=transmission,
+        engine=engine,
         motor=_build_motor(cfg["motor"], read_csv),
-        generator=_build_generator(cfg["generator"], read_csv),
+        generator=generator,
         battery=_build_battery(cfg["battery"], read_csv),
         cost=Cost(**cfg["cost"]),
         name=str(raw.get("name", label)),
@@ -304,7 +317,7 @@ def _build_engine(c: dict, read_csv) -> Engine:
     # Torque -> 0 with efficiency linear in torque gives a finite (idle-like) fuel rate: use the
     # first positive column there. Torque 0 itself is "engine off" in the step (no fuel).
     fuel_g_s[:, 0] = fuel_g_s[:, 1] * (1.0 - 0.5 * (gt[:, 1] > 0))
-    fuel_t = Table2D(eff_t.x0, eff_t.dx, eff_t.y0, eff_t.dy, np.asarray(fuel_g_s, np.float32))
+    fuel_t = Table2D(eff_t.x0, eff_t.dx, eff_t.y0, eff_t.dy, jnp.asarray(fuel_g_s, jnp.float32))
 
     wot_speed = np.concatenate([[0.0], wot["speed_rpm"] * speed_scale]) * w
     wot_torque = np.concatenate([[wot["max_torque_nm"][0]], wot["max_torque_nm"]]) * torque_scale
@@ -338,6 +351,7 @@ def _build_engine(c: dict, read_csv) -> Engine:
 
     k_best = np.argmax(np.where(eta > 0, eta, -1.0))
     return Engine(
+        series_torque_by_power_nm=None,
         best_efficiency_torque_nm=float(T.flat[k_best]),
         best_efficiency_speed_rad_per_s=float(S.flat[k_best]),
         max_speed_rad_per_s=c["max_speed_rpm"] * w,
@@ -351,6 +365,20 @@ def _build_engine(c: dict, read_csv) -> Engine:
         ool_speed_rad_per_s=ool_speed,
         ool_torque_by_power_nm=ool_tp,
     )
+
+
+def _series_table(e: Engine, g: ElectricMachine, tr: Transmission) -> Table1D:
+    """Engine torque on the optimal line by generator electric power, up to the largest torque the
+    generator envelope admits along the line."""
+    t = np.linspace(0.0, float(e.max_torque_nm), 481)
+    w_e = _bilinear_np1(e.ool_speed_rad_per_s, t)
+    w_g = w_e * tr.engine_to_generator_ratio
+    t_g = t * tr.engine_generator_efficiency / tr.engine_to_generator_ratio
+    ok = (t_g <= _bilinear_np1(g.max_torque_curve_nm, w_g) + 1e-6) & (w_g <= g.max_speed_rad_per_s)
+    ok = np.logical_and.accumulate(ok)
+    p = t_g * w_g * _bilinear_np(g.efficiency, w_g, t_g)
+    t, p = t[ok], np.maximum.accumulate(p[ok]) + np.arange(ok.sum()) * 1e-6
+    return Table1D.resample(p, t, 0.0, float(p[-1]), 401)
 
 
 def _bilinear_np(table: Table2D, x, y):
@@ -369,7 +397,7 @@ def _machine(c: dict, read_csv, speed_scale: float, torque_scale: float, eff_row
     n_t = 131 if signed else 56
     eff = Table2D.resample(xs * speed_scale * w, ys * torque_scale, z,
                            (0.0, c["max_speed_rpm"] * w), (t_lo, c["max_torque_nm"]), (161, n_t))
-    eff = Table2D(eff.x0, eff.dx, eff.y0, eff.dy, np.clip(eff.values, 0.5, 0.99))
+    eff = Table2D(eff.x0, eff.dx, eff.y0, eff.dy, jnp.clip(eff.values, 0.5, 0.99))
     env = Table1D.resample(env_speed * speed_scale * w, np.minimum(env_torque * torque_scale,
                            c["max_torque_nm"]), 0.0, c["max_speed_rpm"] * w, 321)
     return ElectricMachine(c["max_speed_rpm"] * w, c["max_torque_nm"], eff, env)

@@ -25,6 +25,7 @@ class Observation(NamedTuple):
     wheel_speed_rad_per_s: jnp.ndarray  # step-mean wheel speed [rad/s]
     demand_torque_nm: jnp.ndarray       # wheel torque demand, eq. (3) [N m]
     soc: jnp.ndarray                    # battery state of charge at the start of the step [-]
+    prep: Any = None                    # this step's slice of Strategy.prepare(...), if any
 
 
 class Action(NamedTuple):
@@ -43,6 +44,12 @@ class Strategy:
         """Initial strategy state (a pytree; ``()`` for a stateless strategy)."""
         return ()
 
+    def prepare(self, veh: Vehicle, obs: Observation) -> Any:
+        """SOC-independent per-step quantities, computed once for all steps (vectorized) before the
+        sequential loop; ``obs`` holds whole-cycle arrays and ``soc`` None. The loop then hands
+        step ``t``'s slice to :meth:`act` as ``obs.prep``. Default: nothing."""
+        return None
+
     def act(self, veh: Vehicle, state: Any, obs: Observation) -> tuple[Any, Action]:
         raise NotImplementedError
 
@@ -60,23 +67,19 @@ def engine_equivalent_torque(veh: Vehicle, demand_torque_nm):
     return demand_torque_nm / (tr.engine_to_wheel_ratio * tr.efficiency)
 
 
-def series_engine_torque(veh: Vehicle, obs: Observation, extra_power_w=0.0):
-    """Engine torque on the optimal line that covers the electric demand of the step [N m].
+def ev_battery_power(veh: Vehicle, obs: Observation):
+    """Battery power of the step in EV mode: motor plus auxiliaries [W]."""
+    return mechanics(veh, obs.wheel_speed_rad_per_s, obs.demand_torque_nm, 0.0, 0.0).battery_power_w
 
-    The electric demand is the battery power of the same step in EV mode (motor + auxiliaries) plus
-    ``extra_power_w`` (charging). The engine power is that divided by the gear and generator
-    efficiencies; the generator efficiency is taken at a first guess and refined once.
+
+def series_engine_torque(veh: Vehicle, electric_power_w):
+    """Engine torque [N m] on the optimal line whose generator output is ``electric_power_w`` [W].
+
+    One lookup in the vehicle's series table (engine-generator gear and generator map included,
+    capped by the generator envelope); 0 (engine off) for a power <= 0.
     """
-    tr, eng, gen = veh.transmission, veh.engine, veh.generator
-    ev = mechanics(veh, obs.wheel_speed_rad_per_s, obs.demand_torque_nm, 0.0, 0.0)
-    p_elec = jnp.maximum(ev.battery_power_w + extra_power_w, 0.0)
-    t0 = eng.ool_torque_by_power_nm(p_elec / (tr.engine_generator_efficiency * 0.9))
-    w_g = eng.ool_speed_rad_per_s(t0) * tr.engine_to_generator_ratio
-    t_g = t0 * tr.engine_generator_efficiency / tr.engine_to_generator_ratio
-    eta_g = gen.efficiency(w_g, t_g)
-    t1 = eng.ool_torque_by_power_nm(p_elec / (tr.engine_generator_efficiency * eta_g))
-    _, t_max, _ = engine_limits(veh, obs.wheel_speed_rad_per_s, t1, 0.0)
-    return jnp.where(p_elec > 0, jnp.minimum(t1, t_max), 0.0)
+    p = jnp.asarray(electric_power_w)
+    return jnp.where(p > 0, veh.engine.series_torque_by_power_nm(p), 0.0)
 
 
 def coupled_engine_limit(veh: Vehicle, obs: Observation):

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from .base import (Action, Observation, Strategy, coupled_engine_limit, engine_equivalent_torque,
-                   kmh, series_engine_torque)
+                   ev_battery_power, kmh, series_engine_torque)
 
 
 @jax.tree_util.register_dataclass
@@ -37,20 +37,25 @@ class CDCS(Strategy):
     def init_state(self):
         return jnp.asarray(False)
 
-    def act(self, veh, cs, obs: Observation):
-        cs = jnp.where(cs, obs.soc <= self.soc_cs + self.hysteresis, obs.soc <= self.soc_cs)
+    def prepare(self, veh, obs: Observation):
         t_shaft = engine_equivalent_torque(veh, obs.demand_torque_nm)
         can_engage, t_max = coupled_engine_limit(veh, obs)
-        fast = (obs.speed_mps >= self.switch_speed_mps) & can_engage
+        w_e = obs.wheel_speed_rad_per_s * veh.transmission.engine_to_wheel_ratio
+        return dict(t_shaft=t_shaft, can_engage=can_engage, t_max=t_max, w_e=w_e,
+                    p_ev=ev_battery_power(veh, obs))
+
+    def act(self, veh, cs, obs: Observation):
+        p = obs.prep
+        cs = jnp.where(cs, obs.soc <= self.soc_cs + self.hysteresis, obs.soc <= self.soc_cs)
+        fast = (obs.speed_mps >= self.switch_speed_mps) & p["can_engage"]
         charge_w = jnp.where(cs, self.charge_gain_w * (self.soc_cs + self.hysteresis - obs.soc), 0.0)
         charge_w = jnp.maximum(charge_w, 0.0)
         # Parallel / direct drive: engine torque from the shaft demand plus the charging torque.
-        w_e = obs.wheel_speed_rad_per_s * veh.transmission.engine_to_wheel_ratio
-        t_coupled = jnp.minimum(t_shaft + charge_w / jnp.maximum(w_e, 1.0), t_max)
-        t_series = series_engine_torque(veh, obs, charge_w)
+        t_coupled = jnp.minimum(p["t_shaft"] + charge_w / jnp.maximum(p["w_e"], 1.0), p["t_max"])
+        t_series = series_engine_torque(veh, p["p_ev"] + charge_w)
         t_opt = (veh.engine.best_efficiency_torque_nm if self.optimal_torque_nm is None
                  else self.optimal_torque_nm)
-        want_engine = jnp.where(cs, True, t_shaft >= t_opt)
+        want_engine = jnp.where(cs, True, p["t_shaft"] >= t_opt)
         driving = (obs.demand_torque_nm > 0) & (obs.speed_mps > 0)
         engine = want_engine & driving
         clutch = engine & fast

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import jax
 import jax.numpy as jnp
 
-from .base import Action, Observation, Strategy, series_engine_torque
+from .base import Action, Observation, Strategy, ev_battery_power, series_engine_torque
 
 
 @jax.tree_util.register_dataclass
@@ -21,9 +21,11 @@ class EVOnly(Strategy):
     charge_power_w: float = 5000.0
     name: str = field(default="ev-only", metadata=dict(static=True))
 
+    def prepare(self, veh, obs: Observation):
+        return series_engine_torque(veh, ev_battery_power(veh, obs) + self.charge_power_w)
+
     def act(self, veh, state, obs: Observation):
         floor = veh.battery.soc_min + 0.02 if self.soc_floor is None else self.soc_floor
         low = obs.soc < floor
-        t = jnp.where(low & (obs.speed_mps > 0), series_engine_torque(veh, obs, self.charge_power_w),
-                      0.0)
+        t = jnp.where(low & (obs.speed_mps > 0), obs.prep, 0.0)
         return state, Action(t, jnp.zeros_like(t))

@@ -53,38 +53,47 @@ def cycle_arrays(veh: Vehicle, cycle: DriveCycle) -> CycleArrays:
 
 
 def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0, dt_s):
-    """The simulation proper, pure and jittable: returns a dict of per-step arrays."""
+    """The simulation proper, pure and jittable: returns a dict of per-step arrays.
+
+    The scan carries only what is sequential (SOC and the strategy state) and records the actions
+    and SOC; every other per-step quantity is then recomputed by the same vectorized
+    :func:`~phev_ems.powertrain.step` over all steps at once (identical numbers, fewer ops in the
+    loop).
+    """
 
     def body(carry, x):
         soc, state = carry
-        t, v, a, w, td = x
-        obs = Observation(t, v, a, w, td, soc)
-        state, act = strategy.act(veh, state, obs)
+        t, v, a, w, td, prep = x
+        state, act = strategy.act(veh, state, Observation(t, v, a, w, td, soc, prep))
         out = step(veh, soc, w, td, act.engine_torque_nm, act.clutch, dt_s)
-        soc_next = out.batt.soc_next
-        m, b = out.mech, out.batt
-        rec = dict(
-            engine_speed_rad_per_s=m.engine_speed_rad_per_s, engine_torque_nm=m.engine_torque_nm,
-            engine_torque_request_nm=jnp.asarray(act.engine_torque_nm, jnp.float32),
-            clutch=m.clutch, generator_speed_rad_per_s=m.generator_speed_rad_per_s,
-            generator_torque_nm=m.generator_torque_nm, generator_power_w=m.generator_power_w,
-            motor_speed_rad_per_s=m.motor_speed_rad_per_s, motor_torque_nm=m.motor_torque_nm,
-            motor_power_w=m.motor_power_w, brake_torque_nm=m.brake_torque_nm,
-            shortfall_nm=m.shortfall_nm, mode=m.mode, battery_power_w=b.power_w,
-            current_a=b.current_a, ocv_v=b.ocv_v, soc=soc, soc_next=soc_next,
-            fuel_rate_g_per_s=m.fuel_rate_g_per_s, cost_cny=out.cost_cny, feasible=out.feasible,
-        )
-        return (soc_next, state), rec
+        return (out.batt.soc_next, state), (soc, act.engine_torque_nm, act.clutch)
 
     n = speed.shape[0]
-    xs = (jnp.arange(n), speed, accel, wheel, demand)
+    ts = jnp.arange(n)
+    prep = strategy.prepare(veh, Observation(ts, speed, accel, wheel, demand, None))
+    xs = (ts, speed, accel, wheel, demand, prep)
     carry0 = (jnp.asarray(soc0, jnp.float32), strategy.init_state())
-    _, rec = jax.lax.scan(body, carry0, xs, unroll=4)
-    return rec
+    _, (soc, torque_req, clutch) = jax.lax.scan(body, carry0, xs, unroll=UNROLL)
+    out = step(veh, soc, wheel, demand, torque_req, clutch, dt_s)
+    m, b = out.mech, out.batt
+    return dict(
+        engine_speed_rad_per_s=m.engine_speed_rad_per_s, engine_torque_nm=m.engine_torque_nm,
+        engine_torque_request_nm=jnp.asarray(torque_req, jnp.float32),
+        clutch=m.clutch, generator_speed_rad_per_s=m.generator_speed_rad_per_s,
+        generator_torque_nm=m.generator_torque_nm, generator_power_w=m.generator_power_w,
+        motor_speed_rad_per_s=m.motor_speed_rad_per_s, motor_torque_nm=m.motor_torque_nm,
+        motor_power_w=m.motor_power_w, brake_torque_nm=m.brake_torque_nm,
+        shortfall_nm=m.shortfall_nm, mode=m.mode, battery_power_w=b.power_w,
+        current_a=b.current_a, ocv_v=b.ocv_v, soc=soc, soc_next=b.soc_next,
+        fuel_rate_g_per_s=m.fuel_rate_g_per_s, cost_cny=out.cost_cny, feasible=out.feasible,
+    )
 
 
-_rollout_jit = jax.jit(rollout)
-batch_rollout = jax.jit(jax.vmap(rollout, in_axes=(None, None, None, None, None, None, 0, None)))
+UNROLL = 1
+
+_rollout_jit = jax.jit(rollout, static_argnums=0)
+batch_rollout = jax.jit(jax.vmap(rollout, in_axes=(None, None, None, None, None, None, 0, None)),
+                        static_argnums=0)
 """:func:`rollout` vmapped over a batch of initial SOC values."""
 
 

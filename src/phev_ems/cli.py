@@ -1,0 +1,146 @@
+"""The ``phev-ems`` command line. Bad input gives a one-line message and exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .errors import InputError
+
+
+def _cmd_cycles(args) -> int:
+    from .cycles import BUILTIN_CYCLES, load_cycle
+
+    print(f"{'name':<7} {'duration [s]':>12} {'distance [km]':>14} {'max speed [km/h]':>17}  description")
+    for name in BUILTIN_CYCLES:
+        c = load_cycle(name)
+        print(f"{name:<7} {c.duration_s:>12.0f} {c.distance_m / 1000:>14.3f} "
+              f"{c.max_speed_mps * 3.6:>17.1f}  {c.description}")
+    return 0
+
+
+def format_summary(s: dict) -> str:
+    lines = [f"{s['strategy']} on {s['repeat']}x{s['cycle']} from SOC {s['soc0']:.3f}"]
+    rows = [
+        ("distance", f"{s['distance_km']:.2f} km"),
+        ("cost", f"{s['cost_cny']:.3f} CNY"),
+        ("fuel", f"{s['fuel_l']:.3f} L ({s['fuel_l_per_100km']:.2f} L/100 km)"),
+        ("electricity (battery)", f"{s['electricity_kwh']:.3f} kWh"),
+        ("SOC end / min / max", f"{s['soc_end']:.3f} / {s['soc_min']:.3f} / {s['soc_max']:.3f}"),
+        ("clutch engaged", f"{s['clutch_engaged_pct']:.1f} % of steps"),
+        ("engine on", f"{s['engine_on_pct']:.1f} % of steps, {s['engine_starts']} starts"),
+        ("demand shortfall", f"{s['shortfall_s']:.0f} s"),
+        ("wall time", f"{s['wall_s']:.3f} s"),
+    ]
+    for key in ("dp_cost_cny", "dp_replay_error_pct"):
+        if key in s:
+            rows.append((key, f"{s[key]:.4f}"))
+    lines += [f"  {k:<22} {v}" for k, v in rows]
+    return "\n".join(lines)
+
+
+def _cmd_simulate(args) -> int:
+    from .cycles import load_cycle
+    from .simulation import check_soc0, simulate
+    from .strategies import get_strategy
+    from .vehicle import load_vehicle
+
+    soc0 = check_soc0(args.soc0)
+    cycle = load_cycle(args.cycle, args.repeat)
+    veh = load_vehicle(args.vehicle)
+    name = args.strategy.strip().lower()
+    if name == "dp":
+        from .dp import DPConfig, solve_dp
+
+        cfg = DPConfig(soc_points=args.soc_points, torque_points=args.torque_points,
+                       terminal=args.terminal_soc)
+        result = solve_dp(veh, cycle, soc0, config=cfg, progress=not args.json).result
+    elif name in ("pdqn-td3", "pdqn", "mp-dqn"):
+        if not args.policy:
+            raise InputError(f"--strategy {name} needs --policy FILE (a trained policy.npz)")
+        from .rl.policy import load_policy
+
+        result = simulate(veh, cycle, load_policy(args.policy), soc0)
+    else:
+        result = simulate(veh, cycle, get_strategy(name), soc0)
+    s = result.summary
+    if s["shortfall_s"] > 0:
+        print(f"warning: the vehicle could not meet the demand on {s['shortfall_s']:.0f} s of the "
+              "cycle (speed or acceleration beyond its limits)", file=sys.stderr)
+    if args.out:
+        result.write(args.out)
+    if args.json:
+        print(json.dumps(s, indent=2))
+    else:
+        print(format_summary(s))
+        if args.out:
+            print(f"wrote {args.out}/summary.json, trajectory.csv and PNG plots")
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit status 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="phev-ems", description="Energy management of a DM-i plug-in hybrid.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    c = sub.add_parser("cycles", help="list the built-in drive cycles")
+    c.set_defaults(func=_cmd_cycles)
+
+    s = sub.add_parser("simulate", help="run one strategy over a drive cycle")
+    s.add_argument("--strategy", default="cdcs", help="cdcs, ev-only, dp or pdqn-td3")
+    s.add_argument("--cycle", default="wltc", help="built-in name or CSV (time_s,speed_kmh[,grade_pct])")
+    s.add_argument("--repeat", type=_positive_int, default=1, help="number of back-to-back cycles")
+    s.add_argument("--soc0", type=_float, default=0.8, help="initial state of charge in (0, 1)")
+    s.add_argument("--vehicle", default=None, help="vehicle TOML file (default: built-in DM-i)")
+    s.add_argument("--policy", default=None, help="trained policy file (pdqn-td3)")
+    s.add_argument("--soc-points", type=_positive_int, default=61, help="DP SOC grid points")
+    s.add_argument("--torque-points", type=_positive_int, default=121, help="DP engine-torque grid points")
+    s.add_argument("--terminal-soc", default="min", help="DP terminal constraint: min (SOC_N >= 0.3), "
+                   "free, >=VALUE or band:WIDTH")
+    s.add_argument("--out", default=None, help="folder for summary.json, trajectory.csv, plots")
+    s.add_argument("--json", action="store_true", help="print the summary as JSON")
+    s.set_defaults(func=_cmd_simulate)
+
+    from . import cli_more
+
+    cli_more.add_commands(sub)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except InputError as exc:
+        print(f"phev-ems: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("phev-ems: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,117 @@
+"""PNG figures of a simulation: speed and SOC, engine and motor working points on their maps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .units import KMH_PER_MPS, rad_per_s_to_rpm  # noqa: E402
+from .vehicle import Vehicle  # noqa: E402
+
+
+def bsfc_map(veh: Vehicle):
+    """(speed [rpm], torque [N m], BSFC [g/kWh] masked above WOT) of the engine map, for plots."""
+    t = veh.engine.fuel_rate_g_per_s
+    s_rad, tq = np.meshgrid(t.x, t.y, indexing="ij")
+    fuel = np.asarray(t.values, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bsfc = fuel / (s_rad * tq) * 3.6e6
+    wot = np.asarray(veh.engine.max_torque_curve_nm(s_rad.astype(np.float32)))
+    bsfc = np.ma.masked_where((tq > wot + 1e-6) | (tq <= 0) | (s_rad < veh.engine.min_map_speed_rad_per_s - 1e-6), bsfc)
+    return rad_per_s_to_rpm(s_rad), tq, bsfc
+
+
+def draw_engine_map(ax, veh: Vehicle):
+    """BSFC contours, WOT curve and optimal operating line on ``ax``."""
+    s, t, b = bsfc_map(veh)
+    cs = ax.contour(s, t, b, levels=[200, 205, 210, 220, 230, 250, 275, 300, 350, 400, 500],
+                    cmap="viridis", linewidths=0.8)
+    ax.clabel(cs, fontsize=7, fmt="%d")
+    e = veh.engine
+    ws = e.max_torque_curve_nm.x
+    ax.plot(rad_per_s_to_rpm(ws), np.asarray(e.max_torque_curve_nm.values), "k-", lw=1.5, label="max torque")
+    ot = e.ool_speed_rad_per_s.x
+    ax.plot(rad_per_s_to_rpm(np.asarray(e.ool_speed_rad_per_s.values)), ot, "r--", lw=1.5,
+            label="optimal operating line")
+    ax.set_xlabel("engine speed [rpm]")
+    ax.set_ylabel("engine torque [N m]")
+    ax.set_xlim(0, rad_per_s_to_rpm(e.max_speed_rad_per_s) * 1.02)
+    ax.set_ylim(0, e.max_torque_nm * 1.1)
+
+
+def draw_motor_map(ax, veh: Vehicle):
+    """Motor efficiency contours and torque envelope on ``ax``."""
+    m = veh.motor
+    s, t = np.meshgrid(m.efficiency.x, m.efficiency.y, indexing="ij")
+    env = np.asarray(m.max_torque_curve_nm(s.astype(np.float32)))
+    eff = np.ma.masked_where(np.abs(t) > env + 1e-6, np.asarray(m.efficiency.values, float))
+    cs = ax.contour(rad_per_s_to_rpm(s), t, eff, levels=[0.6, 0.7, 0.8, 0.85, 0.88, 0.9],
+                    cmap="viridis", linewidths=0.8)
+    ax.clabel(cs, fontsize=7, fmt="%.2f")
+    x = rad_per_s_to_rpm(m.max_torque_curve_nm.x)
+    y = np.asarray(m.max_torque_curve_nm.values)
+    ax.plot(x, y, "k-", lw=1.5, label="torque envelope")
+    ax.plot(x, -y, "k-", lw=1.5)
+    ax.set_xlabel("motor speed [rpm]")
+    ax.set_ylabel("motor torque [N m]")
+
+
+def plot_speed_soc(ax_v, ax_s, traj, label=None):
+    t = traj["time_s"]
+    if ax_v is not None:
+        ax_v.plot(t, traj["speed_mps"] * KMH_PER_MPS, "k-", lw=0.7)
+        ax_v.set_ylabel("speed [km/h]")
+    soc = np.append(traj["soc"], traj["soc_next"][-1])
+    ax_s.plot(np.append(t, t[-1] + 1.0), soc, lw=1.2, label=label)
+    ax_s.set_ylabel("SOC [-]")
+    ax_s.set_xlabel("time [s]")
+
+
+def plot_result(result, out_dir: str | Path) -> list[Path]:
+    """Write speed_soc.png, engine_points.png, motor_points.png for one simulation result."""
+    out = Path(out_dir)
+    traj, veh, s = result.trajectory, result.vehicle, result.summary
+    title = f"{s['strategy']} on {s['repeat']}x{s['cycle']}, SOC0 {s['soc0']:.2f}"
+    paths = []
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    plot_speed_soc(a1, a2, traj)
+    a1.set_title(title)
+    a2.grid(alpha=0.3)
+    paths.append(_save(fig, out / "speed_soc.png"))
+
+    fig, ax = plt.subplots(figsize=(8, 6))
+    draw_engine_map(ax, veh)
+    on = traj["engine_torque_nm"] > 0
+    cl = traj["clutch"] > 0.5
+    sp = rad_per_s_to_rpm(traj["engine_speed_rad_per_s"])
+    ax.scatter(sp[on & ~cl], traj["engine_torque_nm"][on & ~cl], s=6, c="tab:blue", alpha=0.5,
+               label="series (clutch open)")
+    ax.scatter(sp[on & cl], traj["engine_torque_nm"][on & cl], s=6, c="tab:orange", alpha=0.5,
+               label="clutch engaged")
+    ax.set_title(f"Engine working points, BSFC [g/kWh]: {title}")
+    ax.legend(loc="lower right", fontsize=8)
+    paths.append(_save(fig, out / "engine_points.png"))
+
+    fig, ax = plt.subplots(figsize=(8, 6))
+    draw_motor_map(ax, veh)
+    ax.scatter(rad_per_s_to_rpm(traj["motor_speed_rad_per_s"]), traj["motor_torque_nm"], s=4,
+               c="tab:red", alpha=0.4, label="working points")
+    ax.set_title(f"Drive motor working points, efficiency: {title}")
+    ax.legend(loc="upper right", fontsize=8)
+    paths.append(_save(fig, out / "motor_points.png"))
+    return paths
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
