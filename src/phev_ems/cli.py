@@ -54,7 +54,7 @@ def _cmd_simulate(args) -> int:
         from .dp import DPConfig, solve_dp
 
         cfg = DPConfig(soc_points=args.soc_points, torque_points=args.torque_points,
-                       terminal=args.terminal_soc)
+                       terminal=args.terminal_soc, interpolation=args.interpolation)
         result = solve_dp(veh, cycle, soc0, config=cfg, progress=not args.json).result
     elif name in ("pdqn-td3", "pdqn", "mp-dqn"):
         if not args.policy:
@@ -119,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--torque-points", type=_positive_int, default=121, help="DP engine-torque grid points")
     s.add_argument("--terminal-soc", default="min", help="DP terminal constraint: min (SOC_N >= 0.3), "
                    "free, >=VALUE or band:WIDTH")
+    s.add_argument("--interpolation", default="quadratic", choices=("linear", "quadratic"),
+                   help="DP cost-to-go interpolation")
     s.add_argument("--out", default=None, help="folder for summary.json, trajectory.csv, plots")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.set_defaults(func=_cmd_simulate)

@@ -1,5 +1,63 @@
-"""Sub-commands added by later layers (DP study, training, comparison)."""
+"""Sub-commands beyond ``cycles`` and ``simulate``: the DP grid study (and later layers)."""
+
+from __future__ import annotations
+
+import json
+
+
+def _cmd_dp_study(args) -> int:
+    from .cycles import load_cycle
+    from .dp_study import SOC_GRIDS, TORQUE_GRIDS, dp_study, format_study, write_study
+    from .simulation import check_soc0
+    from .vehicle import load_vehicle
+
+    soc0 = check_soc0(args.soc0)
+    cycle = load_cycle(args.cycle, args.repeat)
+    veh = load_vehicle(args.vehicle)
+    socs = _int_list(args.soc_grids) if args.soc_grids else SOC_GRIDS
+    torques = _int_list(args.torque_grids) if args.torque_grids else TORQUE_GRIDS
+    rows = dp_study(veh, cycle, soc0, socs, torques, terminal=args.terminal_soc,
+                    interpolation=args.interpolation, progress=not args.json)
+    title = (f"DP grid study: {cycle.label} from SOC0 {soc0:g}, terminal {args.terminal_soc}, "
+             f"{args.interpolation} interpolation")
+    meta = dict(title=title, cycle=cycle.name, repeat=cycle.repeat, soc0=soc0,
+                terminal=args.terminal_soc, interpolation=args.interpolation)
+    if args.out:
+        write_study(rows, args.out, meta)
+    if args.json:
+        print(json.dumps(dict(meta, rows=rows), indent=2))
+    else:
+        print(format_study(rows, title))
+        if args.out:
+            print(f"wrote {args.out}/dp_study.json and dp_study.md")
+    return 0
+
+
+def _int_list(text: str) -> list[int]:
+    from .errors import InputError
+
+    try:
+        vals = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise InputError(f"expected a comma-separated list of integers, got {text!r}") from None
+    if not vals or min(vals) < 3:
+        raise InputError(f"grid sizes must be integers >= 3, got {text!r}")
+    return vals
 
 
 def add_commands(sub):
+    from .cli import _float, _positive_int
+
+    d = sub.add_parser("dp-study", help="DP cost and time over SOC and torque grids")
+    d.add_argument("--cycle", default="wltc")
+    d.add_argument("--repeat", type=_positive_int, default=3)
+    d.add_argument("--soc0", type=_float, default=0.8)
+    d.add_argument("--vehicle", default=None)
+    d.add_argument("--soc-grids", default=None, help="comma list (default 61,121,241,601)")
+    d.add_argument("--torque-grids", default=None, help="comma list (default 61,121,241)")
+    d.add_argument("--terminal-soc", default="min")
+    d.add_argument("--interpolation", default="quadratic", choices=("linear", "quadratic"))
+    d.add_argument("--out", default=None, help="folder for dp_study.json and dp_study.md")
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=_cmd_dp_study)
     return sub

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import jax
 import jax.numpy as jnp
@@ -57,6 +57,9 @@ class DPConfig:
     terminal: str = "min"
     """Terminal constraint: ``min`` (SOC_N >= soc_low), ``free``, ``>=VALUE`` or ``band:WIDTH``
     (|SOC_N - SOC0| <= WIDTH)."""
+    interpolation: str = "quadratic"
+    """Cost-to-go interpolation: ``linear`` (as in dpm) or ``quadratic`` (linear plus a clipped
+    local quadratic correction, see :func:`_interp`; 4x smaller replay error at 61 points)."""
 
     def validate(self, soc0: float) -> tuple[float, float]:
         """Check the configuration; returns the terminal SOC interval (lo, hi)."""
@@ -69,6 +72,8 @@ class DPConfig:
         if not self.soc_low <= soc0 <= self.soc_high:
             raise InputError(f"soc0 = {soc0:g} is outside the DP SOC window "
                              f"[{self.soc_low:g}, {self.soc_high:g}]")
+        if self.interpolation not in ("linear", "quadratic"):
+            raise InputError(f"unknown DP interpolation '{self.interpolation}' (linear, quadratic)")
         t = str(self.terminal).strip().lower()
         try:
             if t == "min":
@@ -136,15 +141,31 @@ def _stage_tables(veh: Vehicle, wheel, demand, torque, clutch, dt_s):
     return p_on, c_on, p_off, c_off
 
 
-def _interp(values, soc, soc0, dsoc):
-    """Linear interpolation of grid values at ``soc``; BIG off the grid."""
+def _interp(values, soc, soc0, dsoc, quadratic=True):
+    """Cost-to-go at ``soc`` from its grid values; BIG off the grid.
+
+    Linear interpolation, corrected by the local quadratic through the nearest grid point and its
+    two neighbours and clipped to their range. Plain linear interpolation of a convex cost-to-go
+    overestimates it by ~curvature * dsoc * |dSOC| on every step, an error that accumulates over
+    thousands of steps (about 1 % on 3xWLTC at 61 SOC points); the quadratic term removes the
+    first-order part. Where a neighbour is infeasible (>= BIG / 2) it falls back to linear.
+    """
     n = values.shape[0]
     u = (soc - soc0) / dsoc
     inside = (u >= -1e-4) & (u <= n - 1 + 1e-4)
     u = jnp.clip(u, 0.0, n - 1.0)
     i = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, n - 2)
     f = u - i
-    v = values[i] * (1.0 - f) + values[i + 1] * f
+    lin = values[i] * (1.0 - f) + values[i + 1] * f
+    if not quadratic:
+        return jnp.where(inside, lin, BIG)
+    j = jnp.clip(jnp.round(u).astype(jnp.int32), 1, n - 2)
+    g = u - j
+    vm, v0, vp = values[j - 1], values[j], values[j + 1]
+    quad = v0 + 0.5 * g * (vp - vm) + 0.5 * g * g * (vp - 2.0 * v0 + vm)
+    quad = jnp.clip(quad, jnp.minimum(jnp.minimum(vm, v0), vp), jnp.maximum(jnp.maximum(vm, v0), vp))
+    finite = jnp.maximum(jnp.maximum(vm, v0), vp) < BIG / 2
+    v = jnp.where(finite, quad, lin)
     return jnp.where(inside, v, BIG)
 
 
@@ -174,13 +195,13 @@ def _min_over_controls(q):
     return jnp.min(q, axis=-1)
 
 
-def _backward_chunk(veh, grid, p_on, c_on, p_off, c_off, v_next, dt_s, window):
+def _backward_chunk(veh, quadratic, grid, p_on, c_on, p_off, c_off, v_next, dt_s, window):
     """Backward recursion over a chunk of steps (arrays of shape (C, U)), from its last step."""
-    soc0, dsoc = grid[0], grid[1] - grid[0]
+    soc0, dsoc = grid[0], (grid[-1] - grid[0]) / (grid.shape[0] - 1)
 
     def body(v, tables):
         q = _q_values(veh, grid, *tables, dt_s, window,
-                      lambda s: _interp(v, s, soc0, dsoc))
+                      lambda s: _interp(v, s, soc0, dsoc, quadratic))
         v_new = jnp.min(q, axis=1)
         return v_new, v_new
 
@@ -188,24 +209,22 @@ def _backward_chunk(veh, grid, p_on, c_on, p_off, c_off, v_next, dt_s, window):
     return v_first, vs
 
 
-_backward_chunk_jit = jax.jit(_backward_chunk, static_argnums=0)
+_backward_chunk_jit = jax.jit(_backward_chunk, static_argnums=(0, 1))
 _stage_tables_jit = jax.jit(_stage_tables, static_argnums=0)
 
 
-def _forward(veh, grid, values, p_on, c_on, p_off, c_off, soc_start, dt_s, window, term_lo_hi):
+def _forward(veh, quadratic, grid, values, p_on, c_on, p_off, c_off, soc_start, dt_s, window,
+             term_lo_hi):
     """Forward pass from the actual SOC0: index of the best control on every step."""
-    soc0, dsoc = grid[0], grid[1] - grid[0]
+    soc0, dsoc = grid[0], (grid[-1] - grid[0]) / (grid.shape[0] - 1)
     n = p_on.shape[0]
     term = _terminal_fn(*term_lo_hi)
 
     def body(soc, x):
         k, a, b, c, d, v_next = x
-        future = jax.lax.cond(
-            k == n - 1, lambda s: term(s), lambda s: _interp(v_next, s, soc0, dsoc),
-            jnp.zeros((1, a.shape[0])) + 0.0 * soc)
-        del future  # (shape helper only)
         q = _q_values(veh, soc[None], a, b, c, d, dt_s, window,
-                      lambda s: jnp.where(k == n - 1, term(s), _interp(v_next, s, soc0, dsoc)))[0]
+                      lambda s: jnp.where(k == n - 1, term(s),
+                                          _interp(v_next, s, soc0, dsoc, quadratic)))[0]
         u = jnp.argmin(q)
         regen = soc < veh.battery.soc_max
         p = jnp.where(regen, a[u], c[u])
@@ -217,7 +236,7 @@ def _forward(veh, grid, values, p_on, c_on, p_off, c_off, soc_start, dt_s, windo
     return u, q
 
 
-_forward_jit = jax.jit(_forward, static_argnums=0)
+_forward_jit = jax.jit(_forward, static_argnums=(0, 1))
 
 
 def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int | None = None,
@@ -230,8 +249,8 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     """
     cfg = config or DPConfig()
     if soc_points is not None or torque_points is not None:
-        cfg = DPConfig(soc_points or cfg.soc_points, torque_points or cfg.torque_points,
-                       cfg.soc_low, cfg.soc_high, cfg.terminal)
+        cfg = replace(cfg, soc_points=soc_points or cfg.soc_points,
+                      torque_points=torque_points or cfg.torque_points)
     soc0 = check_soc0(soc0)
     term_lo, term_hi = cfg.validate(soc0)
     t_start = time.perf_counter()
@@ -241,6 +260,7 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     torque, clutch = control_grid(vehicle, cfg.torque_points)
     grid = jnp.linspace(cfg.soc_low, cfg.soc_high, cfg.soc_points, dtype=jnp.float32)
     window = (cfg.soc_low, cfg.soc_high)
+    quad = cfg.interpolation == "quadratic"
     tables = _stage_tables_jit(vehicle, jnp.asarray(ca.wheel_speed_rad_per_s, jnp.float32),
                                jnp.asarray(ca.demand_torque_nm, jnp.float32), jnp.asarray(torque),
                                jnp.asarray(clutch), dt)
@@ -262,7 +282,7 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     bar = _progress(n_chunks, progress, cfg)
     for j in reversed(range(n_chunks)):
         sl = slice(j * CHUNK, (j + 1) * CHUNK)
-        v, vs = _backward_chunk_jit(vehicle, grid, *(t[sl] for t in padded), v, dt, window)
+        v, vs = _backward_chunk_jit(vehicle, quad, grid, *(t[sl] for t in padded), v, dt, window)
         values[j] = vs
         if bar is not None:
             bar.update(1)
@@ -277,7 +297,7 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     t_back = time.perf_counter() - t_start
 
     t1 = time.perf_counter()
-    u, _ = _forward_jit(vehicle, grid, value, *tables, soc0, dt, window, (term_lo, term_hi))
+    u, _ = _forward_jit(vehicle, quad, grid, value, *tables, soc0, dt, window, (term_lo, term_hi))
     u = np.asarray(u)
     t_fwd = time.perf_counter() - t1
     value_np = np.asarray(value, float)

@@ -1,0 +1,267 @@
+"""The common powertrain step: limits, projections, balances and battery, by property tests.
+
+Every property test draws a whole batch of operating points per example and evaluates them with one
+jitted call of fixed shape (one compile per function), so that hypothesis stays fast.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+from numpy.testing import assert_allclose
+
+from phev_ems.powertrain import (ENGINE_DIRECT, EV, MECH_BRAKE, PARALLEL, REGEN, SERIES, battery,
+                                 mechanics, step, step_cost_cny)
+
+from conftest import (AUX_W, ELEC_PRICE, ENGINE_MAX_SPEED, ENGINE_MIN_ENGAGE, ETA_B, ETA_CHR,
+                      ETA_EG, ETA_T, FUEL_DENSITY, FUEL_PRICE, I_CHG_MAX, I_DIS_MAX, I_ENGINE,
+                      I_GEN, I_MOTOR, Q_C, SOC_MAX, SOC_MIN)
+
+N = 64  # operating points per hypothesis example
+DT = 1.0
+PROPS = settings(max_examples=60, deadline=None, derandomize=True,
+                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+
+
+def batch(lo, hi):
+    return hnp.arrays(np.float64, N, elements=st.floats(lo, hi, allow_nan=False, width=32))
+
+
+clutches = hnp.arrays(np.float64, N, elements=st.sampled_from([0.0, 1.0]))
+
+
+@pytest.fixture(scope="module")
+def jstep(veh):
+    return jax.jit(lambda soc, w, td, te, kc: step(veh, soc, w, td, te, kc, DT))
+
+
+@pytest.fixture(scope="module")
+def jbattery(veh):
+    return jax.jit(lambda soc, p: battery(veh, soc, p, DT))
+
+
+def as_dict(out):
+    m, b = out.mech, out.batt
+    d = {k: np.asarray(v) for k, v in m._asdict().items()}
+    d["battery_power_w"] = np.asarray(b.power_w)
+    d["current_a"] = np.asarray(b.current_a)
+    d["ocv_v"] = np.asarray(b.ocv_v)
+    d["soc_next"] = np.asarray(b.soc_next)
+    d["batt_ok"] = np.asarray(b.ok)
+    d["cost_cny"] = np.asarray(out.cost_cny)
+    d["feasible"] = np.asarray(out.feasible)
+    d["requested_battery_power_w"] = np.asarray(m.battery_power_w)
+    return d
+
+
+def wheel_balance_residual(d, demand):
+    """demand = engine at the wheel + motor at the wheel - brake + shortfall  [N m]."""
+    te, kc, tm = d["engine_torque_nm"], d["clutch"], d["motor_torque_nm"]
+    t_engine = te * I_ENGINE * ETA_T * kc
+    t_motor = np.where(tm > 0, tm * I_MOTOR * ETA_T, tm * I_MOTOR / ETA_T)
+    return t_engine + t_motor - d["brake_torque_nm"] + d["shortfall_nm"] - demand
+
+
+# --------------------------------------------------------------------------- property tests
+
+
+@PROPS
+@given(soc=batch(0.25, 0.85), w=batch(0.0, 200.0), td=batch(-4000.0, 4000.0),
+       te=batch(0.0, 150.0), kc=clutches)
+def test_no_limit_exceeded_for_random_actions(jstep, limits, ref, soc, w, td, te, kc):
+    d = as_dict(jstep(soc, w, td, te, kc))
+    limits(d, "random action")
+
+    # Applied torque is the request projected into [0, limit]; infeasible requests are flagged.
+    t_app = d["engine_torque_nm"]
+    assert np.all(t_app <= te + 1e-4)
+    projected = te > t_app + 1e-2
+    assert not np.any(projected & d["engine_ok"])
+    # Clutched: the engine turns with the wheels; outside [1200, 6000] rpm it cannot run.
+    w_coupled = w * I_ENGINE
+    cl = kc > 0.5
+    assert_allclose(d["engine_speed_rad_per_s"][cl], w_coupled[cl], rtol=1e-5)
+    outside = cl & ((w_coupled < ENGINE_MIN_ENGAGE * (1 - 1e-5))
+                    | (w_coupled > ENGINE_MAX_SPEED * (1 + 1e-5)))
+    assert np.all(t_app[outside] == 0.0)
+    assert not np.any(d["engine_ok"][outside])
+    inside = cl & (w_coupled > ENGINE_MIN_ENGAGE * 1.001) & (w_coupled < ENGINE_MAX_SPEED * 0.999)
+    # Inside the window, a request below WOT is applied as is.
+    below = inside & (te < ref.wot_nm(w_coupled) - 0.5)
+    assert_allclose(t_app[below], te[below], rtol=1e-5, atol=1e-4)
+    # Open clutch and engine on: the generator turns at i_g w_e with T_g = T_e eta_eg / i_g.
+    ser = ~cl & (t_app > 0)
+    assert_allclose(d["generator_speed_rad_per_s"][ser], I_GEN * d["engine_speed_rad_per_s"][ser],
+                    rtol=1e-5)
+    assert_allclose(d["generator_torque_nm"][ser], t_app[ser] * ETA_EG / I_GEN, rtol=1e-5)
+    assert np.all(d["generator_torque_nm"][cl] == 0.0)
+    assert np.all(d["generator_speed_rad_per_s"][t_app == 0] == 0.0)
+
+
+@PROPS
+@given(soc=batch(0.25, 0.85), w=batch(0.0, 170.0), td=batch(-4000.0, 4000.0),
+       te=batch(0.0, 150.0), kc=clutches)
+def test_wheel_torque_and_power_balance(jstep, soc, w, td, te, kc):
+    d = as_dict(jstep(soc, w, td, te, kc))
+    assert_allclose(wheel_balance_residual(d, td), 0.0, atol=0.05)
+    # Brake only while the motor path receives negative torque; shortfall only while driving.
+    tm = d["motor_torque_nm"]
+    assert np.all(d["brake_torque_nm"][tm > 0] == 0.0)
+    assert np.all(d["shortfall_nm"][tm < 0] == 0.0)
+    # Electrical power of the motor: above its mechanical power (motoring) / below (generating).
+    p_mech = tm * d["motor_speed_rad_per_s"]
+    p_el = d["motor_power_w"]
+    assert np.all(p_el >= p_mech - 1e-2)
+    assert np.all(np.abs(p_el) <= np.abs(p_mech) / 0.5 + 1e-2)  # efficiency clipped >= 0.5
+    # Generator output below its mechanical input.
+    p_gm = d["generator_torque_nm"] * d["generator_speed_rad_per_s"]
+    assert np.all(d["generator_power_w"] <= p_gm + 1e-2)
+    assert np.all(d["generator_power_w"] >= 0.5 * p_gm - 1e-2)
+    # Battery terminal power: motor + auxiliaries - generator.
+    assert_allclose(d["requested_battery_power_w"], p_el + AUX_W - d["generator_power_w"],
+                    rtol=1e-5, atol=1e-2)
+
+
+@PROPS
+@given(soc=batch(0.25, 0.85), w=batch(0.0, 200.0), td=batch(-6000.0, 0.0),
+       te=batch(0.0, 150.0), kc=clutches)
+def test_regeneration_within_motor_envelope(jstep, ref, soc, w, td, te, kc):
+    d = as_dict(jstep(soc, w, td, te, kc))
+    tm, wm = d["motor_torque_nm"], d["motor_speed_rad_per_s"]
+    env = ref.motor_envelope_nm(wm)
+    assert np.all(tm >= -env - 0.5)
+    # Regeneration absorbs what it can; the mechanical brake takes only the rest.
+    t_mb = td - d["engine_torque_nm"] * I_ENGINE * ETA_T * kc
+    regen = t_mb <= 0
+    need = -t_mb[regen] * ETA_T / I_MOTOR   # motor torque that would absorb it all
+    absorbed = -tm[regen]
+    assert np.all(absorbed <= need + 1e-3)
+    assert np.all(absorbed >= np.minimum(need, env[regen] - 0.5) - 1e-3)
+    assert np.all(d["brake_torque_nm"] >= -1e-3)
+
+
+@PROPS
+@given(soc=batch(0.9, 0.99), w=batch(1.0, 150.0), td=batch(-4000.0, -1.0))
+def test_no_regeneration_at_or_above_soc_max(jstep, soc, w, td):
+    zeros = np.zeros(N)
+    d = as_dict(jstep(soc, w, td, zeros, zeros))
+    assert np.all(d["motor_torque_nm"] >= 0.0)
+    assert_allclose(d["brake_torque_nm"], -td, rtol=1e-5)
+    assert np.all(d["mode"] == MECH_BRAKE)
+    assert np.all(d["requested_battery_power_w"] >= AUX_W - 1e-3)
+
+
+@PROPS
+@given(soc=batch(0.0, 1.0), w=batch(0.0, 1e4), td=batch(-1e7, 1e7), te=batch(-1e3, 1e4),
+       kc=clutches)
+def test_absurd_requests_stay_finite(jstep, limits, soc, w, td, te, kc):
+    d = as_dict(jstep(soc, w, td, te, kc))
+    for k, v in d.items():
+        assert np.all(np.isfinite(np.asarray(v, float))), k
+    limits(d, "absurd request")
+    assert not np.any(d["engine_ok"][te < 0])
+    assert not np.any(d["feasible"][(td > 0) & (d["shortfall_nm"] > 1e-3)])
+
+
+@PROPS
+@given(soc=batch(0.0, 1.0), p=batch(-1e12, 1e12))
+def test_battery_finite_and_consistent(jbattery, ref, soc, p):
+    b = jbattery(soc, p)
+    cur, voc, pw, nxt, ok = (np.asarray(x, float) for x in b)
+    for x in (cur, voc, pw, nxt):
+        assert np.all(np.isfinite(x))
+    r = ref.resistance_ohm(soc, p)
+    p_peak = ref.ocv_v(soc) ** 2 / (4 * r)
+    # The delivered power never exceeds the peak; beyond it the step is flagged.
+    assert np.all(pw <= p_peak * (1 + 1e-3))
+    assert not np.any(ok & (p > p_peak * (1 + 1e-3)))
+    # Rint: P = Voc I - R I^2 for the delivered power; SOC falls by I dt / Q.
+    assert_allclose(voc * cur - r * cur ** 2, pw, rtol=2e-3, atol=1.0)
+    assert_allclose(nxt, soc - cur * DT / Q_C, atol=1e-6)
+    within = (cur <= I_DIS_MAX) & (cur >= -I_CHG_MAX) & (nxt >= SOC_MIN) & (nxt <= 1.0)
+    assert not np.any(ok & ~within)
+
+
+@PROPS
+@given(soc=batch(0.25, 0.85), p=batch(-60e3, 80e3))
+def test_battery_in_normal_range(jbattery, ref, soc, p):
+    cur, voc, pw, nxt, ok = (np.asarray(x, float) for x in jbattery(soc, p))
+    assert_allclose(voc, ref.ocv_v(soc), atol=0.05)
+    assert_allclose(pw, p, rtol=1e-6, atol=1e-2)
+    # Discharging draws more charge than the lossless P / Voc, charging stores less.
+    assert np.all(cur >= p / voc - 1e-4)
+    assert np.all(np.sign(cur) == np.sign(np.round(p, 3)))
+    # 80 kW and 60 kW stay inside 300 A / 200 A in this SOC range.
+    assert np.all(ok)
+
+
+def test_battery_limits_flagged(jbattery):
+    soc = np.array([0.5, 0.5, 0.5, 0.2001, 0.5], np.float32)
+    p = np.array([95e3, -80e3, 3e5, 5e4, 1e3], np.float32)
+    cur, voc, pw, nxt, ok = (np.asarray(x) for x in jbattery(soc, p))
+    assert cur[0] > I_DIS_MAX and not ok[0]        # over the discharge current limit
+    assert cur[1] < -I_CHG_MAX and not ok[1]       # over the charge current limit
+    assert not ok[2] and pw[2] < 3e5               # beyond V^2/4R: clipped and flagged
+    assert nxt[3] < SOC_MIN and not ok[3]          # crosses the SOC floor
+    assert ok[4]
+
+
+# --------------------------------------------------------------------------- fixed cases
+
+
+def test_ev_drive_point(jstep, veh):
+    # 50 km/h, 400 N m wheel demand, EV: the motor alone, no fuel, no brake.
+    v = 50 / 3.6
+    w = v / 0.3382
+    d = as_dict(jstep(np.full(N, 0.6), np.full(N, w), np.full(N, 400.0), np.zeros(N), np.zeros(N)))
+    assert_allclose(d["motor_torque_nm"][0], 400.0 / (I_MOTOR * ETA_T), rtol=1e-5)
+    assert_allclose(d["motor_speed_rad_per_s"][0], w * I_MOTOR, rtol=1e-6)
+    eta = float(veh.motor.efficiency(jnp.float32(w * I_MOTOR), jnp.float32(400.0 / (I_MOTOR * ETA_T))))
+    assert 0.5 < eta < 0.99
+    assert_allclose(d["motor_power_w"][0], 400.0 / (I_MOTOR * ETA_T) * w * I_MOTOR / eta, rtol=1e-4)
+    assert d["fuel_rate_g_per_s"][0] == 0.0 and d["mode"][0] == EV and d["feasible"][0]
+
+
+def test_modes(jstep):
+    w_fast = 100 / 3.6 / 0.3382   # 100 km/h: engine at 2.8 * 82 rad/s = 2196 rpm
+    cases = [  # (w, demand, te, kc) -> mode
+        (w_fast, 500.0, 0.0, 0.0, EV),
+        (w_fast, 500.0, 60.0, 0.0, SERIES),
+        (w_fast, 500.0, 30.0, 1.0, PARALLEL),          # motor adds the rest
+        (w_fast, 60.0 * I_ENGINE * ETA_T, 60.0, 1.0, ENGINE_DIRECT),
+        (w_fast, 100.0, 80.0, 1.0, PARALLEL),          # motor absorbs the excess (charging)
+        (w_fast, -500.0, 0.0, 0.0, REGEN),
+    ]
+    arr = np.array([c[:4] for c in cases] + [cases[0][:4]] * (N - len(cases)))
+    d = as_dict(jstep(np.full(N, 0.6), arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3]))
+    assert list(d["mode"][:len(cases)]) == [c[4] for c in cases]
+    assert d["motor_torque_nm"][4] < 0  # engine excess charges through the motor
+
+
+def test_step_cost_formula(veh):
+    fuel = np.array([0.0, 1.0, 2.5])
+    p = np.array([10e3, 0.0, -5e3])
+    c = np.asarray(step_cost_cny(veh, fuel, p, 2.0), float)
+    hand = (FUEL_PRICE * fuel * 2.0 / 1000 / FUEL_DENSITY
+            + ELEC_PRICE * p * 2.0 / 3.6e6 / (ETA_B * ETA_CHR))
+    assert_allclose(c, hand, rtol=1e-6)
+    assert c[2] < c[1]  # charging is credited
+
+
+def test_mechanics_regen_cut_flag(veh):
+    m_on = mechanics(veh, 50.0, -800.0, 0.0, 0.0, regen_ok=True)
+    m_off = mechanics(veh, 50.0, -800.0, 0.0, 0.0, regen_ok=False)
+    assert float(m_on.motor_torque_nm) < 0 and float(m_on.brake_torque_nm) >= 0
+    assert float(m_off.motor_torque_nm) == 0.0
+    assert_allclose(float(m_off.brake_torque_nm), 800.0, rtol=1e-6)
+
+
+def test_clutch_outside_window_is_infeasible_even_at_zero_torque(jstep):
+    w_slow = 20 / 3.6 / 0.3382  # 20 km/h: 440 rpm at the engine
+    d = as_dict(jstep(np.full(N, 0.6), np.full(N, w_slow), np.full(N, 100.0), np.zeros(N),
+                      np.ones(N)))
+    assert not d["engine_ok"][0] and not d["feasible"][0]
+    assert d["engine_torque_nm"][0] == 0.0
