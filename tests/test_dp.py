@@ -1,0 +1,131 @@
+"""Dynamic Programming: a correct Bellman recursion, never beaten, replay consistent."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+import phev_ems
+from phev_ems.cycles import cycle_from_arrays
+from phev_ems.dp import DPConfig, control_grid, solve_dp
+from phev_ems.powertrain import step
+from phev_ems.simulation import cycle_arrays
+from phev_ems.strategies import CDCS, EVOnly
+
+
+@pytest.fixture(scope="module")
+def veh():
+    return phev_ems.load_vehicle()
+
+
+def test_dp_equals_brute_force_on_tiny_problem(veh):
+    """4 steps x 8 controls: DP's replayed cost equals the best of all 8^4 action sequences."""
+    cyc = cycle_from_arrays("tiny", np.arange(5.0), [50.0, 56.0, 62.0, 66.0, 68.0])
+    cfg = DPConfig(soc_points=241, torque_points=4, terminal="free", soc_low=0.3, soc_high=0.9)
+    sol = solve_dp(veh, cyc, 0.5, config=cfg)
+    torque, clutch = control_grid(veh, 4)
+    ca = cycle_arrays(veh, cyc)
+    seqs = np.array(list(itertools.product(range(torque.size), repeat=4)))  # (4096, 4)
+
+    def total(seq):
+        soc = jnp.float32(0.5)
+        cost, ok = 0.0, True
+        for k in range(4):
+            o = step(veh, soc, ca.wheel_speed_rad_per_s[k], ca.demand_torque_nm[k],
+                     jnp.asarray(torque)[seq[k]], jnp.asarray(clutch)[seq[k]], 1.0)
+            cost = cost + o.cost_cny
+            ok = ok & o.feasible & (o.batt.soc_next >= 0.3) & (o.batt.soc_next <= 0.9)
+            soc = o.batt.soc_next
+        return jnp.where(ok, cost, jnp.inf)
+
+    costs = np.asarray(jax.jit(jax.vmap(total))(jnp.asarray(seqs)))
+    best = costs.min()
+    assert np.isfinite(best)
+    assert_allclose(sol.result.summary["cost_cny"], best, rtol=1e-5, atol=1e-7)
+    assert_allclose(sol.dp_cost_cny, best, rtol=1e-3)
+
+
+@pytest.mark.parametrize("name,soc0", [("wltc", 0.3), ("wltc", 0.8), ("nedc", 0.3), ("nedc", 0.8)])
+def test_dp_never_beaten(veh, name, soc0):
+    """On 1x WLTC / NEDC, DP's replayed cost <= cdcs, ev-only and randomized rule variants whose
+    SOC stays in DP's window (a strategy that leaves the window solves a looser problem; 5e-4 of
+    slack, about 4 Wh, covers the first idle seconds of a run started at the bound)."""
+    cyc = phev_ems.load_cycle(name)
+    dp = solve_dp(veh, cyc, soc0).result.summary
+    rng = np.random.default_rng(0)
+    rivals = [CDCS(), CDCS(soc_cs=0.31), EVOnly(soc_floor=0.305)]
+    for _ in range(6):
+        rivals.append(CDCS(soc_cs=float(rng.uniform(0.31, 0.5)), hysteresis=float(rng.uniform(0.01, 0.05)),
+                           switch_speed_mps=float(rng.uniform(8, 25)),
+                           optimal_torque_nm=float(rng.uniform(20, 115)),
+                           charge_gain_w=float(rng.uniform(1e5, 1e6))))
+    compared = 0
+    for r in rivals:
+        s = phev_ems.simulate(veh, cyc, r, soc0).summary
+        if s["soc_min"] < 0.3 - 5e-4 or s["shortfall_s"] > 0:
+            continue
+        compared += 1
+        assert dp["cost_cny"] <= s["cost_cny"] + 1e-6, (r, s["cost_cny"], dp["cost_cny"])
+    assert compared >= 3
+
+
+def test_replay_error_small_and_shrinking_bounds_hold(veh):
+    cyc = phev_ems.load_cycle("wltc", repeat=3)
+    errs = []
+    for ns in (61, 241):
+        sol = solve_dp(veh, cyc, 0.8, soc_points=ns)
+        s = sol.result.summary
+        errs.append(s["dp_replay_error_pct"])
+        assert s["shortfall_s"] == 0
+        assert s["soc_min"] >= 0.3 - 1e-5 and s["soc_max"] <= 0.9 + 1e-5
+        assert s["soc_end"] >= 0.3 - 1e-5
+        assert np.all(sol.result.trajectory["feasible"])
+    assert errs[0] <= 0.5
+    assert errs[1] < errs[0]
+    cd = phev_ems.simulate(veh, cyc, "cdcs", 0.8).summary
+    assert s["cost_cny"] < cd["cost_cny"]
+
+
+@pytest.mark.parametrize("terminal,check", [
+    (">=0.6", lambda s: s["soc_end"] >= 0.6 - 1e-5),
+    ("band:0.02", lambda s: abs(s["soc_end"] - 0.5) <= 0.02 + 1e-5),
+])
+def test_terminal_constraints(veh, terminal, check):
+    cyc = phev_ems.load_cycle("nedc")
+    sol = solve_dp(veh, cyc, 0.5, config=DPConfig(terminal=terminal))
+    assert check(sol.result.summary)
+
+
+def test_linear_interpolation_option_converges(veh):
+    cyc = phev_ems.load_cycle("nedc")
+    a = solve_dp(veh, cyc, 0.8, config=DPConfig(interpolation="linear")).result.summary
+    b = solve_dp(veh, cyc, 0.8).result.summary
+    assert_allclose(a["cost_cny"], b["cost_cny"], rtol=5e-3)
+
+
+@pytest.mark.parametrize("kwargs,msg", [
+    (dict(terminal="sometimes"), "terminal"),
+    (dict(soc_points=2), "SOC grid"),
+    (dict(interpolation="cubic"), "interpolation"),
+])
+def test_bad_dp_config(veh, kwargs, msg):
+    with pytest.raises(phev_ems.InputError, match=msg):
+        solve_dp(veh, phev_ems.load_cycle("nedc"), 0.5, config=DPConfig(**kwargs))
+
+
+def test_dp_soc0_outside_window(veh):
+    with pytest.raises(phev_ems.InputError, match="window"):
+        solve_dp(veh, phev_ems.load_cycle("nedc"), 0.95)
+
+
+def test_cli_simulate_dp_json(capsys):
+    from phev_ems.cli import main
+    import json
+
+    assert main(["simulate", "--strategy", "dp", "--cycle", "nedc", "--soc0", "0.5",
+                 "--soc-points", "41", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert {"dp_cost_cny", "dp_replay_error_pct", "cost_cny"} <= set(s)

@@ -1,0 +1,272 @@
+"""Full simulations on 3 x WLTC: energy balance, limits, SOC behaviour, replay, summary and output."""
+
+import json
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+import phev_ems
+from phev_ems import SUMMARY_KEYS, ActionSequence, InputError, simulate
+from phev_ems.powertrain import MECH_BRAKE, REGEN, SERIES
+from phev_ems.simulation import TRAJECTORY_COLUMNS
+
+from conftest import (AREA, AUX_W, CD, ELEC_PRICE, ETA_B, ETA_CHR, ETA_EG, ETA_T, F_ROLL,
+                      FUEL_DENSITY, FUEL_PRICE, G, I_ENGINE, LHV, MASS, Q_C, R_WHEEL, RHO,
+                      SOC_MIN)
+
+RUNS = [("cdcs", 0.8), ("cdcs", 0.3), ("ev-only", 0.8), ("ev-only", 0.3)]
+PNGS = ("speed_soc.png", "engine_points.png", "motor_points.png")
+
+
+def wheel_energy_from_cycle(cycle):
+    """Wheel energy demand [J] from the speed trace alone: sum of F vmean dt with eq. (2)."""
+    v = np.asarray(cycle.speed_mps, float)
+    dt = cycle.dt_s
+    vm = 0.5 * (v[1:] + v[:-1])
+    a = np.diff(v) / dt
+    f_roll = np.where(vm > 0, MASS * G * F_ROLL, 0.0)
+    f_aero = 0.5 * RHO * CD * AREA * vm ** 2
+    e_total = np.sum((MASS * a + f_roll + f_aero) * vm * dt)
+    # The inertial part telescopes to the kinetic-energy change, which is 0 over whole cycles.
+    ke = 0.5 * MASS * (v[-1] ** 2 - v[0] ** 2)
+    e_parts = ke + np.sum(f_roll * vm * dt) + np.sum(f_aero * vm * dt)
+    assert_allclose(e_total, e_parts, rtol=1e-9)
+    return e_total, ke
+
+
+def energy_balance(traj, cycle):
+    """(inputs, outputs + losses, table of terms) in J, every term from the trajectory."""
+    tr = {k: np.asarray(v, float) for k, v in traj.items()}
+    dt = cycle.dt_s
+    te, we, kc = tr["engine_torque_nm"], tr["engine_speed_rad_per_s"], tr["clutch"]
+    p_eng = te * we
+    tm, wm = tr["motor_torque_nm"], tr["motor_speed_rad_per_s"]
+    p_motor_mech = tm * wm
+    terms = dict(
+        engine=np.sum(p_eng) * dt,
+        battery=np.sum(tr["battery_power_w"]) * dt,
+        wheel=wheel_energy_from_cycle(cycle)[0],
+        transmission_engine=np.sum(p_eng * (1 - ETA_T) * kc) * dt,
+        motor=np.sum(np.abs(tr["motor_power_w"] - p_motor_mech)) * dt,
+        engine_generator_gear=np.sum(p_eng * (1 - ETA_EG) * (1 - kc)) * dt,
+        generator=np.sum(p_eng * ETA_EG * (1 - kc) - tr["generator_power_w"]) * dt,
+        # motor path: eta_t applied in the direction of the power flow
+        transmission_motor=np.sum(np.where(p_motor_mech > 0, p_motor_mech * (1 - ETA_T),
+                                           -p_motor_mech * (1 / ETA_T - 1))) * dt,
+        brake=np.sum(tr["brake_torque_nm"] * tr["wheel_speed_rad_per_s"]) * dt,
+        aux=AUX_W * tr["time_s"].size * dt,
+    )
+    inputs = terms["engine"] + terms["battery"]
+    outputs = sum(v for k, v in terms.items() if k not in ("engine", "battery"))
+    return inputs, outputs, terms
+
+
+@pytest.mark.parametrize("strategy, soc0", RUNS + [("ev-only", 0.95)])
+def test_energy_balance(run, wltc3, strategy, soc0):
+    res = run(strategy, soc0)
+    tr = res.trajectory
+    assert np.all(tr["shortfall_nm"] <= 1e-3)  # otherwise the cycle demand was not all delivered
+    e_in, e_out, terms = energy_balance(tr, wltc3)
+    total_in = terms["engine"] + max(terms["battery"], 0.0)
+    assert e_in > 0
+    assert abs(e_in - e_out) <= 1e-3 * total_in, (e_in - e_out, terms)
+    # every loss term is a loss
+    for k in ("transmission_engine", "motor", "engine_generator_gear", "generator",
+              "transmission_motor", "brake"):
+        assert terms[k] >= -1e-6 * total_in, k
+    # kinetic energy change of the whole cycle is 0, and the wheel work is positive
+    assert wheel_energy_from_cycle(wltc3)[1] == 0.0
+    assert terms["wheel"] > 0
+
+
+def test_energy_balance_sees_mechanical_braking_at_high_soc(run):
+    tr = run("ev-only", 0.95).trajectory
+    high = tr["soc"] >= 0.9
+    braking = tr["demand_torque_nm"] < 0
+    assert np.any(high & braking)
+    # Regeneration is cut at SOC >= soc_max: the mechanical brake takes all of it.
+    assert np.all(tr["motor_torque_nm"][high & braking] >= 0)
+    assert np.all(tr["mode"][high & braking] == MECH_BRAKE)
+    assert_allclose(tr["brake_torque_nm"][high & braking], -tr["demand_torque_nm"][high & braking],
+                    rtol=1e-5)
+    assert np.any(tr["mode"][~high & braking] == REGEN)
+
+
+@pytest.mark.parametrize("strategy, soc0", [("cdcs", 0.8), ("ev-only", 0.8), ("cdcs", 0.3)])
+def test_fuel_energy_times_map_efficiency_is_engine_work(run, ref, strategy, soc0):
+    tr = run(strategy, soc0).trajectory
+    on = tr["engine_torque_nm"] > 0
+    assert on.sum() > 100
+    te = tr["engine_torque_nm"][on].astype(float)
+    we = tr["engine_speed_rad_per_s"][on].astype(float)
+    fuel_power = tr["fuel_rate_g_per_s"][on].astype(float) * LHV / 1000.0
+    eta = ref.engine_efficiency(we, te)
+    assert np.all((eta > 0.0) & (eta <= 0.43 + 1e-9))
+    assert_allclose(fuel_power * eta, te * we, rtol=1e-2)
+    assert_allclose(np.sum(fuel_power * eta), np.sum(te * we), rtol=2e-3)
+
+
+@pytest.mark.parametrize("strategy, soc0", RUNS)
+def test_trajectory_within_limits_and_feasible(run, limits, strategy, soc0):
+    res = run(strategy, soc0)
+    tr = res.trajectory
+    limits(tr, f"{strategy} from {soc0}")
+    assert np.all(tr["feasible"]), np.flatnonzero(~tr["feasible"].astype(bool))[:10]
+    assert np.all(tr["shortfall_nm"] == 0.0)
+    assert res.summary["shortfall_s"] == 0.0
+    assert np.all(tr["current_a"] <= 300.0) and np.all(tr["current_a"] >= -200.0)
+    assert np.all(tr["soc_next"] >= SOC_MIN)
+
+
+@pytest.mark.parametrize("strategy, soc0", RUNS)
+def test_soc_bookkeeping(run, strategy, soc0):
+    tr = run(strategy, soc0).trajectory
+    soc = np.asarray(tr["soc"], float)
+    nxt = np.asarray(tr["soc_next"], float)
+    assert np.all((soc > 0) & (soc < 1)) and np.all((nxt > 0) & (nxt < 1))
+    assert_allclose(soc[0], soc0, atol=1e-7)
+    assert_allclose(soc[1:], nxt[:-1], atol=1e-6)
+    # Coulomb counting: the SOC change is the integrated current over the capacity.
+    assert_allclose(soc0 - nxt[-1], np.sum(tr["current_a"].astype(float)) / Q_C, atol=2e-5)
+    # Discharge current exceeds the lossless P/Voc (internal resistance losses).
+    p, i, voc = (tr[k].astype(float) for k in ("battery_power_w", "current_a", "ocv_v"))
+    assert np.all(i * voc >= p - 1e-2 * np.abs(p) - 1e-3)
+
+
+def test_cdcs_depletes_then_sustains(run):
+    res = run("cdcs", 0.8)
+    s, soc = res.summary, res.trajectory["soc"]
+    assert 0.28 <= s["soc_end"] <= 0.34
+    assert s["soc_min"] >= 0.27
+    n = soc.size
+    last = soc[2 * n // 3:]
+    assert last.min() >= 0.28 and last.max() <= 0.35
+    # Charge depleting first: the SOC falls to 0.30 before the engine has to sustain it.
+    k_cs = int(np.argmax(soc <= 0.30))
+    assert 0 < k_cs < n
+    assert soc[:k_cs].min() > 0.30
+    assert s["fuel_l"] > 0 and s["electricity_kwh"] > 0.4 * 8.32 * 0.9
+
+
+def test_cdcs_rules(run, veh):
+    tr = run("cdcs", 0.8).trajectory
+    req, kc = tr["engine_torque_request_nm"], tr["clutch"]
+    v = tr["speed_mps"]
+    # The clutch closes only at >= 60 km/h and inside the engine's speed window.
+    assert np.all(v[kc > 0.5] >= 60 / 3.6 - 1e-6)
+    w_e = tr["wheel_speed_rad_per_s"][kc > 0.5] * I_ENGINE
+    assert np.all(w_e >= veh.engine.min_engage_speed_rad_per_s * (1 - 1e-6))
+    # Never the engine when braking or at standstill.
+    assert np.all(req[(tr["demand_torque_nm"] <= 0) | (v <= 0)] == 0.0)
+    # Charge depleting well above the CS band: EV below the engine's optimal torque.
+    cd = tr["soc"] > 0.33
+    t_shaft = tr["demand_torque_nm"] / (I_ENGINE * ETA_T)
+    assert np.all(req[cd & (t_shaft < veh.engine.best_efficiency_torque_nm - 1e-3)] == 0.0)
+    # Charge sustaining from 0.3: the engine runs on every driving step.
+    tr3 = run("cdcs", 0.3).trajectory
+    cs = tr3["soc"] <= 0.30
+    driving = (tr3["demand_torque_nm"] > 0) & (tr3["speed_mps"] > 0)
+    assert np.all(tr3["engine_torque_nm"][cs & driving] > 0)
+
+
+def test_ev_only_uses_no_fuel_above_floor(run):
+    res = run("ev-only", 0.8)
+    tr = res.trajectory
+    above = tr["soc"] > SOC_MIN + 0.03
+    assert above.sum() > 1000
+    assert np.all(tr["fuel_rate_g_per_s"][above] == 0.0)
+    assert np.all(tr["engine_torque_nm"][above] == 0.0)
+    assert np.all(tr["clutch"] == 0.0)
+    # Below the floor it runs the engine in series and never crosses soc_min.
+    assert np.any(tr["mode"] == SERIES)
+    assert res.summary["soc_min"] >= SOC_MIN
+    assert res.summary["soc_end"] < 0.25
+
+
+def test_replay_reproduces_cdcs(run, veh, wltc3):
+    ref_res = run("cdcs", 0.8)
+    tr = ref_res.trajectory
+    seq = ActionSequence.from_arrays(tr["engine_torque_request_nm"], tr["clutch"])
+    rep = simulate(veh, wltc3, seq, 0.8)
+    assert rep.summary["strategy"] == "replay"
+    assert_allclose(rep.summary["cost_cny"], ref_res.summary["cost_cny"], rtol=1e-6)
+    assert_allclose(rep.trajectory["soc"], tr["soc"], atol=1e-6)
+    assert_allclose(rep.summary["fuel_l"], ref_res.summary["fuel_l"], rtol=1e-6)
+
+
+def test_replay_input_checks():
+    with pytest.raises(InputError):
+        ActionSequence.from_arrays(np.zeros(3), np.zeros(4))
+    with pytest.raises(InputError):
+        ActionSequence.from_arrays(np.array([0.0, np.nan]), np.zeros(2))
+
+
+def test_summary_keys_and_consistency(run, wltc3):
+    res = run("cdcs", 0.8)
+    s, tr = res.summary, res.trajectory
+    assert list(s) == list(SUMMARY_KEYS)
+    assert set(s) == set(SUMMARY_KEYS)
+    assert list(tr) == list(TRAJECTORY_COLUMNS)
+    assert all(np.asarray(v).shape == (5400,) for v in tr.values())
+    assert s["strategy"] == "cdcs" and s["cycle"] == "wltc" and s["repeat"] == 3
+    assert_allclose(s["distance_km"], 3 * 23.266, atol=0.01)
+    fuel_l = np.sum(tr["fuel_rate_g_per_s"].astype(float)) / 1000 / FUEL_DENSITY
+    assert_allclose(s["fuel_l"], fuel_l, rtol=1e-9)
+    assert_allclose(s["fuel_l_per_100km"], fuel_l / s["distance_km"] * 100, rtol=1e-9)
+    e_kwh = np.sum(tr["battery_power_w"].astype(float)) / 3.6e6
+    assert_allclose(s["electricity_kwh"], e_kwh, rtol=1e-9)
+    # Cost, eq. (26), from the totals.
+    assert_allclose(s["cost_cny"], FUEL_PRICE * fuel_l + ELEC_PRICE * e_kwh / (ETA_B * ETA_CHR),
+                    rtol=1e-5)
+    on = tr["engine_torque_nm"] > 0
+    assert s["engine_starts"] == int(np.sum(on[1:] & ~on[:-1]) + on[0])
+    assert_allclose(s["engine_on_pct"], 100 * on.mean(), rtol=1e-12)
+    assert_allclose(s["clutch_engaged_pct"], 100 * np.mean(tr["clutch"] > 0.5), rtol=1e-12)
+    assert_allclose(s["soc_end"], tr["soc_next"][-1], atol=1e-7)
+    assert s["soc_min"] <= s["soc_end"] <= s["soc_max"]
+    assert s["wall_s"] >= 0
+    json.dumps(s)  # plain JSON types
+
+
+def test_write_outputs(run, tmp_path):
+    res = run("cdcs", 0.8)
+    out = res.write(tmp_path / "out")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary == pytest.approx(res.summary)
+    assert list(summary) == list(SUMMARY_KEYS)
+    lines = (out / "trajectory.csv").read_text().splitlines()
+    assert lines[0].split(",") == list(TRAJECTORY_COLUMNS)
+    assert len(lines) == 1 + 5400
+    data = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    col = {c: i for i, c in enumerate(TRAJECTORY_COLUMNS)}
+    assert_allclose(data[:, col["soc"]], res.trajectory["soc"], rtol=1e-5)
+    assert_allclose(data[:, col["engine_torque_nm"]], res.trajectory["engine_torque_nm"],
+                    rtol=1e-5, atol=1e-4)
+    for name in PNGS:
+        raw = (out / name).read_bytes()
+        assert raw[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert len(raw) > 10_000, name
+    assert not list(out.glob("*.tmp"))
+
+
+def test_write_without_plots(run, tmp_path):
+    out = run("ev-only", 0.8).write(tmp_path / "np", plots=False)
+    assert (out / "summary.json").is_file() and (out / "trajectory.csv").is_file()
+    assert not list(out.glob("*.png"))
+
+
+@pytest.mark.parametrize("soc0", [1.2, 0.0, 1.0, -0.1, float("nan"), "abc", None])
+def test_simulate_rejects_bad_soc0(veh, wltc3, soc0):
+    with pytest.raises(InputError, match="soc0"):
+        simulate(veh, wltc3, "cdcs", soc0)
+
+
+def test_python_api_bad_inputs(veh, wltc3):
+    with pytest.raises(InputError, match="unknown cycle"):
+        phev_ems.load_cycle("nope")
+    with pytest.raises(InputError, match="not found"):
+        phev_ems.load_vehicle("missing.toml")
+    with pytest.raises(InputError, match="unknown strategy 'warp'"):
+        simulate(veh, wltc3, "warp", 0.5)
+    assert phev_ems.get_strategy("CDCS").name == "cdcs"
