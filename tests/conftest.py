@@ -100,6 +100,14 @@ class Reference:
         self._gen_t = np.minimum(gen["max_torque_nm"][keep] * (110.0 / gen["max_torque_nm"].max()),
                                  110.0)
 
+        # Machine efficiencies (incl. inverter): scaled like the envelopes, edges held, clipped
+        # to [0.5, 0.99]; the generator uses its generating quadrant only.
+        self._mot_eta = self._machine("maps/motor_advisor_prius_jpn_mg2_eff.csv", w_scale,
+                                      t_scale, signed=True)
+        self._gen_eta = self._machine("maps/generator_advisor_prius_jpn_mg1_eff.csv",
+                                      13000.0 / gen["speed_rpm"].max(),
+                                      110.0 / gen["max_torque_nm"].max(), signed=False)
+
         ocv = _csv("battery/lfp_cell_sony_us26650_ocv.csv")
         self._ocv_soc, self._ocv_v = ocv["soc"], ocv["ocv_v"] * 100.0
         r = _csv("battery/lfp_cell_sony_us26650_rint.csv")
@@ -108,6 +116,34 @@ class Reference:
         self._r_soc = r["soc"][sel]
         self._r_dis = r["r_discharge_ohm"][sel] * scale
         self._r_chg = r["r_charge_ohm"][sel] * scale
+
+    @staticmethod
+    def _machine(rel, w_scale, t_scale, signed):
+        from scipy.interpolate import RegularGridInterpolator
+
+        m = _csv(rel)
+        keep = (np.ones(m.size, bool) if signed
+                else (m["speed_rpm"] >= 0) & (m["torque_nm"] > 0))
+        s = np.unique(m["speed_rpm"][keep])
+        t = np.unique(m["torque_nm"][keep])
+        z = np.full((s.size, t.size), np.nan)
+        z[np.searchsorted(s, m["speed_rpm"][keep]),
+          np.searchsorted(t, m["torque_nm"][keep])] = m["eff_with_inverter"][keep]
+        w_grid, t_grid = s * w_scale * RPM, t * t_scale
+        f = RegularGridInterpolator((w_grid, t_grid), z)
+
+        def eta(w, q):
+            w = np.clip(np.asarray(w, float), w_grid[0], w_grid[-1])
+            q = np.clip(np.asarray(q, float), t_grid[0], t_grid[-1])
+            return np.clip(f(np.stack([w, q], axis=-1)), 0.5, 0.99)
+
+        return eta
+
+    def motor_efficiency(self, w, t):
+        return self._mot_eta(w, t)
+
+    def generator_efficiency(self, w, t):
+        return self._gen_eta(w, t)
 
     def wot_nm(self, w):
         """Engine wide-open-throttle torque [N m] at speed w [rad/s] (held below the map)."""

@@ -213,6 +213,30 @@ def test_battery_limits_flagged(jbattery):
     assert ok[4]
 
 
+@pytest.fixture(scope="module")
+def jstep_scalar(veh):
+    return jax.jit(lambda soc, w, td, te, kc: step(veh, jnp.float32(soc), jnp.float32(w),
+                                                   jnp.float32(td), jnp.float32(te),
+                                                   jnp.float32(kc), DT))
+
+
+def f32(lo, hi):
+    return st.floats(float(np.float32(lo)), float(np.float32(hi)), width=32)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(soc=f32(0.25, 0.85), w=f32(0.0, 200.0), td=f32(-4000.0, 4000.0), te=f32(0.0, 150.0),
+       kc=st.sampled_from([0.0, 1.0]))
+def test_scalar_step_within_limits(jstep_scalar, limits, soc, w, td, te, kc):
+    """Scalar inputs (as inside the simulation scan) obey the same limits and balance."""
+    out = jstep_scalar(soc, w, td, te, kc)
+    d = {k: np.atleast_1d(v) for k, v in as_dict(out).items()}
+    limits(d, f"scalar step soc={soc} w={w} td={td} te={te} kc={kc}")
+    assert_allclose(wheel_balance_residual(d, np.float32(td)), 0.0, atol=0.05)
+    assert d["engine_torque_nm"][0] <= te + 1e-4
+
+
 # --------------------------------------------------------------------------- fixed cases
 
 

@@ -62,8 +62,25 @@ def energy_balance(traj, cycle):
     return inputs, outputs, terms
 
 
+def test_component_efficiencies_match_packaged_maps(run, ref):
+    for strategy, soc0 in (("cdcs", 0.8), ("ev-only", 0.8)):
+        tr = {k: np.asarray(v, float) for k, v in run(strategy, soc0).trajectory.items()}
+        tm, wm, pm = tr["motor_torque_nm"], tr["motor_speed_rad_per_s"], tr["motor_power_w"]
+        p_mech = tm * wm
+        act = np.abs(p_mech) > 100.0
+        eta = ref.motor_efficiency(wm[act], tm[act])
+        expected = np.where(p_mech[act] > 0, p_mech[act] / eta, p_mech[act] * eta)
+        assert_allclose(pm[act], expected, rtol=1.5e-2)
+        tg, wg, pg = (tr[k] for k in ("generator_torque_nm", "generator_speed_rad_per_s",
+                                      "generator_power_w"))
+        act = tg * wg > 100.0
+        assert act.sum() > 100
+        assert_allclose(pg[act], tg[act] * wg[act] * ref.generator_efficiency(wg[act], tg[act]),
+                        rtol=2e-3)
+
+
 @pytest.mark.parametrize("strategy, soc0", RUNS + [("ev-only", 0.95)])
-def test_energy_balance(run, wltc3, strategy, soc0):
+def test_energy_balance(run, wltc3, ref, strategy, soc0):
     res = run(strategy, soc0)
     tr = res.trajectory
     assert np.all(tr["shortfall_nm"] <= 1e-3)  # otherwise the cycle demand was not all delivered
@@ -75,6 +92,18 @@ def test_energy_balance(run, wltc3, strategy, soc0):
     for k in ("transmission_engine", "motor", "engine_generator_gear", "generator",
               "transmission_motor", "brake"):
         assert terms[k] >= -1e-6 * total_in, k
+    # Same balance with the motor and generator losses taken from the packaged maps instead of
+    # the trajectory's electric powers.
+    tr64 = {k: np.asarray(v, float) for k, v in tr.items()}
+    p_m = tr64["motor_torque_nm"] * tr64["motor_speed_rad_per_s"]
+    eta_m = ref.motor_efficiency(tr64["motor_speed_rad_per_s"], tr64["motor_torque_nm"])
+    loss_m = np.sum(np.where(p_m > 0, p_m / eta_m - p_m, -p_m * (1 - eta_m))) * wltc3.dt_s
+    p_g = tr64["generator_torque_nm"] * tr64["generator_speed_rad_per_s"]
+    eta_g = ref.generator_efficiency(tr64["generator_speed_rad_per_s"],
+                                     tr64["generator_torque_nm"])
+    loss_g = np.sum(p_g * (1 - eta_g)) * wltc3.dt_s
+    e_out_ref = e_out - terms["motor"] - terms["generator"] + loss_m + loss_g
+    assert abs(e_in - e_out_ref) <= 1e-3 * total_in, (e_in - e_out_ref, terms, loss_m, loss_g)
     # kinetic energy change of the whole cycle is 0, and the wheel work is positive
     assert wheel_energy_from_cycle(wltc3)[1] == 0.0
     assert terms["wheel"] > 0
