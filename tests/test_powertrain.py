@@ -171,10 +171,16 @@ def test_absurd_requests_stay_finite(jstep, limits, soc, w, td, te, kc):
 @given(soc=batch(0.0, 1.0), p=batch(-1e12, 1e12))
 def test_battery_finite_and_consistent(jbattery, ref, soc, p):
     b = jbattery(soc, p)
-    nxt, cur, voc, pw, ok = (np.asarray(x, float) for x in b)
+    nxt, cur, voc, pw, ok, short = (np.asarray(x, float) for x in b)
     ok = ok.astype(bool)
-    for x in (cur, voc, pw, nxt):
+    for x in (cur, voc, pw, nxt, short):
         assert np.all(np.isfinite(x))
+    # Requests beyond the limits are projected: the current never leaves its limits, SOC never
+    # leaves [min(soc, soc_min), 1], and the undelivered power is reported.
+    assert np.all(cur <= I_DIS_MAX * (1 + 1e-6)) and np.all(cur >= -I_CHG_MAX * (1 + 1e-6))
+    assert np.all(nxt >= np.minimum(soc, SOC_MIN) - 1e-6) and np.all(nxt <= 1.0 + 1e-6)
+    assert_allclose(short, p - pw, rtol=1e-5, atol=1.0)
+    assert np.all(short[ok] == 0.0)
     r = ref.resistance_ohm(soc, p)
     p_peak = ref.ocv_v(soc) ** 2 / (4 * r)
     # The delivered power never exceeds the peak; beyond it the step is flagged.
@@ -190,7 +196,7 @@ def test_battery_finite_and_consistent(jbattery, ref, soc, p):
 @PROPS
 @given(soc=batch(0.25, 0.85), p=batch(-60e3, 80e3))
 def test_battery_in_normal_range(jbattery, ref, soc, p):
-    nxt, cur, voc, pw, ok = (np.asarray(x, float) for x in jbattery(soc, p))
+    nxt, cur, voc, pw, ok, _ = (np.asarray(x, float) for x in jbattery(soc, p))
     ok = ok.astype(bool)
     assert_allclose(voc, ref.ocv_v(soc), atol=0.05)
     assert_allclose(pw, p, rtol=1e-6, atol=1e-2)
@@ -205,12 +211,15 @@ def test_battery_in_normal_range(jbattery, ref, soc, p):
 def test_battery_limits_flagged(jbattery):
     soc = np.array([0.5, 0.5, 0.5, 0.2001, 0.5], np.float32)
     p = np.array([95e3, -80e3, 3e5, 5e4, 1e3], np.float32)
-    nxt, cur, voc, pw, ok = (np.asarray(x) for x in jbattery(soc, p))
-    assert cur[0] > I_DIS_MAX and not ok[0]        # over the discharge current limit
-    assert cur[1] < -I_CHG_MAX and not ok[1]       # over the charge current limit
-    assert not ok[2] and pw[2] < 3e5               # beyond V^2/4R: clipped and flagged
-    assert nxt[3] < SOC_MIN and not ok[3]          # crosses the SOC floor
-    assert ok[4]
+    nxt, cur, voc, pw, ok, short = (np.asarray(x) for x in jbattery(soc, p))
+    # Over the discharge / charge current limit: projected onto the limit and flagged.
+    assert_allclose(cur[:2], [I_DIS_MAX, -I_CHG_MAX], rtol=1e-6)
+    assert not ok[0] and short[0] > 0
+    assert not ok[1] and short[1] < 0
+    assert not ok[2] and pw[2] < 3e5 and short[2] > 0   # beyond V^2/4R: clipped and flagged
+    assert_allclose(nxt[3], SOC_MIN, atol=1e-6)         # stops at the SOC floor
+    assert not ok[3] and short[3] > 0
+    assert ok[4] and short[4] == 0
 
 
 @pytest.fixture(scope="module")

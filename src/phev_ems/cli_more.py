@@ -45,8 +45,59 @@ def _int_list(text: str) -> list[int]:
     return vals
 
 
+def _cmd_train(args) -> int:
+    from dataclasses import replace
+
+    from .rl.pdqn_td3 import Config
+    from .rl.train import EVAL_SOC0, train
+    from .vehicle import load_vehicle
+
+    seeds = _seed_list(args.seeds)
+    cfg = replace(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
+                  total_steps=args.steps).validate()
+    out = args.out or f"runs/{args.algo}"
+    veh = load_vehicle(args.vehicle)
+    summary = train(cfg, seeds, out, veh=veh, resume=args.resume, progress=not args.json)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(f"{args.algo}: {len(seeds)} seed(s), {summary['per_seed'][0]['steps']} steps each, "
+          f"{summary['train_sps_mean']:.0f} env steps/s, {summary['wall_s']:.0f} s")
+    for s in EVAL_SOC0:
+        print(f"  SOC0 {s}: cost {summary[f'cost_cny_soc{s}_mean']:.3f} +- "
+              f"{summary[f'cost_cny_soc{s}_std']:.3f} CNY, fuel "
+              f"{summary[f'fuel_l_soc{s}_mean']:.3f} L, clutch "
+              f"{summary[f'clutch_engaged_pct_soc{s}_mean']:.1f} %")
+    print(f"wrote {out}/ (policy.npz, summary.json, learning_curve.png, seed_*/)")
+    return 0
+
+
+def _seed_list(text: str) -> list[int]:
+    from .errors import InputError
+
+    try:
+        seeds = [int(x) for x in str(text).split(",") if x.strip()]
+    except ValueError:
+        raise InputError(f"--seeds must be comma-separated integers, got {text!r}") from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise InputError(f"--seeds must be distinct non-negative integers, got {text!r}")
+    return seeds
+
+
 def add_commands(sub):
     from .cli import _float, _positive_int
+
+    t = sub.add_parser("train", help="train the PDQN-TD3 agent (or an ablation variant)")
+    t.add_argument("--algo", default="pdqn-td3", choices=("pdqn-td3", "pdqn", "mp-dqn"))
+    t.add_argument("--cycle", default="wltc")
+    t.add_argument("--repeat", type=_positive_int, default=3)
+    t.add_argument("--steps", type=_positive_int, default=170_000)
+    t.add_argument("--seeds", default="0")
+    t.add_argument("--vehicle", default=None)
+    t.add_argument("--out", default=None, help="run folder (default runs/ALGO)")
+    t.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
+    t.add_argument("--json", action="store_true")
+    t.set_defaults(func=_cmd_train)
 
     d = sub.add_parser("dp-study", help="DP cost and time over SOC and torque grids")
     d.add_argument("--cycle", default="wltc")

@@ -122,10 +122,12 @@ def repeat_cycle(cycle: DriveCycle, repeat: int) -> DriveCycle:
     if repeat == 1:
         return cycle
     v, g = cycle.speed_mps, cycle.grade_rad
-    joined = v[0] == v[-1] and g[0] == g[-1]
-    tail = slice(1, None) if joined else slice(None)
-    vs = np.concatenate([v] + [v[tail]] * (repeat - 1))
-    gs = np.concatenate([g] + [g[tail]] * (repeat - 1))
+    if not np.isclose(v[0], v[-1], atol=1e-9):
+        raise InputError(
+            f"{cycle.name}: cannot repeat a cycle that ends at {v[-1] * KMH_PER_MPS:g} km/h but "
+            f"starts at {v[0] * KMH_PER_MPS:g} km/h (the copies would join with a speed jump)")
+    vs = np.concatenate([v] + [v[1:]] * (repeat - 1))
+    gs = np.concatenate([g] + [g[1:]] * (repeat - 1))
     t = np.arange(vs.size) * cycle.dt_s
     return DriveCycle(cycle.name, t, vs, gs, cycle.repeat * int(repeat), cycle.description)
 
@@ -150,7 +152,7 @@ def load_cycle(name_or_path: str | Path, repeat: int = 1) -> DriveCycle:
                 "or a path to a CSV file)")
         if not p.is_file():
             raise InputError(f"cycle file not found: {name_or_path}")
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8-sig")
         source = str(p)
         name = p.stem
         desc = f"user cycle {p}"

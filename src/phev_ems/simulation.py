@@ -30,7 +30,7 @@ TRAJECTORY_COLUMNS = (
     "engine_speed_rad_per_s", "engine_torque_nm", "engine_torque_request_nm", "clutch",
     "generator_speed_rad_per_s", "generator_torque_nm", "generator_power_w",
     "motor_speed_rad_per_s", "motor_torque_nm", "motor_power_w", "brake_torque_nm",
-    "shortfall_nm", "mode", "battery_power_w", "current_a", "ocv_v", "soc", "soc_next",
+    "shortfall_nm", "battery_shortfall_w", "mode", "battery_power_w", "current_a", "ocv_v", "soc", "soc_next",
     "fuel_rate_g_per_s", "cost_cny", "feasible",
 )
 
@@ -83,7 +83,8 @@ def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0,
         generator_torque_nm=m.generator_torque_nm, generator_power_w=m.generator_power_w,
         motor_speed_rad_per_s=m.motor_speed_rad_per_s, motor_torque_nm=m.motor_torque_nm,
         motor_power_w=m.motor_power_w, brake_torque_nm=m.brake_torque_nm,
-        shortfall_nm=m.shortfall_nm, mode=m.mode, battery_power_w=b.power_w,
+        shortfall_nm=m.shortfall_nm, battery_shortfall_w=b.shortfall_w, mode=m.mode,
+        battery_power_w=b.power_w,
         current_a=b.current_a, ocv_v=b.ocv_v, soc=soc, soc_next=b.soc_next,
         fuel_rate_g_per_s=m.fuel_rate_g_per_s, cost_cny=out.cost_cny, feasible=out.feasible,
     )
@@ -186,7 +187,8 @@ def summarize(veh: Vehicle, cycle: DriveCycle, traj: dict, strategy: str, soc0: 
         clutch_engaged_pct=float(np.mean(np.asarray(traj["clutch"]) > 0.5) * 100.0),
         engine_on_pct=float(np.mean(on) * 100.0),
         engine_starts=starts,
-        shortfall_s=float(np.sum(np.asarray(traj["shortfall_nm"]) > TORQUE_TOL_NM) * dt),
+        shortfall_s=float(np.sum((np.asarray(traj["shortfall_nm"]) > TORQUE_TOL_NM)
+                                 | (np.asarray(traj["battery_shortfall_w"]) > 1.0)) * dt),
         wall_s=float(wall_s),
     )
     return {k: s[k] for k in SUMMARY_KEYS}

@@ -152,16 +152,21 @@ class BatteryStep(NamedTuple):
     soc_next: jnp.ndarray
     current_a: jnp.ndarray
     ocv_v: jnp.ndarray
-    power_w: jnp.ndarray   # terminal power actually drawn (= requested unless infeasible) [W]
-    ok: jnp.ndarray        # within the current limits and the SOC window, power deliverable
+    power_w: jnp.ndarray   # terminal power actually exchanged [W]
+    ok: jnp.ndarray        # the requested power was deliverable within every battery limit
+    shortfall_w: jnp.ndarray  # requested minus exchanged power (> 0: demand not met) [W]
 
 
 def battery(veh: Vehicle, soc, power_w, dt_s) -> BatteryStep:
     """One step of the Rint battery, paper eqs. (12)-(14).
 
     ``P_b = V_oc I - R I^2`` is solved for the current with the numerically stable root
-    ``I = 2 P_b / (V_oc + sqrt(V_oc^2 - 4 R P_b))``; SOC falls by ``I dt / Q``. A power beyond the
-    maximum deliverable ``V_oc^2 / 4R`` is clipped to it and flagged, so no NaN can appear.
+    ``I = 2 P_b / (V_oc + sqrt(V_oc^2 - 4 R P_b))``; SOC falls by ``I dt / Q``. A request the
+    battery cannot serve (beyond the maximum power ``V_oc^2 / 4R``, the current limits, or a SOC
+    leaving [soc_min, 1]) is projected: the current is clipped to what the limits allow, the power
+    actually exchanged follows from it, ``ok`` is False and the difference is reported as
+    ``shortfall_w``. SOC therefore never leaves [min(soc, soc_min), 1] and no NaN can appear.
+    ``ok`` is also False for a step that ends below soc_min (a battery started below its floor).
     """
     b = veh.battery
     soc = jnp.asarray(soc, jnp.float32)
@@ -169,18 +174,17 @@ def battery(veh: Vehicle, soc, power_w, dt_s) -> BatteryStep:
     voc = b.ocv_v(soc)
     r = jnp.where(p >= 0, b.r_discharge_ohm(soc), b.r_charge_ohm(soc))
     p_peak = voc * voc / (4.0 * r)
-    p_used = jnp.minimum(p, p_peak)
-    disc = jnp.maximum(voc * voc - 4.0 * r * p_used, 0.0)
-    current = 2.0 * p_used / (voc + jnp.sqrt(disc))
-    soc_next = soc - current * dt_s / b.capacity_c
-    ok = (
-        (p <= p_peak)
-        & (current <= b.max_discharge_current_a)
-        & (current >= -b.max_charge_current_a)
-        & (soc_next >= b.soc_min)
-        & (soc_next <= 1.0)
-    )
-    return BatteryStep(soc_next, current, voc, p_used, ok)
+    disc = jnp.maximum(voc * voc - 4.0 * r * jnp.minimum(p, p_peak), 0.0)
+    i_req = 2.0 * jnp.minimum(p, p_peak) / (voc + jnp.sqrt(disc))
+    q = b.capacity_c / dt_s
+    i_hi = jnp.minimum(b.max_discharge_current_a, jnp.maximum((soc - b.soc_min) * q, 0.0))
+    i_lo = jnp.maximum(-b.max_charge_current_a, (soc - 1.0) * q)
+    current = jnp.clip(i_req, i_lo, i_hi)
+    clipped = (current != i_req) | (p > p_peak)
+    p_used = jnp.where(clipped, voc * current - r * current * current, p)
+    soc_next = soc - current / q
+    ok = ~clipped & (soc_next >= b.soc_min)
+    return BatteryStep(soc_next, current, voc, p_used, ok, p - p_used)
 
 
 def step_cost_cny(veh: Vehicle, fuel_rate_g_per_s, battery_power_w, dt_s):

@@ -1,0 +1,57 @@
+"""Learning-curve figure of a training run (mean and band over seeds)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def read_metrics(path: Path) -> dict[str, np.ndarray]:
+    with Path(path).open() as f:
+        rows = list(csv.DictReader(f))
+    keys = rows[0].keys() if rows else []
+    return {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows])
+            for k in keys}
+
+
+def plot_learning_curve(run_dir: Path, seed_dirs: list[str], out_name="learning_curve.png"):
+    """Episode return and evaluation cost against steps: mean and min-max band over seeds."""
+    run_dir = Path(run_dir)
+    ms = [read_metrics(run_dir / d / "metrics.csv") for d in seed_dirs
+          if (run_dir / d / "metrics.csv").is_file()]
+    if not ms:
+        return None
+    n = min(len(m["global_step"]) for m in ms)
+    steps = ms[0]["global_step"][:n]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for ax, key, label in (
+        (axes[0], "charts/episode_return", "training episode return [-]"),
+        (axes[1], "eval/cost_cny_soc0.8", "evaluation cost [CNY]"),
+    ):
+        for k2, lab, color in ((key, "SOC0 0.8" if "eval" in key else "return", "tab:blue"),
+                               (("eval/cost_cny_soc0.3", "SOC0 0.3", "tab:orange")
+                                if "eval" in key else (None, None, None))):
+            if k2 is None:
+                continue
+            y = np.stack([m[k2][:n] for m in ms])
+            mean = np.nanmean(y, axis=0)
+            ax.plot(steps, mean, color=color, label=f"{lab} (mean of {len(ms)} seeds)")
+            ax.fill_between(steps, np.nanmin(y, axis=0), np.nanmax(y, axis=0), color=color,
+                            alpha=0.2)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0].set_title("Training return")
+    axes[1].set_title("Deterministic evaluation on the training cycle")
+    fig.tight_layout()
+    path = run_dir / out_name
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

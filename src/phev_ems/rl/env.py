@@ -1,0 +1,266 @@
+"""The DM-i energy-management environment: a pure functional core on the common step, and a
+Gymnasium wrapper registered as ``phev_ems/DMi-v0``.
+
+Functional API (pure, jit/vmap-able)::
+
+    params = make_env_params(vehicle, cycle, soc0_range=(0.3, 0.8))
+    state, obs = reset(params, key, soc0=None)        # soc0 None: drawn from soc0_range
+    state, obs, reward, done, info = step(params, state, k, x)
+
+``k`` is the clutch (discrete action, 0 open / 1 engaged) and ``x`` the continuous parameters of
+both discrete actions in [-1, 1]^2 (P-DQN's x_k); only ``x[k]`` is used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..cycles import DriveCycle
+from ..powertrain import engine_limits, mechanics, step_cost_cny
+from ..powertrain import step as pt_step
+from ..simulation import check_soc0, cycle_arrays
+from ..vehicle import Vehicle
+
+SPEED_SCALE_MPS = 40.0
+"""Observation scaling of the speed [m/s] (144 km/h -> 1)."""
+TORQUE_SCALE_NM = 2000.0
+"""Observation scaling of the wheel demand torque [N m]."""
+ENGINE_OFF_FRACTION = 0.1
+"""The lowest 10 % of each torque parameter's range means engine off (torque 0)."""
+SOC_HIGH = 0.9
+SOC_LOW = 0.3
+P_MAX = 0.1
+"""Paper eqs. (27)-(28): p_soc = p_max (SOC - SOC_h)/SOC_h above SOC_h, p_max (SOC_l - SOC)/SOC_l
+below SOC_l (sign corrected), 0 between [CNY]."""
+P_INFEASIBLE = 0.05
+"""Penalty of an infeasible action, the paper's p_omega_e, applied once per step [CNY]."""
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class EnvParams:
+    """Per-step cycle arrays and episode settings (a pytree; the vehicle stays static)."""
+
+    speed_mps: jax.Array
+    accel_mps2: jax.Array
+    wheel_speed_rad_per_s: jax.Array
+    demand_torque_nm: jax.Array
+    baseline_cost_cny: jax.Array
+    """Cost of each step in EV mode: subtracted from the step cost in the reward (see step)."""
+    soc0_low: float
+    soc0_high: float
+    reward_scale: float
+    dt_s: float = field(metadata=dict(static=True))
+    vehicle: Vehicle = field(metadata=dict(static=True))
+
+    @property
+    def n_steps(self) -> int:
+        return self.speed_mps.shape[0]
+
+
+class EnvState(NamedTuple):
+    t: jax.Array          # step index
+    soc: jax.Array        # state of charge [-]
+    ep_cost: jax.Array    # cost so far in this episode [CNY]
+    ep_return: jax.Array  # reward so far in this episode
+
+
+def make_env_params(vehicle: Vehicle, cycle: DriveCycle, soc0_range=(0.3, 0.8),
+                    reward_scale: float = 100.0) -> EnvParams:
+    """Environment on ``cycle``; each episode starts at SOC0 ~ U(soc0_range) unless given."""
+    lo, hi = (check_soc0(s) for s in soc0_range)
+    if lo > hi:
+        raise ValueError("soc0_range must be (low, high) with low <= high")
+    ca = cycle_arrays(vehicle, cycle)
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    ev = mechanics(vehicle, f(ca.wheel_speed_rad_per_s), f(ca.demand_torque_nm), 0.0, 0.0)
+    base = step_cost_cny(vehicle, ev.fuel_rate_g_per_s, ev.battery_power_w, ca.dt_s)
+    return EnvParams(f(ca.speed_mps), f(ca.accel_mps2), f(ca.wheel_speed_rad_per_s),
+                     f(ca.demand_torque_nm), f(base), lo, hi, float(reward_scale),
+                     float(ca.dt_s), vehicle)
+
+
+OBS_LOW = np.array([0.0, -5.0, 0.0], np.float32)
+OBS_HIGH = np.array([2.5, 5.0, 1.0], np.float32)
+
+
+def observe(speed_mps, demand_torque_nm, soc):
+    """Normalized observation, paper eq. (24): (v / 40 m/s, T_d / 2000 N m, SOC), clipped to
+    [OBS_LOW, OBS_HIGH] (100 m/s, +-10 kN m)."""
+    o = jnp.stack([jnp.asarray(speed_mps, jnp.float32) / SPEED_SCALE_MPS,
+                   jnp.asarray(demand_torque_nm, jnp.float32) / TORQUE_SCALE_NM,
+                   jnp.asarray(soc, jnp.float32)], axis=-1)
+    return jnp.clip(o, OBS_LOW, OBS_HIGH)
+
+
+def _obs_at(p: EnvParams, t, soc):
+    i = jnp.minimum(t, p.n_steps - 1)
+    return observe(p.speed_mps[i], p.demand_torque_nm[i], soc)
+
+
+def decode_action(veh: Vehicle, wheel_speed_rad_per_s, k, x):
+    """Hybrid action -> (engine torque [N m], clutch, projected).
+
+    The clutch request ``k`` is projected to open where the engine speed would leave its window
+    with the clutch engaged (``projected`` True: the paper's p_omega_e case). The parameter
+    ``x[k]`` in [-1, 1] gives the fraction f = (x + 1) / 2 and the level
+    l = (f - 0.1) / 0.9 (f below ENGINE_OFF_FRACTION: engine off, torque 0). Clutch engaged:
+    torque = l T_max(omega_e) at the wheel-coupled engine speed. Clutch open (series, on the
+    optimal line): the engine torque whose generator output is l P_max, so that the parameter is
+    linear in power (along the optimal line torque is very non-linear in power: 90 N m is 14 kW,
+    115 N m is 58 kW).
+    """
+    k = jnp.asarray(k, jnp.int32)
+    _, _, can_engage = engine_limits(veh, wheel_speed_rad_per_s, 0.0, 1.0)
+    clutch = jnp.where(can_engage, k, 0)
+    projected = (k == 1) & ~can_engage
+    xk = jnp.take_along_axis(x, clutch[..., None], axis=-1)[..., 0] if x.ndim > 1 else x[clutch]
+    frac = (jnp.clip(xk, -1.0, 1.0) + 1.0) * 0.5
+    level = jnp.clip((frac - ENGINE_OFF_FRACTION) / (1.0 - ENGINE_OFF_FRACTION), 0.0, 1.0)
+    e = veh.engine
+    _, t_max_c, _ = engine_limits(veh, wheel_speed_rad_per_s, e.max_torque_nm, 1.0)
+    series = e.series_torque_by_power_nm
+    p_max = series.x0 + series.dx * (series.values.shape[0] - 1)
+    t_series = jnp.where(level > 0, series(level * p_max), 0.0)
+    torque = jnp.where(clutch == 1, level * t_max_c, t_series)
+    return torque, clutch.astype(jnp.float32), projected
+
+
+def soc_penalty(soc):
+    """p_soc of eqs. (27)-(28) with the low-SOC sign corrected [CNY]."""
+    hi = P_MAX * (soc - SOC_HIGH) / SOC_HIGH
+    lo = P_MAX * (SOC_LOW - soc) / SOC_LOW
+    return jnp.where(soc > SOC_HIGH, hi, jnp.where(soc < SOC_LOW, lo, 0.0))
+
+
+def reset(p: EnvParams, key, soc0=None):
+    """Start an episode at step 0; SOC0 drawn from U(soc0_low, soc0_high) when ``soc0`` is None."""
+    if soc0 is None:
+        soc0 = jax.random.uniform(key, (), jnp.float32, p.soc0_low, p.soc0_high)
+    soc0 = jnp.asarray(soc0, jnp.float32)
+    s = EnvState(jnp.asarray(0, jnp.int32), soc0, jnp.float32(0.0), jnp.float32(0.0))
+    return s, _obs_at(p, s.t, soc0)
+
+
+def step(p: EnvParams, s: EnvState, k, x):
+    """One 1-s step: reward R = -(r_c - b_t + p_omega_e + p_soc) * reward_scale, eqs. (25)-(28).
+
+    ``b_t`` is the cost the same step would have in EV mode. It depends only on the drive cycle
+    (which no action changes), so it shifts every policy's return from a state by the same amount
+    and leaves the optimal policy unchanged; it removes most of the reward's variance (what the
+    critics must learn is then the cost relative to EV driving, not the cycle's energy need).
+
+    Returns (state, obs, reward, done, info) with info = dict(cost_cny, infeasible, soc,
+    engine_torque_nm, clutch). ``done`` is True on the cycle's last step; the returned state is
+    then terminal (call :func:`reset`).
+    """
+    veh = p.vehicle
+    t = s.t
+    w = p.wheel_speed_rad_per_s[t]
+    td = p.demand_torque_nm[t]
+    torque, clutch, projected = decode_action(veh, w, k, x)
+    out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s)
+    soc_next = out.batt.soc_next
+    infeasible = projected | ~out.feasible
+    penalty = jnp.where(infeasible, P_INFEASIBLE, 0.0) + soc_penalty(soc_next)
+    reward = -(out.cost_cny - p.baseline_cost_cny[t] + penalty) * p.reward_scale
+    t_next = t + 1
+    done = t_next >= p.n_steps
+    ns = EnvState(t_next, soc_next, s.ep_cost + out.cost_cny, s.ep_return + reward)
+    info = dict(cost_cny=out.cost_cny, infeasible=infeasible, soc=soc_next,
+                engine_torque_nm=out.mech.engine_torque_nm, clutch=out.mech.clutch)
+    return ns, _obs_at(p, t_next, soc_next), reward, done, info
+
+
+# --------------------------------------------------------------------------- Gymnasium wrapper
+
+import gymnasium as gym  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+
+
+class DMiEnv(gym.Env):
+    """DM-i PHEV energy management with clutch engagement control (``phev_ems/DMi-v0``).
+
+    ## Description
+    A series-parallel plug-in hybrid (BYD DM-i layout) follows a drive cycle at 1 s steps. The
+    agent chooses the clutch state and the engine torque; the drive motor covers the rest of the
+    wheel demand and the battery balances the electric power. Same model as
+    :func:`phev_ems.simulate`.
+
+    ## Observation Space
+    ``Box(low=[0, -5, 0], high=[2.5, 5, 1], shape=(3,), float32)``, paper eq. (24), clipped:
+
+    | index | observation | unit | scaling |
+    |---|---|---|---|
+    | 0 | vehicle speed (step mean) | m/s | / 40 |
+    | 1 | wheel demand torque | N m | / 2000 |
+    | 2 | battery state of charge | - | none |
+
+    ## Action Space
+    ``Tuple(Discrete(2), Box(-1, 1, (2,), float32))``: the clutch k (0 open: EV or series;
+    1 engaged: parallel or engine direct drive) and one engine-torque parameter per clutch state
+    (P-DQN's x_k); x_k maps to a fraction (x_k + 1)/2 of the maximum engine torque at the
+    resulting engine speed (clutch open: of the maximum generator power on the optimal line), with
+    the lowest 10 % meaning engine off. A clutch request outside the
+    engine's speed window is projected to open (and penalized).
+
+    ## Reward
+    ``-(r_c - b_t + p_omega_e + p_soc) * reward_scale``: r_c the step cost in CNY (fuel
+    7.6 CNY/L plus battery energy at 1.0 CNY/kWh over eta_b eta_chr), b_t the cost of the same
+    step in EV mode (a cycle-only baseline that leaves the optimal policy unchanged),
+    p_omega_e = 0.05 CNY on an infeasible step, p_soc = 0.1 (SOC - 0.9)/0.9 above 0.9 and
+    0.1 (0.3 - SOC)/0.3 below 0.3. ``info["cost_cny"]`` is r_c.
+
+    ## Starting State
+    Step 0 of the cycle, SOC0 drawn uniformly from ``soc0_range`` (or fixed by ``soc0``).
+
+    ## Episode End
+    Terminated after the cycle's last step; never truncated.
+
+    ## Arguments
+    ``cycle="wltc"``, ``repeat=3``, ``soc0=None`` (fixed SOC0) or ``soc0_range=(0.3, 0.8)``,
+    ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=100``.
+
+    ## Version History
+    v0: initial version.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, cycle="wltc", repeat=3, soc0=None, soc0_range=(0.3, 0.8), vehicle=None,
+                 reward_scale=100.0):
+        from ..cycles import load_cycle
+        from ..vehicle import load_vehicle
+
+        veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
+        cyc = cycle if isinstance(cycle, DriveCycle) else load_cycle(cycle, repeat)
+        self._fixed_soc0 = None if soc0 is None else check_soc0(soc0)
+        self.params = make_env_params(veh, cyc, soc0_range, reward_scale)
+        self.observation_space = spaces.Box(low=OBS_LOW, high=OBS_HIGH, dtype=np.float32)
+        self.action_space = spaces.Tuple(
+            (spaces.Discrete(2), spaces.Box(-1.0, 1.0, (2,), np.float32)))
+        self._step = jax.jit(step)
+        self._reset = jax.jit(reset)
+        self._state = None
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        soc0 = (options or {}).get("soc0", self._fixed_soc0)
+        if soc0 is None:
+            soc0 = float(self.np_random.uniform(self.params.soc0_low, self.params.soc0_high))
+        self._state, obs = self._reset(self.params, jax.random.PRNGKey(0), jnp.float32(soc0))
+        return np.asarray(obs, np.float32), {"soc": float(soc0)}
+
+    def step(self, action):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        k, x = action
+        self._state, obs, r, done, info = self._step(
+            self.params, self._state, jnp.asarray(int(k)), jnp.asarray(x, jnp.float32))
+        info = {key: float(v) for key, v in info.items()}
+        return np.asarray(obs, np.float32), float(r), bool(done), False, info

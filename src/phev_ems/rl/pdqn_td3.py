@@ -1,0 +1,363 @@
+"""PDQN-TD3: a parameterized-action DQN with TD3's twin critics, target smoothing and delayed
+updates (paper Sections 3-4, Algorithm 1, Table 2). Readable top to bottom; pure JAX + optax.
+
+* Actor x(s; mu): the continuous parameters of both discrete actions, tanh-bounded to [-1, 1]^2.
+* Critics Q_i(s, x), i = 1, 2: one Q-value per discrete action (the clutch state).
+* Target: y = r + gamma (1 - done) max_k min_i Q'_i(s', k, x~(s')),
+  x~ = clip(x'(s') + clip(N(0, sigma), -c, c), -1, 1).
+* Both critics minimize the squared TD error; every ``policy_delay`` updates the actor minimizes
+  -sum_k Q_1(s, k, x(s)) (mean over the batch) and the targets move by soft updates (tau).
+* ``algo="pdqn"``: one critic, no smoothing, delay 1. ``algo="mp-dqn"``: multi-pass Q, so that
+  Q_k sees only x_k (the other parameter zeroed), with twin critics as pdqn-td3.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from . import env as E
+
+ALGOS = ("pdqn-td3", "pdqn", "mp-dqn")
+OBS_DIM = 3
+N_DISCRETE = 2
+PARAM_DIM = 2
+
+
+@dataclass(frozen=True)
+class Config:
+    """Training configuration (saved as config.json next to every run)."""
+
+    algo: str = "pdqn-td3"
+    """pdqn-td3 (twin critics, smoothing, delay), pdqn (single critic) or mp-dqn (multi-pass)."""
+    total_steps: int = 170_000
+    """Environment steps (one gradient update per step once learning starts); rounded up to
+    whole chunks."""
+    seed: int = 0
+    """Seed of all randomness (network init, exploration, SOC0 draws, minibatches)."""
+    cycle: str = "wltc"
+    """Training cycle (built-in name or CSV path)."""
+    repeat: int = 3
+    """Copies of the cycle per episode (paper: 3 x WLTC)."""
+    soc0_low: float = 0.3
+    """Lower end of the SOC0 randomization U(soc0_low, soc0_high) (paper Section 5.1)."""
+    soc0_high: float = 0.8
+    """Upper end of the SOC0 randomization."""
+    gamma: float = 0.99
+    """Discount factor (Table 2)."""
+    tau: float = 0.001
+    """Soft target update rate (Table 2)."""
+    actor_lr: float = 1e-4
+    """Actor learning rate, Adam (Table 2)."""
+    critic_lr: float = 1e-3
+    """Critic learning rate, Adam (Table 2)."""
+    buffer_size: int = 200_000
+    """Replay buffer capacity in transitions (Table 2)."""
+    batch_size: int = 128
+    """Minibatch size (Table 2)."""
+    hidden: int = 64
+    """Width of both hidden layers of actor and critics (Table 2: 64 x 64)."""
+    learning_starts: int = 512
+    """Transitions collected with uniform random actions before updates start (Table 2)."""
+    policy_noise: float = 0.2
+    """sigma of the target-policy smoothing noise (not in the paper; TD3's default)."""
+    noise_clip: float = 0.5
+    """c, the clip of the smoothing noise (TD3's default)."""
+    policy_delay: int = 2
+    """d, critic updates per actor and target update (TD3's default)."""
+    exploration_noise: float = 0.02
+    """Standard deviation of the Gaussian noise on the parameters while acting (paper)."""
+    epsilon_start: float = 1.0
+    """Initial epsilon of the epsilon-greedy choice of the discrete action (paper)."""
+    epsilon_end: float = 0.02
+    """Final epsilon, reached linearly after epsilon_decay_steps."""
+    epsilon_decay_steps: int = 60_000
+    """Steps of the linear epsilon decay (not in the paper)."""
+    reward_scale: float = 100.0
+    """Reward multiplier (CNY per step are ~1e-3; not in the paper)."""
+    chunk_steps: int = 5400
+    """Environment steps per compiled chunk; checkpoints, evaluation and progress per chunk."""
+
+    def validate(self):
+        from ..errors import InputError
+
+        if self.algo not in ALGOS:
+            raise InputError(f"unknown algo '{self.algo}' (available: {', '.join(ALGOS)})")
+        for name in ("total_steps", "buffer_size", "batch_size", "hidden", "chunk_steps",
+                     "policy_delay", "repeat"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"{name} must be >= 1")
+        if not 0 < self.soc0_low <= self.soc0_high < 1:
+            raise InputError("need 0 < soc0_low <= soc0_high < 1")
+        return self
+
+    @property
+    def twin(self) -> bool:
+        return self.algo in ("pdqn-td3", "mp-dqn")
+
+    @property
+    def multipass(self) -> bool:
+        return self.algo == "mp-dqn"
+
+    @property
+    def smoothing(self) -> bool:
+        return self.algo in ("pdqn-td3", "mp-dqn")
+
+    @property
+    def delay(self) -> int:
+        return self.policy_delay if self.algo in ("pdqn-td3", "mp-dqn") else 1
+
+
+# --------------------------------------------------------------------------- networks
+
+
+def mlp_init(key, sizes):
+    """Dense layers with PyTorch's default init U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
+    params = []
+    for k, (n_in, n_out) in zip(jax.random.split(key, len(sizes) - 1), zip(sizes[:-1], sizes[1:])):
+        kw, kb = jax.random.split(k)
+        lim = 1.0 / jnp.sqrt(n_in)
+        params.append(dict(w=jax.random.uniform(kw, (n_in, n_out), jnp.float32, -lim, lim),
+                           b=jax.random.uniform(kb, (n_out,), jnp.float32, -lim, lim)))
+    return params
+
+
+def mlp(params, x):
+    for layer in params[:-1]:
+        x = jax.nn.relu(x @ layer["w"] + layer["b"])
+    return x @ params[-1]["w"] + params[-1]["b"]
+
+
+def actor_apply(params, obs):
+    """x(s): both discrete actions' parameters in [-1, 1]."""
+    return jnp.tanh(mlp(params, obs))
+
+
+def critic_apply(params, obs, x, multipass: bool):
+    """Q(s, ., x): one value per discrete action. Multi-pass: Q_k from the input with only x_k."""
+    if not multipass:
+        return mlp(params, jnp.concatenate([obs, x], axis=-1))
+    eye = jnp.eye(N_DISCRETE, PARAM_DIM, dtype=x.dtype)
+    passes = jax.vmap(lambda m: mlp(params, jnp.concatenate([obs, x * m], axis=-1)))(eye)
+    return jnp.stack([passes[k, ..., k] for k in range(N_DISCRETE)], axis=-1)
+
+
+def critics_apply(critics, obs, x, multipass: bool):
+    """All critics at once (params stacked on a leading axis): shape (n_critics, ..., 2)."""
+    return jax.vmap(lambda p: critic_apply(p, obs, x, multipass))(critics)
+
+
+# --------------------------------------------------------------------------- agent state
+
+
+class Agent(NamedTuple):
+    actor: list
+    critics: list           # stacked over critics
+    actor_target: list
+    critics_target: list
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    updates: jax.Array      # number of critic updates done
+
+
+def optimizers(cfg: Config):
+    return optax.adam(cfg.actor_lr), optax.adam(cfg.critic_lr)
+
+
+def init_agent(cfg: Config, key) -> Agent:
+    ka, kc = jax.random.split(key)
+    n_critics = 2 if cfg.twin else 1
+    h = cfg.hidden
+    actor = mlp_init(ka, [OBS_DIM, h, h, PARAM_DIM])
+    critics = jax.vmap(lambda k: mlp_init(k, [OBS_DIM + PARAM_DIM, h, h, N_DISCRETE]))(
+        jax.random.split(kc, n_critics))
+    a_opt, c_opt = optimizers(cfg)
+    copy = lambda t: jax.tree_util.tree_map(jnp.array, t)  # noqa: E731  (distinct buffers)
+    return Agent(actor, critics, copy(actor), copy(critics), a_opt.init(actor),
+                 c_opt.init(critics), jnp.asarray(0, jnp.int32))
+
+
+class Batch(NamedTuple):
+    obs: jax.Array      # (B, 3)
+    k: jax.Array        # (B,) int32
+    x: jax.Array        # (B, 2) parameters as acted
+    reward: jax.Array   # (B,)
+    next_obs: jax.Array
+    done: jax.Array     # (B,) 1.0 at the episode's last step
+
+
+def td_target(cfg: Config, agent: Agent, batch: Batch, key):
+    """y = r + gamma (1 - done) max_k min_i Q'_i(s', k, x~(s'))."""
+    x_next = actor_apply(agent.actor_target, batch.next_obs)
+    if cfg.smoothing:
+        noise = jnp.clip(cfg.policy_noise * jax.random.normal(key, x_next.shape),
+                         -cfg.noise_clip, cfg.noise_clip)
+        x_next = jnp.clip(x_next + noise, -1.0, 1.0)
+    q_next = critics_apply(agent.critics_target, batch.next_obs, x_next, cfg.multipass)
+    q_next = jnp.min(q_next, axis=0).max(axis=-1)
+    return batch.reward + cfg.gamma * (1.0 - batch.done) * q_next
+
+
+def critic_loss(critics, cfg: Config, batch: Batch, y):
+    """Sum over critics of the mean squared TD error of the taken discrete action."""
+    q = critics_apply(critics, batch.obs, batch.x, cfg.multipass)           # (n, B, 2)
+    q_taken = jnp.take_along_axis(q, batch.k[None, :, None], axis=-1)[..., 0]  # (n, B)
+    return jnp.sum(jnp.mean((q_taken - y[None]) ** 2, axis=-1)), jnp.mean(q_taken)
+
+
+def actor_loss(actor, critics, cfg: Config, obs):
+    """-sum_k Q_1(s, k, x(s)), averaged over the batch."""
+    q1 = critic_apply(jax.tree_util.tree_map(lambda a: a[0], critics), obs,
+                      actor_apply(actor, obs), cfg.multipass)
+    return -jnp.mean(jnp.sum(q1, axis=-1))
+
+
+def soft_update(target, online, tau):
+    return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+def update(cfg: Config, agent: Agent, batch: Batch, key):
+    """One critic update; every ``delay`` updates also the actor and the targets."""
+    a_opt, c_opt = optimizers(cfg)
+    y = td_target(cfg, agent, batch, key)
+    (c_loss, q_mean), grads = jax.value_and_grad(critic_loss, has_aux=True)(
+        agent.critics, cfg, batch, y)
+    upd, c_state = c_opt.update(grads, agent.critic_opt, agent.critics)
+    critics = optax.apply_updates(agent.critics, upd)
+    n = agent.updates + 1
+
+    def delayed(_):
+        a_loss, g = jax.value_and_grad(actor_loss)(agent.actor, critics, cfg, batch.obs)
+        u, a_state = a_opt.update(g, agent.actor_opt, agent.actor)
+        actor = optax.apply_updates(agent.actor, u)
+        return (actor, a_state, soft_update(agent.actor_target, actor, cfg.tau),
+                soft_update(agent.critics_target, critics, cfg.tau), a_loss)
+
+    def skip(_):
+        return (agent.actor, agent.actor_opt, agent.actor_target, agent.critics_target,
+                jnp.float32(jnp.nan))
+
+    actor, a_state, actor_t, critics_t, a_loss = jax.lax.cond(n % cfg.delay == 0, delayed, skip,
+                                                              None)
+    agent = Agent(actor, critics, actor_t, critics_t, a_state, c_state, n)
+    return agent, dict(critic=c_loss, actor=a_loss, q=q_mean)
+
+
+def greedy(cfg: Config, actor, critic1, obs):
+    """Deterministic policy: x = x(s), k = argmax_k Q_1(s, k, x)."""
+    x = actor_apply(actor, obs)
+    q = critic_apply(critic1, obs, x, cfg.multipass)
+    return jnp.argmax(q, axis=-1).astype(jnp.int32), x
+
+
+def first_critic(critics):
+    return jax.tree_util.tree_map(lambda a: a[0], critics)
+
+
+def epsilon_at(cfg: Config, step):
+    frac = jnp.clip(step / max(cfg.epsilon_decay_steps, 1), 0.0, 1.0)
+    return cfg.epsilon_start + frac * (cfg.epsilon_end - cfg.epsilon_start)
+
+
+def explore(cfg: Config, agent: Agent, obs, step, key):
+    """Acting while training: uniform random before learning_starts, then epsilon-greedy over k
+    with Gaussian noise N(0, exploration_noise) on the parameters."""
+    k1, k2, k3, k4, k5 = jax.random.split(key, 5)
+    k_greedy, x = greedy(cfg, agent.actor, first_critic(agent.critics), obs)
+    x = jnp.clip(x + cfg.exploration_noise * jax.random.normal(k1, x.shape), -1.0, 1.0)
+    k_rand = jax.random.randint(k2, (), 0, N_DISCRETE)
+    k = jnp.where(jax.random.uniform(k3) < epsilon_at(cfg, step), k_rand, k_greedy)
+    warm = step < cfg.learning_starts
+    k = jnp.where(warm, jax.random.randint(k4, (), 0, N_DISCRETE), k)
+    x = jnp.where(warm, jax.random.uniform(k5, x.shape, jnp.float32, -1.0, 1.0), x)
+    return k.astype(jnp.int32), x
+
+
+# --------------------------------------------------------------------------- replay buffer
+
+
+class Buffer(NamedTuple):
+    obs: jax.Array
+    k: jax.Array
+    x: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    done: jax.Array
+    ptr: jax.Array
+    size: jax.Array
+
+
+def init_buffer(cfg: Config) -> Buffer:
+    n = cfg.buffer_size
+    z = lambda *s: jnp.zeros((n, *s), jnp.float32)  # noqa: E731
+    return Buffer(z(OBS_DIM), jnp.zeros((n,), jnp.int32), z(PARAM_DIM), z(), z(OBS_DIM), z(),
+                  jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
+
+
+def buffer_add(b: Buffer, obs, k, x, r, next_obs, done) -> Buffer:
+    i = b.ptr
+    n = b.obs.shape[0]
+    return Buffer(b.obs.at[i].set(obs), b.k.at[i].set(k), b.x.at[i].set(x),
+                  b.reward.at[i].set(r), b.next_obs.at[i].set(next_obs),
+                  b.done.at[i].set(done), (i + 1) % n, jnp.minimum(b.size + 1, n))
+
+
+def buffer_sample(b: Buffer, key, batch_size: int) -> Batch:
+    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(b.size, 1))
+    return Batch(b.obs[idx], b.k[idx], b.x[idx], b.reward[idx], b.next_obs[idx], b.done[idx])
+
+
+# --------------------------------------------------------------------------- training chunk
+
+
+class TrainState(NamedTuple):
+    agent: Agent
+    buffer: Buffer
+    env_state: E.EnvState
+    obs: jax.Array
+    key: jax.Array
+    step: jax.Array
+
+
+def init_train_state(cfg: Config, params: E.EnvParams) -> TrainState:
+    key = jax.random.PRNGKey(cfg.seed)
+    key, ka, ke = jax.random.split(key, 3)
+    env_state, obs = E.reset(params, ke)
+    return TrainState(init_agent(cfg, ka), init_buffer(cfg), env_state, obs, key,
+                      jnp.asarray(0, jnp.int32))
+
+
+def train_chunk(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
+    """``n_steps`` of act / step / store / update, as one ``lax.scan``. Returns the new state and
+    per-step metrics (reward, done, the episode's cost and return at its end, losses)."""
+
+    def body(ts: TrainState, _):
+        key, k_act, k_upd, k_smp, k_rst = jax.random.split(ts.key, 5)
+        k, x = explore(cfg, ts.agent, ts.obs, ts.step, k_act)
+        es, obs2, r, done, info = E.step(params, ts.env_state, k, x)
+        buf = buffer_add(ts.buffer, ts.obs, k, x, r, obs2, done.astype(jnp.float32))
+        ep_cost, ep_return = es.ep_cost, es.ep_return
+        es_reset, obs_reset = E.reset(params, k_rst)
+        es = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), es_reset, es)
+        obs2 = jnp.where(done, obs_reset, obs2)
+
+        def learn(agent):
+            return update(cfg, agent, buffer_sample(buf, k_smp, cfg.batch_size), k_upd)
+
+        def wait(agent):
+            nan = jnp.float32(jnp.nan)
+            return agent, dict(critic=nan, actor=nan, q=nan)
+
+        agent, losses = jax.lax.cond(buf.size >= cfg.learning_starts, learn, wait, ts.agent)
+        out = dict(reward=r, done=done, episode_cost=ep_cost, episode_return=ep_return,
+                   infeasible=info["infeasible"], **{f"loss_{n}": v for n, v in losses.items()})
+        return TrainState(agent, buf, es, obs2, key, ts.step + 1), out
+
+    return jax.lax.scan(body, ts, None, length=n_steps)
+
+
+train_chunk_jit = jax.jit(train_chunk, static_argnums=(0, 3), donate_argnums=(2,))
