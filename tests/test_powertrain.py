@@ -140,7 +140,10 @@ def test_regeneration_within_motor_envelope(jstep, ref, soc, w, td, te, kc):
     need = -t_mb[regen] * ETA_T / I_MOTOR   # motor torque that would absorb it all
     absorbed = -tm[regen]
     assert np.all(absorbed <= need + 1e-3)
-    assert np.all(absorbed >= np.minimum(need, env[regen] - 0.5) - 1e-3)
+    # Less than both only where the battery's charge-current limit binds (the model caps the
+    # charge power at max_charge_current * nominal voltage, 64 kW).
+    short = absorbed < np.minimum(need, env[regen] - 0.5) - 1e-3
+    assert np.all(np.asarray(d["battery_power_w"])[regen][short] <= -0.95 * 200.0 * 320.0)
     assert np.all(d["brake_torque_nm"] >= -1e-3)
 
 
