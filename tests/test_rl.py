@@ -94,8 +94,7 @@ def _tiny_agent(cfg):
 
 
 def test_td_target_clipped_double_q_and_actor_loss_by_hand():
-    cfg = A.Config(hidden=1, smoothing_off=True) if False else replace(A.Config(), algo="pdqn-td3",
-                                                                      policy_noise=0.0)
+    cfg = replace(A.Config(), algo="pdqn-td3", policy_noise=0.0)  # smoothing noise 0: exact y
     ag = _tiny_agent(cfg)
     obs = jnp.array([[0.5, 0.2, 0.3]])
     nxt = jnp.array([[0.1, 0.1, 0.2]])

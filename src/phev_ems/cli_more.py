@@ -84,8 +84,26 @@ def _seed_list(text: str) -> list[int]:
     return seeds
 
 
+def _cmd_compare(args) -> int:
+    from .report.compare import CompareConfig, run_compare
+
+    cfg = CompareConfig(out=args.out, policy=args.policy, seeds=tuple(_seed_list(args.seeds)),
+                        steps=args.steps, quick=args.quick, progress=True)
+    run_compare(cfg)
+    return 0
+
+
 def add_commands(sub):
     from .cli import _float, _positive_int
+
+    c = sub.add_parser("compare", help="the paper's experiment: DP, CD-CS and PDQN-TD3 on "
+                       "3xWLTC, 5xNEDC and 3xCLTC, tables, figures and a report")
+    c.add_argument("--out", default="results")
+    c.add_argument("--policy", default=None, help="trained run folder or policy file (skip training)")
+    c.add_argument("--seeds", default="0,1,2,3,4")
+    c.add_argument("--steps", type=_positive_int, default=170_000)
+    c.add_argument("--quick", action="store_true", help="tiny budgets (pipeline test)")
+    c.set_defaults(func=_cmd_compare)
 
     t = sub.add_parser("train", help="train the PDQN-TD3 agent (or an ablation variant)")
     t.add_argument("--algo", default="pdqn-td3", choices=("pdqn-td3", "pdqn", "mp-dqn"))

@@ -127,7 +127,7 @@ def train_seed(cfg: Config, veh: Vehicle, out: Path, resume: bool = False, progr
             row[f"eval/cost_cny_soc{s}"] = ev[s]["cost_cny"]
             row[f"eval/clutch_pct_soc{s}"] = ev[s]["clutch_engaged_pct"]
         rows.append(row)
-        score = float(np.mean([ev[s]["cost_cny"] + 100.0 * ev[s]["shortfall_s"] for s in EVAL_SOC0]))
+        score = float(np.mean([selection_score(ev[s]) for s in EVAL_SOC0]))
         if score < best:
             best = score
             save_policy(out / "best_policy.npz", policy.actor, policy.critic, cfg.algo,
@@ -153,6 +153,15 @@ def train_seed(cfg: Config, veh: Vehicle, out: Path, resume: bool = False, progr
                   eval={str(s): ev[s] for s in EVAL_SOC0})
     (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def selection_score(summary: dict) -> float:
+    """What the best-policy checkpoint minimizes: the cost, plus 100 CNY per second of unmet
+    demand, plus 30 CNY per unit of SOC ended below 0.3 (about 3.6 CNY/kWh, the price of making
+    that energy with the engine), so that a policy cannot look cheap by emptying the battery
+    below DP's window."""
+    return (summary["cost_cny"] + 100.0 * summary["shortfall_s"]
+            + 30.0 * max(0.0, 0.3 - summary["soc_end"]))
 
 
 def _nanmean(a) -> float:

@@ -1,0 +1,1 @@
+"""The paper's experiment end to end: runs, tables, figures and the report."""

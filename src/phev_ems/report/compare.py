@@ -1,0 +1,296 @@
+"""``phev-ems compare``: the paper's Section 5 on the built-in DM-i, end to end.
+
+Trains PDQN-TD3 (every seed) unless a trained run is given, runs DP, CD-CS and PDQN-TD3 on
+3xWLTC, 5xNEDC and 3xCLTC from SOC0 0.8 and 0.3 (no retraining for NEDC and CLTC), and writes
+summary.json, tables.md, report.md and the figures into the output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..cycles import load_cycle
+from ..dp import DPConfig, solve_dp
+from ..dp_study import dp_study, format_study
+from ..simulation import simulate
+from ..vehicle import Vehicle, load_vehicle
+from . import figures, paper
+
+EXPERIMENTS = (("wltc", 3), ("nedc", 5), ("cltc", 3))
+SOC0S = (0.8, 0.3)
+
+
+@dataclass(frozen=True)
+class CompareConfig:
+    out: str = "results"
+    policy: str | None = None
+    """A trained run folder (with seed_*/policy.npz) or one policy file; None: train."""
+    seeds: tuple = (0, 1, 2, 3, 4)
+    steps: int = 170_000
+    quick: bool = False
+    """Tiny budgets (short training, coarse DP): the same pipeline, for tests."""
+    progress: bool = True
+
+
+def _say(msg: str, cfg: CompareConfig):
+    if cfg.progress:
+        print(msg, flush=True)
+
+
+def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict):
+    """{seed: PolicyStrategy} and the training run folder (None for a single policy file)."""
+    from ..rl.pdqn_td3 import Config
+    from ..rl.policy import load_policy
+    from ..rl.train import train
+
+    if cfg.policy:
+        p = Path(cfg.policy)
+        seeds = sorted(p.glob("seed_*/policy.npz")) if p.is_dir() else []
+        if seeds:
+            return {int(s.parent.name.split("_")[1]): load_policy(s) for s in seeds}, p
+        return {0: load_policy(p)}, None
+    run = Path(cfg.out) / "training"
+    tcfg = replace(Config(), total_steps=cfg.steps)
+    if cfg.quick:
+        tcfg = replace(tcfg, total_steps=2 * 1180, chunk_steps=1180, cycle="nedc", repeat=1,
+                       learning_starts=256, buffer_size=10_000, epsilon_decay_steps=1000)
+    _say(f"training {tcfg.algo}: {len(cfg.seeds)} seeds x {tcfg.total_steps} steps on "
+         f"{tcfg.repeat}x{tcfg.cycle}", cfg)
+    t0 = time.perf_counter()
+    train(tcfg, cfg.seeds, run, veh=veh, progress=cfg.progress)
+    timings["training_s"] = time.perf_counter() - t0
+    return {s: load_policy(run / f"seed_{s}" / "policy.npz") for s in cfg.seeds}, run
+
+
+def run_compare(cfg: CompareConfig) -> dict:
+    """Run everything and write the outputs; returns the summary dictionary."""
+    t_start = time.perf_counter()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    veh = load_vehicle()
+    timings: dict = {}
+    policies, run_dir = _policies(cfg, veh, timings)
+    dp_cfg = DPConfig(soc_points=31, torque_points=31) if cfg.quick else DPConfig()
+    experiments = EXPERIMENTS[:1] + ((("nedc", 1),) if cfg.quick else EXPERIMENTS[1:])
+    summary: dict = {}
+    trajs: dict = {}
+    dp_times = []
+    for name, rep in experiments:
+        cyc = load_cycle(name, 1 if cfg.quick and name == "wltc" else rep)
+        label = cyc.label
+        summary[label] = {}
+        for soc0 in SOC0S:
+            _say(f"{label} SOC0 {soc0}: DP, CD-CS, PDQN-TD3 x {len(policies)}", cfg)
+            t0 = time.perf_counter()
+            dp = solve_dp(veh, cyc, soc0, config=dp_cfg).result
+            dp_times.append(time.perf_counter() - t0)
+            cd = simulate(veh, cyc, "cdcs", soc0)
+            row = {"dp": dp.summary, "cdcs": cd.summary, "pdqn-td3": {}}
+            for seed, pol in policies.items():
+                row["pdqn-td3"][str(seed)] = simulate(veh, cyc, pol, soc0).summary
+            summary[label][str(soc0)] = row
+            if name == "wltc":
+                best_seed = min(row["pdqn-td3"], key=lambda s: row["pdqn-td3"][s]["cost_cny"])
+                trajs[soc0] = {"dp": dp.trajectory, "pdqn-td3": simulate(
+                    veh, cyc, policies[int(best_seed)], soc0).trajectory, "cdcs": cd.trajectory}
+    timings["dp_solve_s_mean"] = float(np.mean(dp_times))
+    wl_cycle = load_cycle("wltc", 1 if cfg.quick else 3)
+    pol0 = next(iter(policies.values()))
+    timings["simulate_s_mean"] = min(simulate(veh, wl_cycle, pol0, 0.8).summary["wall_s"]
+                                     for _ in range(3))
+
+    _say("DP grid study", cfg)
+    study_cycle = load_cycle("wltc", 1 if cfg.quick else 3)
+    grids = ((31, 61), (31,)) if cfg.quick else ((61, 121, 241), (61, 121))
+    t0 = time.perf_counter()
+    study = dp_study(veh, study_cycle, 0.8, grids[0], grids[1], progress=False)
+    timings["dp_study_s"] = time.perf_counter() - t0
+
+    _say("figures", cfg)
+    fig = {}
+    wl = next(iter(summary))
+    for soc0 in SOC0S:
+        fig[f"soc_{soc0}"] = figures.soc_figure(
+            trajs[soc0], f"SOC on {wl} from SOC0 {soc0}", out / f"soc_{wl}_{soc0}.png").name
+        fig[f"engine_{soc0}"] = figures.engine_points_figure(
+            veh, trajs[soc0], f"Engine working points, {wl}, SOC0 {soc0}",
+            out / f"engine_points_{wl}_{soc0}.png").name
+        fig[f"motor_{soc0}"] = figures.motor_points_figure(
+            veh, trajs[soc0], f"Drive-motor working points, {wl}, SOC0 {soc0}",
+            out / f"motor_points_{wl}_{soc0}.png").name
+    cyc_objs = [load_cycle(n, 1 if cfg.quick and n == "wltc" else r) for n, r in experiments]
+    fig["cycles"] = figures.cycles_figure(cyc_objs, out / "cycles.png").name
+    curves = []
+    if run_dir is not None:
+        from ..rl.curves import read_metrics
+
+        curves = [read_metrics(m) for m in sorted(Path(run_dir).glob("seed_*/metrics.csv"))]
+    fig["return"] = figures.return_figure(curves, out / "training_return.png").name
+
+    timings["total_s"] = time.perf_counter() - t_start
+    meta = dict(
+        quick=cfg.quick, version=__version__, vehicle=veh.name, seeds=sorted(policies),
+        steps=cfg.steps if not cfg.policy else None, policy=cfg.policy,
+        dp=asdict(dp_cfg), python=platform.python_version(), machine=platform.machine(),
+        timings=timings,
+    )
+    doc = dict(meta=meta, runs=summary, dp_study=study)
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    tmp.replace(out / "summary.json")
+    tables = make_tables(summary, study, timings, cfg)
+    (out / "tables.md").write_text(tables + "\n")
+    (out / "report.md").write_text(make_report(meta, tables, fig, summary, cfg) + "\n")
+    _say(tables, cfg)
+    _say(f"wrote {out}/summary.json, tables.md, report.md and {len(fig)} figures "
+         f"in {timings['total_s']:.0f} s", cfg)
+    return doc
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def _stats(row: dict, key: str):
+    vals = np.array([s[key] for s in row["pdqn-td3"].values()], float)
+    return float(vals.mean()), float(vals.std())
+
+
+def _gap(cost: float, dp: float) -> float:
+    return (cost - dp) / dp * 100.0
+
+
+def make_tables(summary: dict, study: list, timings: dict, cfg: CompareConfig) -> str:
+    wl = next(iter(summary))
+    lines = []
+    lines += [f"### Table 3: cost on {wl} (ours beside the paper)", "",
+              "| SOC0 | strategy | cost CNY | fuel L | electricity kWh | SOC end | shortfall s | "
+              "gap to DP % | paper cost CNY | paper fuel L | paper gap % |", "|" + "---|" * 11]
+    for soc0 in SOC0S:
+        row = summary[wl][str(soc0)]
+        dp = row["dp"]["cost_cny"]
+        for name in ("pdqn-td3", "cdcs", "dp"):
+            pc, pf, pg = paper.TABLE3[soc0][name]
+            if name == "pdqn-td3":
+                c, cs = _stats(row, "cost_cny")
+                f, fs = _stats(row, "fuel_l")
+                e, _ = _stats(row, "electricity_kwh")
+                s, _ = _stats(row, "soc_end")
+                sh, _ = _stats(row, "shortfall_s")
+                gaps = [_gap(x["cost_cny"], dp) for x in row[name].values()]
+                cells = (f"{c:.2f} +- {cs:.2f}", f"{f:.3f} +- {fs:.3f}", f"{e:.2f}", f"{s:.3f}",
+                         f"{sh:.0f}", f"{np.mean(gaps):.1f} +- {np.std(gaps):.1f}")
+            else:
+                x = row[name]
+                cells = (f"{x['cost_cny']:.2f}", f"{x['fuel_l']:.3f}",
+                         f"{x['electricity_kwh']:.2f}", f"{x['soc_end']:.3f}",
+                         f"{x['shortfall_s']:.0f}", f"{_gap(x['cost_cny'], dp):.1f}")
+            lines.append(f"| {soc0} | {name} | " + " | ".join(cells)
+                         + f" | {pc:.2f} | {pf:.2f} | {pg:.1f} |")
+    lines += ["", "Costs include the battery energy (eq. 26), so strategies ending at different SOC "
+              "compare fairly, except that DP may not end below 0.3: a run with SOC end below 0.3 "
+              "or a shortfall is not comparable with DP.", ""]
+    lines += ["Improvement of PDQN-TD3 over CD-CS (cost): " + ", ".join(
+        f"SOC0 {s}: {(1 - _stats(summary[wl][str(s)], 'cost_cny')[0] / summary[wl][str(s)]['cdcs']['cost_cny']) * 100:.1f} % "
+        f"(paper {paper.IMPROVEMENT_OVER_CDCS[s]:.1f} %)" for s in SOC0S), ""]
+
+    lines += [f"### Table 4: clutch engagement share on {wl} [% of steps]", "",
+              "| SOC0 | PDQN-TD3 | CD-CS | DP | paper PDQN-TD3 | paper CD-CS | paper DP |",
+              "|" + "---|" * 7]
+    for soc0 in SOC0S:
+        row = summary[wl][str(soc0)]
+        m, s = _stats(row, "clutch_engaged_pct")
+        p = paper.TABLE4[soc0]
+        lines.append(f"| {soc0} | {m:.1f} +- {s:.1f} | {row['cdcs']['clutch_engaged_pct']:.1f} | "
+                     f"{row['dp']['clutch_engaged_pct']:.1f} | {p['pdqn-td3']:.1f} | "
+                     f"{p['cdcs']:.1f} | {p['dp']:.1f} |")
+    lines.append("")
+
+    others = [k for k in summary if k != wl]
+    lines += ["### Table 5: generalization without retraining (cost CNY, gap to DP %)", "",
+              "| cycle | SOC0 | PDQN-TD3 | CD-CS | DP | PDQN gap % | CD-CS gap % | "
+              "paper PDQN / CD-CS / DP |", "|" + "---|" * 8]
+    for label in others:
+        for soc0 in SOC0S:
+            row = summary[label][str(soc0)]
+            dp = row["dp"]["cost_cny"]
+            m, s = _stats(row, "cost_cny")
+            p = paper.TABLE5.get(label, {}).get(soc0)
+            ptxt = f"{p['pdqn-td3']:.2f} / {p['cdcs']:.2f} / {p['dp']:.2f}" if p else "n/a"
+            lines.append(f"| {label} | {soc0} | {m:.2f} +- {s:.2f} | {row['cdcs']['cost_cny']:.2f} | "
+                         f"{dp:.2f} | {_gap(m, dp):.1f} | {_gap(row['cdcs']['cost_cny'], dp):.1f} | "
+                         f"{ptxt} |")
+    lines.append("")
+
+    lines += ["### Compute cost (this machine)", "", "| step | wall time |", "|---|---|"]
+    if "training_s" in timings:
+        lines.append(f"| PDQN-TD3 training, all seeds | {timings['training_s']:.0f} s |")
+    lines.append(f"| DP solve (backward + forward + replay), mean per run | "
+                 f"{timings['dp_solve_s_mean']:.2f} s |")
+    lines.append(f"| PDQN-TD3 / CD-CS simulation of a whole cycle, mean | "
+                 f"{timings['simulate_s_mean'] * 1000:.1f} ms |")
+    lines += ["", "DP needs the whole future speed trace and a full backward pass before the car "
+              "moves; the trained policy is three small matrix products per second of driving.", ""]
+    lines += ["### DP grid study (convergence evidence)", "", format_study(study)]
+    return "\n".join(lines)
+
+
+def make_report(meta: dict, tables: str, fig: dict, summary: dict, cfg: CompareConfig) -> str:
+    wl = next(iter(summary))
+    head = []
+    if cfg.quick:
+        head.append("**QUICK RUN: tiny training and DP budgets (a pipeline test); the numbers "
+                    "below are not results.**\n")
+    head += [
+        "# phev-ems: energy management of a DM-i PHEV, DP vs PDQN-TD3 vs CD-CS", "",
+        "## What was run", "",
+        f"* phev-ems {meta['version']}, Python {meta['python']} on {meta['machine']}; vehicle: "
+        f"{meta['vehicle']} (docs/model.md).",
+        f"* Cycles: {', '.join(summary)}; SOC0 {', '.join(str(s) for s in SOC0S)}.",
+        f"* PDQN-TD3: seeds {meta['seeds']}, "
+        + (f"{meta['steps']} training steps each on 3xWLTC with SOC0 ~ U(0.3, 0.8)"
+           if meta["policy"] is None else f"trained policies from {meta['policy']}")
+        + "; evaluated deterministically, no retraining on NEDC / CLTC.",
+        f"* DP: {meta['dp']['soc_points']} SOC x {meta['dp']['torque_points']} torque x 2 clutch, "
+        f"terminal constraint {meta['dp']['terminal']}, SOC in [{meta['dp']['soc_low']}, "
+        f"{meta['dp']['soc_high']}].",
+        f"* Total wall time {meta['timings']['total_s']:.0f} s.", "",
+        "## Results", "", tables, "", "## Figures", "",
+        f"![training return]({fig['return']})", "", f"![cycles]({fig['cycles']})", "",
+    ]
+    for s in SOC0S:
+        head += [f"![SOC {s}]({fig[f'soc_{s}']})", "", f"![engine {s}]({fig[f'engine_{s}']})", "",
+                 f"![motor {s}]({fig[f'motor_{s}']})", ""]
+    head += ["## Discussion", ""] + discussion(summary)
+    return "\n".join(head)
+
+
+def discussion(summary: dict) -> list[str]:
+    wl = next(iter(summary))
+    out = []
+    for s in SOC0S:
+        row = summary[wl][str(s)]
+        dp, cd = row["dp"]["cost_cny"], row["cdcs"]["cost_cny"]
+        pq, _ = _stats(row, "cost_cny")
+        order = "DP < PDQN-TD3 < CD-CS" if dp <= pq < cd else (
+            "DP < CD-CS <= PDQN-TD3" if dp <= cd <= pq else "an order other than the paper's")
+        clutch = (row["cdcs"]["clutch_engaged_pct"], _stats(row, "clutch_engaged_pct")[0],
+                  row["dp"]["clutch_engaged_pct"])
+        out.append(
+            f"* {wl}, SOC0 {s}: costs DP {dp:.2f}, PDQN-TD3 {pq:.2f}, CD-CS {cd:.2f} CNY: "
+            f"{order} (paper: DP < PDQN-TD3 < CD-CS). PDQN-TD3 is {_gap(pq, dp):.1f} % above DP "
+            f"(paper {paper.TABLE3[s]['pdqn-td3'][2]} %), CD-CS {_gap(cd, dp):.1f} % "
+            f"(paper {paper.TABLE3[s]['cdcs'][2]} %). Clutch engaged CD-CS {clutch[0]:.1f} %, "
+            f"PDQN-TD3 {clutch[1]:.1f} %, DP {clutch[2]:.1f} % "
+            + ("(CD-CS below both, as in the paper)." if clutch[0] < min(clutch[1:]) else
+               "(not the paper's pattern of CD-CS below both)."))
+    out += ["", "Absolute costs differ from the paper's because its component maps are unpublished: "
+            "ours are public ADVISOR maps scaled to Table 1 (a 43 %-peak engine; docs/model.md), so "
+            "the whole vehicle is more economical. Compare gaps and orderings, not CNY."]
+    return out

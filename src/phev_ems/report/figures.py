@@ -1,0 +1,100 @@
+"""Figures of the comparison (PNG, one file each)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ..plots import draw_engine_map, draw_motor_map  # noqa: E402
+from ..units import KMH_PER_MPS, rad_per_s_to_rpm  # noqa: E402
+
+COLORS = {"dp": "tab:green", "pdqn-td3": "tab:blue", "cdcs": "tab:red"}
+LABELS = {"dp": "DP", "pdqn-td3": "PDQN-TD3", "cdcs": "CD-CS"}
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def soc_figure(trajs: dict, title: str, path: Path) -> Path:
+    """SOC over time, one line per strategy."""
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    for name, t in trajs.items():
+        soc = np.append(t["soc"], t["soc_next"][-1])
+        ax.plot(np.arange(soc.size), soc, color=COLORS.get(name), label=LABELS.get(name, name),
+                lw=1.2)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("SOC [-]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)
+
+
+def engine_points_figure(veh, trajs: dict, title: str, path: Path) -> Path:
+    """Engine working points on the BSFC map with the optimal line, one panel per strategy."""
+    fig, axes = plt.subplots(1, len(trajs), figsize=(6 * len(trajs), 5), squeeze=False)
+    for ax, (name, t) in zip(axes[0], trajs.items()):
+        draw_engine_map(ax, veh)
+        on = t["engine_torque_nm"] > 0
+        cl = t["clutch"] > 0.5
+        sp = rad_per_s_to_rpm(t["engine_speed_rad_per_s"])
+        ax.scatter(sp[on & ~cl], t["engine_torque_nm"][on & ~cl], s=5, c="tab:blue", alpha=0.5,
+                   label="clutch open (series)")
+        ax.scatter(sp[on & cl], t["engine_torque_nm"][on & cl], s=5, c="tab:orange", alpha=0.5,
+                   label="clutch engaged")
+        ax.set_title(f"{LABELS.get(name, name)}: engine on {on.mean() * 100:.0f} % of steps")
+        ax.legend(loc="lower right", fontsize=7)
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def motor_points_figure(veh, trajs: dict, title: str, path: Path) -> Path:
+    """Drive-motor working points on its efficiency map, one panel per strategy."""
+    fig, axes = plt.subplots(1, len(trajs), figsize=(6 * len(trajs), 5), squeeze=False)
+    for ax, (name, t) in zip(axes[0], trajs.items()):
+        draw_motor_map(ax, veh)
+        ax.scatter(rad_per_s_to_rpm(t["motor_speed_rad_per_s"]), t["motor_torque_nm"], s=3,
+                   c=COLORS.get(name, "k"), alpha=0.3)
+        ax.set_title(LABELS.get(name, name))
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def cycles_figure(cycles: list, path: Path) -> Path:
+    """Speed profile of each cycle used."""
+    fig, axes = plt.subplots(len(cycles), 1, figsize=(10, 2.6 * len(cycles)), squeeze=False)
+    for ax, c in zip(axes[:, 0], cycles):
+        ax.plot(c.time_s, c.speed_mps * KMH_PER_MPS, "k-", lw=0.8)
+        ax.set_ylabel("speed [km/h]")
+        ax.set_title(f"{c.label}: {c.duration_s:.0f} s, {c.distance_m / 1000:.2f} km")
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("time [s]")
+    return _save(fig, path)
+
+
+def return_figure(curves: list[dict], path: Path) -> Path:
+    """Training episode return against steps: mean and min-max band over seeds."""
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    if curves:
+        n = min(len(c["global_step"]) for c in curves)
+        steps = curves[0]["global_step"][:n]
+        y = np.stack([c["charts/episode_return"][:n] for c in curves])
+        ax.plot(steps, np.nanmean(y, axis=0), color="tab:blue",
+                label=f"mean of {len(curves)} seeds")
+        ax.fill_between(steps, np.nanmin(y, axis=0), np.nanmax(y, axis=0), color="tab:blue",
+                        alpha=0.2, label="min-max over seeds")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("episode return (reward sum) [-]")
+    ax.set_title("PDQN-TD3 training return")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)
