@@ -173,3 +173,21 @@ def test_bad_policy_file(tmp_path):
         load_policy(bad)
     with pytest.raises(phev_ems.InputError):
         load_policy(tmp_path / "missing.npz")
+
+
+def test_short_training_learns(veh, tmp_path):
+    """A real learning check: ~10k steps on NEDC cut the deterministic evaluation score (cost plus
+    unmet demand and SOC-below-window penalties) clearly below the untrained policy's."""
+    from phev_ems.rl.train import evaluate, policy_of, selection_score
+
+    cfg = replace(A.Config(), cycle="nedc", repeat=1, total_steps=8 * 1180, chunk_steps=1180,
+                  learning_starts=512, buffer_size=20_000, epsilon_decay_steps=4000, seed=1)
+    cyc = phev_ems.load_cycle("nedc")
+    params = E.make_env_params(veh, cyc, (0.3, 0.8), cfg.reward_scale)
+    untrained = evaluate(veh, policy_of(cfg, A.init_train_state(cfg, params)), cyc)
+    before = np.mean([selection_score(untrained[s]) for s in (0.8, 0.3)])
+    train_seed(cfg, veh, tmp_path / "run", progress=False)
+    trained = evaluate(veh, load_policy(tmp_path / "run" / "best_policy.npz"), cyc)
+    after = np.mean([selection_score(trained[s]) for s in (0.8, 0.3)])
+    assert after < 0.8 * before, (before, after)
+    assert all(trained[s]["shortfall_s"] == 0 for s in (0.8, 0.3))

@@ -24,6 +24,9 @@ from ..vehicle import Vehicle, load_vehicle
 from . import figures, paper
 
 EXPERIMENTS = (("wltc", 3), ("nedc", 5), ("cltc", 3))
+POLICY_FILE = "best_policy.npz"
+"""Each seed's checkpoint with the best selection score on the training cycle (3xWLTC at SOC0
+0.8 and 0.3, see rl.train.selection_score); the final policies are in seed_*/policy.npz."""
 SOC0S = (0.8, 0.3)
 
 
@@ -52,7 +55,7 @@ def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict):
 
     if cfg.policy:
         p = Path(cfg.policy)
-        seeds = sorted(p.glob("seed_*/policy.npz")) if p.is_dir() else []
+        seeds = sorted(p.glob(f"seed_*/{POLICY_FILE}")) if p.is_dir() else []
         if seeds:
             return {int(s.parent.name.split("_")[1]): load_policy(s) for s in seeds}, p
         return {0: load_policy(p)}, None
@@ -66,7 +69,7 @@ def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict):
     t0 = time.perf_counter()
     train(tcfg, cfg.seeds, run, veh=veh, progress=cfg.progress)
     timings["training_s"] = time.perf_counter() - t0
-    return {s: load_policy(run / f"seed_{s}" / "policy.npz") for s in cfg.seeds}, run
+    return {s: load_policy(run / f"seed_{s}" / POLICY_FILE) for s in cfg.seeds}, run
 
 
 def run_compare(cfg: CompareConfig) -> dict:
@@ -256,7 +259,9 @@ def make_report(meta: dict, tables: str, fig: dict, summary: dict, cfg: CompareC
         f"* PDQN-TD3: seeds {meta['seeds']}, "
         + (f"{meta['steps']} training steps each on 3xWLTC with SOC0 ~ U(0.3, 0.8)"
            if meta["policy"] is None else f"trained policies from {meta['policy']}")
-        + "; evaluated deterministically, no retraining on NEDC / CLTC.",
+        + "; per seed the checkpoint with the best deterministic evaluation on the training "
+        "cycle (3xWLTC at SOC0 0.8 and 0.3; so the 3xWLTC rows are evaluated on the cycle the "
+        "checkpoint was selected on), evaluated deterministically, no retraining on NEDC / CLTC.",
         f"* DP: {meta['dp']['soc_points']} SOC x {meta['dp']['torque_points']} torque x 2 clutch, "
         f"terminal constraint {meta['dp']['terminal']}, SOC in [{meta['dp']['soc_low']}, "
         f"{meta['dp']['soc_high']}].",

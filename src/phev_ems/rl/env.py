@@ -71,7 +71,7 @@ class EnvState(NamedTuple):
 
 
 def make_env_params(vehicle: Vehicle, cycle: DriveCycle, soc0_range=(0.3, 0.8),
-                    reward_scale: float = 100.0) -> EnvParams:
+                    reward_scale: float = 10.0) -> EnvParams:
     """Environment on ``cycle``; each episode starts at SOC0 ~ U(soc0_range) unless given."""
     lo, hi = (check_soc0(s) for s in soc0_range)
     if lo > hi:
@@ -224,7 +224,7 @@ class DMiEnv(gym.Env):
 
     ## Arguments
     ``cycle="wltc"``, ``repeat=3``, ``soc0=None`` (fixed SOC0) or ``soc0_range=(0.3, 0.8)``,
-    ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=100``.
+    ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=10``.
 
     ## Version History
     v0: initial version.
@@ -233,7 +233,7 @@ class DMiEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, cycle="wltc", repeat=3, soc0=None, soc0_range=(0.3, 0.8), vehicle=None,
-                 reward_scale=100.0):
+                 reward_scale=10.0):
         from ..cycles import load_cycle
         from ..vehicle import load_vehicle
 

@@ -47,8 +47,9 @@ class Config:
     """Lower end of the SOC0 randomization U(soc0_low, soc0_high) (paper Section 5.1)."""
     soc0_high: float = 0.8
     """Upper end of the SOC0 randomization."""
-    gamma: float = 0.99
-    """Discount factor (Table 2)."""
+    gamma: float = 0.995
+    """Discount factor (Table 2: 0.99; 0.995 learned a cheaper and steadier final policy here,
+    see docs/pdqn_td3.md)."""
     tau: float = 0.001
     """Soft target update rate (Table 2)."""
     actor_lr: float = 1e-4
@@ -69,15 +70,16 @@ class Config:
     """c, the clip of the smoothing noise (TD3's default)."""
     policy_delay: int = 2
     """d, critic updates per actor and target update (TD3's default)."""
-    exploration_noise: float = 0.02
-    """Standard deviation of the Gaussian noise on the parameters while acting (paper)."""
+    exploration_noise: float = 0.1
+    """Standard deviation of the Gaussian noise on the parameters while acting (paper: 0.02,
+    which explored too little here; see docs/pdqn_td3.md)."""
     epsilon_start: float = 1.0
     """Initial epsilon of the epsilon-greedy choice of the discrete action (paper)."""
     epsilon_end: float = 0.02
     """Final epsilon, reached linearly after epsilon_decay_steps."""
     epsilon_decay_steps: int = 60_000
     """Steps of the linear epsilon decay (not in the paper)."""
-    reward_scale: float = 100.0
+    reward_scale: float = 10.0
     """Reward multiplier (CNY per step are ~1e-3; not in the paper)."""
     chunk_steps: int = 5400
     """Environment steps per compiled chunk; checkpoints, evaluation and progress per chunk."""

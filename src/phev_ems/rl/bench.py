@@ -1,0 +1,27 @@
+"""Training-throughput benchmark rows for benchmarks/bench.py."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+
+from ..cycles import load_cycle
+from . import env as E
+from .pdqn_td3 import Config, init_train_state, train_chunk_jit
+
+
+def rl_rows(veh, quick: bool = False):
+    """Environment steps per second with one gradient update per step (after compile)."""
+    cfg = Config()
+    params = E.make_env_params(veh, load_cycle("wltc", 3), (0.3, 0.8), cfg.reward_scale)
+    ts = init_train_state(cfg, params)
+    ts, _ = train_chunk_jit(cfg, params, ts, cfg.chunk_steps)  # compile + fill the buffer
+    jax.block_until_ready(ts)
+    best = 0.0
+    for _ in range(1 if quick else 3):
+        t = time.perf_counter()
+        ts, m = train_chunk_jit(cfg, params, ts, cfg.chunk_steps)
+        jax.block_until_ready(m)
+        best = max(best, cfg.chunk_steps / (time.perf_counter() - t))
+    return [("rl_train_env_steps_per_s", best, "1/s", ">= 2500", best >= 2500)]
