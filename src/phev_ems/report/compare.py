@@ -72,6 +72,12 @@ def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict):
     return {s: load_policy(run / f"seed_{s}" / POLICY_FILE) for s in cfg.seeds}, run
 
 
+def comparable(summary: dict, soc_low: float = 0.3) -> bool:
+    """Whether a run solved DP's problem: demand met and SOC kept in DP's window (5e-4 of slack
+    for the first idle seconds of a run started at the bound)."""
+    return summary["shortfall_s"] == 0 and summary["soc_min"] >= soc_low - 5e-4
+
+
 def run_compare(cfg: CompareConfig) -> dict:
     """Run everything and write the outputs; returns the summary dictionary."""
     t_start = time.perf_counter()
@@ -98,6 +104,8 @@ def run_compare(cfg: CompareConfig) -> dict:
             row = {"dp": dp.summary, "cdcs": cd.summary, "pdqn-td3": {}}
             for seed, pol in policies.items():
                 row["pdqn-td3"][str(seed)] = simulate(veh, cyc, pol, soc0).summary
+            for x in [cd.summary, *row["pdqn-td3"].values()]:
+                x["comparable_with_dp"] = comparable(x, dp_cfg.soc_low)
             summary[label][str(soc0)] = row
             if name == "wltc":
                 best_seed = min(row["pdqn-td3"], key=lambda s: row["pdqn-td3"][s]["cost_cny"])
@@ -196,9 +204,13 @@ def make_tables(summary: dict, study: list, timings: dict, cfg: CompareConfig) -
                          f"{x['shortfall_s']:.0f}", f"{_gap(x['cost_cny'], dp):.1f}")
             lines.append(f"| {soc0} | {name} | " + " | ".join(cells)
                          + f" | {pc:.2f} | {pf:.2f} | {pg:.1f} |")
+    n_out = sum(not x["comparable_with_dp"] for lab in summary for s in summary[lab].values()
+                for x in [s["cdcs"], *s["pdqn-td3"].values()])
     lines += ["", "Costs include the battery energy (eq. 26), so strategies ending at different SOC "
-              "compare fairly, except that DP may not end below 0.3: a run with SOC end below 0.3 "
-              "or a shortfall is not comparable with DP.", ""]
+              "compare fairly, except that DP keeps SOC in [0.3, 0.9]: a run that goes below "
+              "0.3 or misses demand solves an easier problem and is not comparable with DP "
+              f"({n_out} such runs in this comparison; `comparable_with_dp` in summary.json).",
+              ""]
     lines += ["Improvement of PDQN-TD3 over CD-CS (cost): " + ", ".join(
         f"SOC0 {s}: {(1 - _stats(summary[wl][str(s)], 'cost_cny')[0] / summary[wl][str(s)]['cdcs']['cost_cny']) * 100:.1f} % "
         f"(paper {paper.IMPROVEMENT_OVER_CDCS[s]:.1f} %)" for s in SOC0S), ""]

@@ -79,6 +79,9 @@ class Config:
     """Final epsilon, reached linearly after epsilon_decay_steps."""
     epsilon_decay_steps: int = 60_000
     """Steps of the linear epsilon decay (not in the paper)."""
+    lr_final_fraction: float = 1.0
+    """Both learning rates decay linearly to this fraction of their start over the run
+    (1.0: constant, as in the paper)."""
     reward_scale: float = 10.0
     """Reward multiplier (CNY per step are ~1e-3; not in the paper)."""
     chunk_steps: int = 5400
@@ -167,7 +170,14 @@ class Agent(NamedTuple):
 
 
 def optimizers(cfg: Config):
-    return optax.adam(cfg.actor_lr), optax.adam(cfg.critic_lr)
+    """Adam for actor and critics, with the optional linear learning-rate decay."""
+    def lr(base, updates):
+        if cfg.lr_final_fraction == 1.0:
+            return base
+        return optax.linear_schedule(base, base * cfg.lr_final_fraction, max(updates, 1))
+
+    n = max(cfg.total_steps - cfg.learning_starts, 1)
+    return (optax.adam(lr(cfg.actor_lr, n // cfg.delay)), optax.adam(lr(cfg.critic_lr, n)))
 
 
 def init_agent(cfg: Config, key) -> Agent:
