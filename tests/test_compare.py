@@ -52,7 +52,8 @@ def test_summary_json_has_every_key(quick_run):
                 assert isinstance(s["comparable_with_dp"], bool)
                 if s["comparable_with_dp"]:
                     assert row["dp"]["cost_cny"] <= s["cost_cny"] + 1e-6, (label, soc0, s)
-            assert row["cdcs"]["comparable_with_dp"] or float(soc0) == 0.8
+            # CD-CS dips a little below 0.3 (its hysteresis), and DP still beats it.
+            assert row["dp"]["cost_cny"] <= row["cdcs"]["cost_cny"]
     assert doc["meta"]["quick"] is True
     assert doc["dp_study"] and "cost_cny" in doc["dp_study"][0]
 

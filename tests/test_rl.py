@@ -107,7 +107,7 @@ def test_td_target_clipped_double_q_and_actor_loss_by_hand():
     h2 = max(0.5 * (s_next + x_next.sum()), 0)  # critic 2 hidden
     q1 = np.array([h1, 2 * h1 + 0.5])
     q2 = np.array([h2, 2 * h2 + 0.5])
-    y = -1.5 + 0.99 * np.max(np.minimum(q1, q2))
+    y = -1.5 + cfg.gamma * np.max(np.minimum(q1, q2))
     assert_allclose(float(A.td_target(cfg, ag, batch, jax.random.PRNGKey(0))[0]), y, rtol=1e-5)
     # Done masks the bootstrap.
     b_done = batch._replace(done=jnp.array([1.0]))

@@ -316,7 +316,7 @@ def _build_engine(c: dict, read_csv) -> Engine:
         fuel_g_s = gt * gs / (e * c["fuel_lhv_j_per_kg"]) * 1000.0
     # Torque -> 0 with efficiency linear in torque gives a finite (idle-like) fuel rate: use the
     # first positive column there. Torque 0 itself is "engine off" in the step (no fuel).
-    fuel_g_s[:, 0] = fuel_g_s[:, 1] * (1.0 - 0.5 * (gt[:, 1] > 0))
+    fuel_g_s[:, 0] = fuel_g_s[:, 1]
     fuel_t = Table2D(eff_t.x0, eff_t.dx, eff_t.y0, eff_t.dy, jnp.asarray(fuel_g_s, jnp.float32))
 
     wot_speed = np.concatenate([[0.0], wot["speed_rpm"] * speed_scale]) * w

@@ -122,12 +122,14 @@ def mechanics(veh: Vehicle, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
     t_env = jnp.where(m_speed <= mot.max_speed_rad_per_s, mot.max_torque_curve_nm(m_speed), 0.0)
     # Generating torque: the envelope, and no more than the battery can take at its charge-current
     # limit (at nominal voltage, a conservative power: the terminal voltage is higher when
-    # charging); the mechanical brake takes the rest. Efficiency taken at the envelope point.
+    # charging); the mechanical brake takes the rest.
     b = veh.battery
     p_room = jnp.maximum(b.max_charge_current_a * b.nominal_voltage_v + b.aux_power_w - gen_power,
                          0.0)
-    eta_env = mot.efficiency(m_speed, -t_env)
-    t_batt = p_room / (jnp.maximum(m_speed, 1e-3) * eta_env)
+    w_m = jnp.maximum(m_speed, 1e-3)
+    t_batt = p_room / (w_m * mot.efficiency(m_speed, -t_env))
+    # One refinement with the efficiency at the capped torque (it is higher than at the envelope).
+    t_batt = p_room / (w_m * mot.efficiency(m_speed, -jnp.minimum(t_env, t_batt)))
     t_gen_env = jnp.where(regen_ok, jnp.minimum(t_env, t_batt), 0.0)
     drive = t_mb > 0
     t_m_drive = jnp.minimum(t_mb / (tr.motor_to_wheel_ratio * tr.efficiency), t_env)

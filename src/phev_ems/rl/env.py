@@ -39,6 +39,9 @@ P_MAX = 0.1
 below SOC_l (sign corrected), 0 between [CNY]."""
 P_INFEASIBLE = 0.05
 """Penalty of an infeasible action, the paper's p_omega_e, applied once per step [CNY]."""
+P_SHORTFALL = 0.5
+"""Extra penalty of a step whose demand is not met (battery empty or beyond its limits, motor
+beyond its envelope) [CNY]: the car must follow the cycle, about 100x a step's fuel cost."""
 
 
 @jax.tree_util.register_dataclass
@@ -167,7 +170,9 @@ def step(p: EnvParams, s: EnvState, k, x):
     out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s)
     soc_next = out.batt.soc_next
     infeasible = projected | ~out.feasible
-    penalty = jnp.where(infeasible, P_INFEASIBLE, 0.0) + soc_penalty(soc_next)
+    unmet = (out.mech.shortfall_nm > 1e-3) | (out.batt.shortfall_w > 1.0)
+    penalty = (jnp.where(infeasible, P_INFEASIBLE, 0.0) + jnp.where(unmet, P_SHORTFALL, 0.0)
+               + soc_penalty(soc_next))
     reward = -(out.cost_cny - p.baseline_cost_cny[t] + penalty) * p.reward_scale
     t_next = t + 1
     done = t_next >= p.n_steps
@@ -213,8 +218,9 @@ class DMiEnv(gym.Env):
     ``-(r_c - b_t + p_omega_e + p_soc) * reward_scale``: r_c the step cost in CNY (fuel
     7.6 CNY/L plus battery energy at 1.0 CNY/kWh over eta_b eta_chr), b_t the cost of the same
     step in EV mode (a cycle-only baseline that leaves the optimal policy unchanged),
-    p_omega_e = 0.05 CNY on an infeasible step, p_soc = 0.1 (SOC - 0.9)/0.9 above 0.9 and
-    0.1 (0.3 - SOC)/0.3 below 0.3. ``info["cost_cny"]`` is r_c.
+    p_omega_e = 0.05 CNY on an infeasible step (plus 0.5 CNY when the demand is not met),
+    p_soc = 0.1 (SOC - 0.9)/0.9 above 0.9 and 0.1 (0.3 - SOC)/0.3 below 0.3.
+    ``info["cost_cny"]`` is r_c.
 
     ## Starting State
     Step 0 of the cycle, SOC0 drawn uniformly from ``soc0_range`` (or fixed by ``soc0``).
