@@ -11,7 +11,6 @@ import pytest
 from numpy.testing import assert_allclose
 
 import phev_ems
-from phev_ems.cycles import cycle_from_arrays
 from phev_ems.rl import env as E
 from phev_ems.rl import pdqn_td3 as A
 from phev_ems.rl.policy import load_policy, save_policy

@@ -190,11 +190,6 @@ def _terminal_fn(lo, hi):
     return term
 
 
-@jax.jit
-def _min_over_controls(q):
-    return jnp.min(q, axis=-1)
-
-
 def _backward_chunk(veh, quadratic, grid, p_on, c_on, p_off, c_off, v_next, dt_s, window):
     """Backward recursion over a chunk of steps (arrays of shape (C, U)), from its last step."""
     soc0, dsoc = grid[0], (grid[-1] - grid[0]) / (grid.shape[0] - 1)
@@ -268,7 +263,7 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     # Last step: exact terminal constraint at the continuous next SOC.
     term = _terminal_fn(term_lo, term_hi)
     last = [t[n - 1] for t in tables]
-    v_last = _min_over_controls(_q_values_last(vehicle, grid, last, dt, window, term_lo, term_hi))
+    v_last = _last_step_values_jit(vehicle, grid, *last, dt, window, term_lo, term_hi)
     v_terminal = term(grid)
 
     # Steps n-2 .. 0 in chunks of CHUNK steps; the first chunk is padded at its start with
@@ -317,15 +312,13 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     return DPSolution(grid_np, value_np, torque[u], clutch[u], dp_cost, res, t_back, t_fwd)
 
 
-def _q_values_last(veh, grid, last, dt, window, lo, hi):
-    return _q_last_jit(veh, grid, *last, dt, window, lo, hi)
+def _last_step_values(veh, grid, p_on, c_on, p_off, c_off, dt, window, lo, hi):
+    """Cost-to-go at the last step: the exact terminal constraint on the continuous next SOC."""
+    q = _q_values(veh, grid, p_on, c_on, p_off, c_off, dt, window, _terminal_fn(lo, hi))
+    return jnp.min(q, axis=-1)
 
 
-def _q_last(veh, grid, p_on, c_on, p_off, c_off, dt, window, lo, hi):
-    return _q_values(veh, grid, p_on, c_on, p_off, c_off, dt, window, _terminal_fn(lo, hi))
-
-
-_q_last_jit = jax.jit(_q_last, static_argnums=0)
+_last_step_values_jit = jax.jit(_last_step_values, static_argnums=0)
 
 
 def _progress(total: int, enabled: bool, cfg: DPConfig):

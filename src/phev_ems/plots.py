@@ -61,6 +61,19 @@ def draw_motor_map(ax, veh: Vehicle):
     ax.set_ylabel("motor torque [N m]")
 
 
+def scatter_engine_points(ax, traj, size=6):
+    """Engine working points of a trajectory, clutch open and engaged in two colours; returns the
+    engine-on mask."""
+    on = traj["engine_torque_nm"] > 0
+    cl = traj["clutch"] > 0.5
+    sp = rad_per_s_to_rpm(traj["engine_speed_rad_per_s"])
+    for mask, color, label in ((on & ~cl, "tab:blue", "clutch open (series)"),
+                               (on & cl, "tab:orange", "clutch engaged")):
+        ax.scatter(sp[mask], traj["engine_torque_nm"][mask], s=size, c=color, alpha=0.5,
+                   label=label)
+    return on
+
+
 def plot_speed_soc(ax_v, ax_s, traj, label=None):
     t = traj["time_s"]
     if ax_v is not None:
@@ -87,13 +100,7 @@ def plot_result(result, out_dir: str | Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(8, 6))
     draw_engine_map(ax, veh)
-    on = traj["engine_torque_nm"] > 0
-    cl = traj["clutch"] > 0.5
-    sp = rad_per_s_to_rpm(traj["engine_speed_rad_per_s"])
-    ax.scatter(sp[on & ~cl], traj["engine_torque_nm"][on & ~cl], s=6, c="tab:blue", alpha=0.5,
-               label="series (clutch open)")
-    ax.scatter(sp[on & cl], traj["engine_torque_nm"][on & cl], s=6, c="tab:orange", alpha=0.5,
-               label="clutch engaged")
+    scatter_engine_points(ax, traj)
     ax.set_title(f"Engine working points, BSFC [g/kWh]: {title}")
     ax.legend(loc="lower right", fontsize=8)
     paths.append(_save(fig, out / "engine_points.png"))

@@ -389,7 +389,7 @@ def _bilinear_np1(table: Table1D, x):
     return np.asarray(table(np.asarray(x, np.float32)), float)
 
 
-def _machine(c: dict, read_csv, speed_scale: float, torque_scale: float, eff_rows, eff_cols,
+def _machine(c: dict, speed_scale: float, torque_scale: float, eff_rows, eff_cols,
              eff_vals, env_speed, env_torque, signed: bool) -> ElectricMachine:
     w = RAD_PER_S_PER_RPM
     xs, ys, z = _grid(eff_rows, eff_cols, eff_vals)
@@ -410,7 +410,7 @@ def _build_motor(c: dict, read_csv) -> ElectricMachine:
     src_power = np.max(env["max_torque_nm"] * env["speed_rpm"] * RAD_PER_S_PER_RPM)
     # Scale speed so that the scaled constant-power region gives the rated power.
     speed_scale = c["max_power_w"] / (src_power * torque_scale)
-    return _machine(c, read_csv, speed_scale, torque_scale, m["speed_rpm"], m["torque_nm"],
+    return _machine(c, speed_scale, torque_scale, m["speed_rpm"], m["torque_nm"],
                     m["eff_with_inverter"], env["speed_rpm"], env["max_torque_nm"], signed=True)
 
 
@@ -421,7 +421,7 @@ def _build_generator(c: dict, read_csv) -> ElectricMachine:
     ekeep = env["speed_rpm"] >= 0
     speed_scale = c["max_speed_rpm"] / env["speed_rpm"].max()
     torque_scale = c["max_torque_nm"] / env["max_torque_nm"].max()
-    return _machine(c, read_csv, speed_scale, torque_scale, m["speed_rpm"][keep],
+    return _machine(c, speed_scale, torque_scale, m["speed_rpm"][keep],
                     m["torque_nm"][keep], m["eff_with_inverter"][keep], env["speed_rpm"][ekeep],
                     env["max_torque_nm"][ekeep], signed=False)
 

@@ -257,7 +257,6 @@ def make_tables(summary: dict, study: list, timings: dict, cfg: CompareConfig) -
 
 
 def make_report(meta: dict, tables: str, fig: dict, summary: dict, cfg: CompareConfig) -> str:
-    wl = next(iter(summary))
     head = []
     if cfg.quick:
         head.append("**QUICK RUN: tiny training and DP budgets (a pipeline test); the numbers "

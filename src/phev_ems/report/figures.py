@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ..plots import draw_engine_map, draw_motor_map  # noqa: E402
+from ..plots import draw_engine_map, draw_motor_map, scatter_engine_points  # noqa: E402
 from ..units import KMH_PER_MPS, rad_per_s_to_rpm  # noqa: E402
 
 COLORS = {"dp": "tab:green", "pdqn-td3": "tab:blue", "cdcs": "tab:red"}
@@ -44,13 +44,7 @@ def engine_points_figure(veh, trajs: dict, title: str, path: Path) -> Path:
     fig, axes = plt.subplots(1, len(trajs), figsize=(6 * len(trajs), 5), squeeze=False)
     for ax, (name, t) in zip(axes[0], trajs.items()):
         draw_engine_map(ax, veh)
-        on = t["engine_torque_nm"] > 0
-        cl = t["clutch"] > 0.5
-        sp = rad_per_s_to_rpm(t["engine_speed_rad_per_s"])
-        ax.scatter(sp[on & ~cl], t["engine_torque_nm"][on & ~cl], s=5, c="tab:blue", alpha=0.5,
-                   label="clutch open (series)")
-        ax.scatter(sp[on & cl], t["engine_torque_nm"][on & cl], s=5, c="tab:orange", alpha=0.5,
-                   label="clutch engaged")
+        on = scatter_engine_points(ax, t, size=5)
         ax.set_title(f"{LABELS.get(name, name)}: engine on {on.mean() * 100:.0f} % of steps")
         ax.legend(loc="lower right", fontsize=7)
     fig.suptitle(title)

@@ -16,6 +16,12 @@ def get_strategy(name_or_strategy) -> Strategy:
     if isinstance(name_or_strategy, Strategy):
         return name_or_strategy
     key = str(name_or_strategy).strip().lower()
+    if key == "dp":
+        raise InputError("'dp' is not a causal strategy: solve it with phev_ems.solve_dp(vehicle, "
+                         "cycle, soc0) (CLI: phev-ems simulate --strategy dp)")
+    if key in ("pdqn-td3", "pdqn", "mp-dqn"):
+        raise InputError(f"'{key}' needs a trained policy: phev_ems.rl.policy.load_policy(PATH) "
+                         f"(CLI: phev-ems simulate --strategy {key} --policy PATH)")
     if key not in _REGISTRY:
         raise InputError(
             f"unknown strategy '{name_or_strategy}' (available: {', '.join(available())})")
