@@ -129,7 +129,7 @@ def test_wheel_torque_and_power_balance(jstep, soc, w, td, te, kc):
 @PROPS
 @given(soc=batch(0.25, 0.85), w=batch(0.0, 200.0), td=batch(-6000.0, 0.0),
        te=batch(0.0, 150.0), kc=clutches)
-def test_regeneration_within_motor_envelope(jstep, ref, soc, w, td, te, kc):
+def test_regeneration_within_motor_envelope(jstep, ref, veh, soc, w, td, te, kc):
     d = as_dict(jstep(soc, w, td, te, kc))
     tm, wm = d["motor_torque_nm"], d["motor_speed_rad_per_s"]
     env = ref.motor_envelope_nm(wm)
@@ -140,10 +140,15 @@ def test_regeneration_within_motor_envelope(jstep, ref, soc, w, td, te, kc):
     need = -t_mb[regen] * ETA_T / I_MOTOR   # motor torque that would absorb it all
     absorbed = -tm[regen]
     assert np.all(absorbed <= need + 1e-3)
-    # Less than both only where the battery's charge-current limit binds (the model caps the
-    # charge power at max_charge_current * nominal voltage, 64 kW).
+    # Less than both only where the battery's charge-current limit binds: the model caps the
+    # motor's electric output at 200 A x 320 V + aux - generator output, computed with the map's
+    # best efficiency (conservative), and never lets the battery clip.
     short = absorbed < np.minimum(need, env[regen] - 0.5) - 1e-3
-    assert np.all(np.asarray(d["battery_power_w"])[regen][short] <= -0.95 * 200.0 * 320.0)
+    eta_max = float(np.max(np.asarray(veh.motor.efficiency.values)))
+    room = 200.0 * 320.0 + 300.0 - np.asarray(d["generator_power_w"])[regen][short]
+    wm_r = np.asarray(wm)[regen][short]
+    assert_allclose(absorbed[short] * wm_r * eta_max, room, rtol=2e-3)
+    assert np.all(np.asarray(d["current_a"])[regen] >= -200.0 * (1 + 1e-6))
     assert np.all(d["brake_torque_nm"] >= -1e-3)
 
 

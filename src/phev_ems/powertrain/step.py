@@ -125,10 +125,8 @@ def mechanics(veh: Vehicle, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
     b = veh.battery
     p_room = jnp.maximum(b.max_charge_current_a * b.nominal_voltage_v + b.aux_power_w - gen_power,
                          0.0)
-    w_m = jnp.maximum(m_speed, 1e-3)
-    t_batt = p_room / (w_m * mot.efficiency(m_speed, -t_env))
-    # One refinement with the efficiency at the capped torque (it is higher than at the envelope).
-    t_batt = p_room / (w_m * mot.efficiency(m_speed, -jnp.minimum(t_env, t_batt)))
+    # With the map's best efficiency the electric power T w eta(T) can never exceed the room.
+    t_batt = p_room / (jnp.maximum(m_speed, 1e-3) * jnp.max(mot.efficiency.values))
     t_gen_env = jnp.where(regen_ok, jnp.minimum(t_env, t_batt), 0.0)
     drive = t_mb > 0
     t_m_drive = jnp.minimum(t_mb / (tr.motor_to_wheel_ratio * tr.efficiency), t_env)
