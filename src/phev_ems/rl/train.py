@@ -86,7 +86,7 @@ def train_seed(cfg: Config, veh: Vehicle, out: Path, resume: bool = False, progr
     if resume and ckpt.is_file():
         ts, meta = _load_state(ckpt, ts)
         done_chunks, best, rows = meta["chunks"], meta["best"], meta["rows"]
-    elif not resume or not ckpt.is_file():
+    else:  # a fresh run: drop what an earlier run left in this folder
         for f in (ckpt, metrics_path):
             f.unlink(missing_ok=True)
     bar = None
