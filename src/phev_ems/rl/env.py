@@ -119,15 +119,14 @@ def decode_action(veh: Vehicle, wheel_speed_rad_per_s, k, x):
     115 N m is 58 kW).
     """
     k = jnp.asarray(k, jnp.int32)
-    _, _, can_engage = engine_limits(veh, wheel_speed_rad_per_s, 0.0, 1.0)
+    # Clutched, the limit depends only on the wheel-coupled speed: one call gives both.
+    _, t_max_c, can_engage = engine_limits(veh, wheel_speed_rad_per_s, 0.0, 1.0)
     clutch = jnp.where(can_engage, k, 0)
     projected = (k == 1) & ~can_engage
     xk = jnp.take_along_axis(x, clutch[..., None], axis=-1)[..., 0] if x.ndim > 1 else x[clutch]
     frac = (jnp.clip(xk, -1.0, 1.0) + 1.0) * 0.5
     level = jnp.clip((frac - ENGINE_OFF_FRACTION) / (1.0 - ENGINE_OFF_FRACTION), 0.0, 1.0)
-    e = veh.engine
-    _, t_max_c, _ = engine_limits(veh, wheel_speed_rad_per_s, e.max_torque_nm, 1.0)
-    series = e.series_torque_by_power_nm
+    series = veh.engine.series_torque_by_power_nm
     p_max = series.x0 + series.dx * (series.values.shape[0] - 1)
     t_series = jnp.where(level > 0, series(level * p_max), 0.0)
     torque = jnp.where(clutch == 1, level * t_max_c, t_series)
