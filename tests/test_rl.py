@@ -13,7 +13,7 @@ from numpy.testing import assert_allclose
 import phev_ems
 from phev_ems.rl import env as E
 from phev_ems.rl import pdqn_td3 as A
-from phev_ems.rl.policy import load_policy, save_policy
+from phev_ems.rl.policy import PolicyStrategy, load_policy, save_policy
 from phev_ems.rl.train import train_seed
 
 
@@ -74,7 +74,63 @@ def test_decode_action_projection(veh):
     t, c, _ = E.decode_action(veh, w_fast, 1, jnp.array([-1.0, 1.0]))
     w_e = w_fast * veh.transmission.engine_to_wheel_ratio
     assert float(c) == 1.0
-    assert_allclose(float(t), float(veh.engine.max_torque_curve_nm(w_e)), rtol=1e-5)
+    t_max = float(veh.engine.max_torque_curve_nm(w_e))
+    assert_allclose(float(t), t_max, rtol=1e-5)
+    # Clutch engaged always runs the engine: the lowest parameter is 10 % of T_max.
+    t, c, _ = E.decode_action(veh, w_fast, 1, jnp.array([0.0, -1.0]))
+    assert float(c) == 1.0
+    assert_allclose(float(t), 0.1 * t_max, rtol=1e-5)
+
+
+@pytest.mark.parametrize("x0", [-0.79, -0.5, 0.0, 0.5, 1.0])
+def test_series_runs_at_or_above_its_minimum_power(veh, x0):
+    """Just above the engine-off band the generator delivers SERIES_MIN_POWER_W, and the output
+    rises with the parameter up to the table's maximum."""
+    from phev_ems.powertrain import mechanics
+
+    w = (30 / 3.6) / veh.body.tyre_radius_m
+    t, c, _ = E.decode_action(veh, w, 0, jnp.array([x0, 0.0]))
+    assert float(c) == 0.0 and float(t) > 0
+    gen_w = -float(mechanics(veh, w, 0.0, t, 0.0).battery_power_w)  # demand 0: all to the battery
+    lo = E.SERIES_MIN_POWER_W
+    frac = (x0 + 1) / 2
+    expect = lo + (frac - 0.1) / 0.9 * (61.8e3 - lo)
+    assert gen_w == pytest.approx(expect, rel=0.03, abs=600)
+
+
+def test_electricity_weight_and_shaped_reward(veh):
+    """The reward's electricity weight is 1 at the top SOC, the equivalence factor at the low
+    one and keeps rising below; the reward is -(cost + (w - 1) electricity - baseline) * scale."""
+    from phev_ems.powertrain import step as pt_step, step_cost_cny
+
+    cyc = phev_ems.load_cycle("wltc")
+    p = E.make_env_params(veh, cyc, equivalence_factor=2.0, equivalence_soc=(0.31, 0.8))
+    w = lambda soc: float(E.electricity_weight(p, jnp.float32(soc)))  # noqa: E731
+    assert w(0.8) == pytest.approx(1.0) and w(0.9) == pytest.approx(1.0)
+    assert w(0.31) == pytest.approx(2.0, rel=1e-6)
+    assert w(0.555) == pytest.approx(1.5, rel=1e-5)
+    assert w(0.25) > 2.0
+    paper = E.make_env_params(veh, cyc)
+    assert float(E.electricity_weight(paper, jnp.float32(0.2))) == 1.0
+    t = 600   # a driving step of WLTC
+    for soc in (0.35, 0.6):
+        s = E.EnvState(jnp.asarray(t), jnp.float32(soc), jnp.float32(0), jnp.float32(0))
+        for k, x in ((0, [-1.0, 0.0]), (0, [0.3, 0.0]), (1, [0.0, 0.2])):
+            _, _, r, _, info = E.step(p, s, k, jnp.asarray(x, jnp.float32))
+            torque, clutch, proj = E.decode_action(veh, p.wheel_speed_rad_per_s[t], k,
+                                                   jnp.asarray(x))
+            out = pt_step(veh, soc, p.wheel_speed_rad_per_s[t], p.demand_torque_nm[t], torque,
+                          clutch, 1.0)
+            elec = float(step_cost_cny(veh, 0.0, out.batt.power_w, 1.0))
+            pen = 0.05 * float(proj | ~out.feasible)
+            expect = -(float(out.cost_cny) + (w(soc) - 1) * elec - float(p.baseline_cost_cny[t])
+                       + pen) * 10.0
+            assert float(r) == pytest.approx(expect, rel=1e-5, abs=1e-6)
+            assert float(info["cost_cny"]) == pytest.approx(float(out.cost_cny), rel=1e-6)
+    for bad in (dict(equivalence_factor=0.5), dict(equivalence_factor=float("nan")),
+                dict(equivalence_soc=(0.8, 0.3)), dict(equivalence_soc=(0.0, 0.8))):
+        with pytest.raises(phev_ems.InputError):
+            E.make_env_params(veh, cyc, **bad)
 
 
 def _tiny_agent(cfg):
@@ -92,8 +148,10 @@ def _tiny_agent(cfg):
                    jnp.asarray(0))
 
 
-def test_td_target_clipped_double_q_and_actor_loss_by_hand():
-    cfg = replace(A.Config(), algo="pdqn-td3", policy_noise=0.0)  # smoothing noise 0: exact y
+@pytest.mark.parametrize("bound", ["tanh", "inverting"])
+def test_td_target_clipped_double_q_and_actor_loss_by_hand(bound):
+    cfg = replace(A.Config(), algo="pdqn-td3", policy_noise=0.0, bound=bound)  # exact y
+    squash = np.tanh if bound == "tanh" else (lambda v: np.clip(v, -1, 1))  # noqa: E731
     ag = _tiny_agent(cfg)
     obs = jnp.array([[0.5, 0.2, 0.3]])
     nxt = jnp.array([[0.1, 0.1, 0.2]])
@@ -101,7 +159,7 @@ def test_td_target_clipped_double_q_and_actor_loss_by_hand():
                     jnp.array([0.0]))
     # Hand computation.
     s_next = 0.4
-    x_next = np.tanh(np.array([s_next, -s_next]))
+    x_next = squash(np.array([s_next, -s_next]))
     h1 = max(s_next + x_next.sum(), 0)          # critic 1 hidden
     h2 = max(0.5 * (s_next + x_next.sum()), 0)  # critic 2 hidden
     q1 = np.array([h1, 2 * h1 + 0.5])
@@ -118,7 +176,7 @@ def test_td_target_clipped_double_q_and_actor_loss_by_hand():
     loss, _ = A.critic_loss(ag.critics, cfg, batch, jnp.array([y]))
     assert_allclose(float(loss), (qa - y) ** 2 + (qb - y) ** 2, rtol=1e-5)
     # Actor loss: -sum_k Q_1(s, k, x(s)).
-    x = np.tanh(np.array([1.0, -1.0]))
+    x = squash(np.array([1.0, -1.0]))
     h = max(1.0 + x.sum(), 0)
     assert_allclose(float(A.actor_loss(ag.actor, ag.critics, cfg, obs)), -(h + 2 * h + 0.5),
                     rtol=1e-5)
@@ -126,7 +184,7 @@ def test_td_target_clipped_double_q_and_actor_loss_by_hand():
 
 def test_pdqn_single_critic_and_mpdqn_passes():
     assert A.init_agent(replace(A.Config(), algo="pdqn"), jax.random.PRNGKey(0)).critics[0]["w"].shape[0] == 1
-    cfg = replace(A.Config(), algo="mp-dqn")
+    cfg = replace(A.Config(), algo="mp-dqn", action_modes=2)   # the paper's clutch actions
     ag = A.init_agent(cfg, jax.random.PRNGKey(0))
     c1 = A.first_critic(ag.critics)
     obs = jnp.array([[0.3, 0.1, 0.5]])
@@ -158,7 +216,8 @@ def test_seeded_determinism_save_load_and_resume(veh, tmp_path):
     pol = load_policy(tmp_path / "a" / "policy.npz")
     s1 = phev_ems.simulate(veh, phev_ems.load_cycle("nedc"), pol, 0.8).summary
     assert s1["cost_cny"] == pytest.approx(a["eval"]["0.8"]["cost_cny"], rel=1e-6)
-    p2 = save_policy(tmp_path / "again.npz", pol.actor, pol.critic, "pdqn-td3")
+    p2 = save_policy(tmp_path / "again.npz", pol)
+    assert load_policy(p2).bound == pol.bound == "inverting"
     s2 = phev_ems.simulate(veh, phev_ems.load_cycle("nedc"), load_policy(p2), 0.8).summary
     assert s2["cost_cny"] == pytest.approx(s1["cost_cny"], rel=1e-9)
     for name in ("metrics.csv", "checkpoint.npz", "best_policy.npz"):
@@ -172,6 +231,21 @@ def test_bad_policy_file(tmp_path):
         load_policy(bad)
     with pytest.raises(phev_ems.InputError):
         load_policy(tmp_path / "missing.npz")
+    # A file of an older format (different action decoding) or with networks of the wrong size.
+    import json
+
+    ok = A.init_agent(A.Config(), jax.random.PRNGKey(0))
+    good = save_policy(tmp_path / "good.npz", PolicyStrategy(ok.actor, A.first_critic(ok.critics)))
+    with np.load(good) as d:
+        arrays = {k: d[k] for k in d.files}
+    meta = json.loads(str(arrays["meta"]))
+    np.savez(tmp_path / "old.npz", **{**arrays, "meta": np.asarray(json.dumps(
+        {**meta, "format": "phev-ems-pdqn-policy-v1"}))})
+    with pytest.raises(phev_ems.InputError, match="retrain"):
+        load_policy(tmp_path / "old.npz")
+    np.savez(tmp_path / "wide.npz", **{**arrays, "actor/0/w": np.zeros((4, 64), np.float32)})
+    with pytest.raises(phev_ems.InputError, match="shapes"):
+        load_policy(tmp_path / "wide.npz")
 
 
 def test_short_training_learns(veh, tmp_path):
@@ -190,3 +264,62 @@ def test_short_training_learns(veh, tmp_path):
     after = np.mean([selection_score(trained[s]) for s in (0.8, 0.3)])
     assert after < 0.8 * before, (before, after)
     assert all(trained[s]["shortfall_s"] == 0 for s in (0.8, 0.3))
+
+
+def test_three_action_modes_map_onto_the_env_action(veh):
+    """action_modes=3: EV, series and clutch engaged as the agent's discrete actions, mapped onto
+    the environment's Tuple(Discrete(2), Box(2)) action."""
+    w = (100 / 3.6) / veh.body.tyre_radius_m
+    x = jnp.array([-1.0, 0.4])
+    k, xe = A.to_env_action(3, jnp.asarray(0), x)                  # EV
+    t, c, _ = E.decode_action(veh, w, k, xe)
+    assert int(k) == 0 and float(t) == 0.0
+    k, xe = A.to_env_action(3, jnp.asarray(1), x)                  # series at its lowest power
+    t, c, _ = E.decode_action(veh, w, k, xe)
+    assert int(k) == 0 and float(c) == 0.0 and float(t) > 0
+    t_lo = float(veh.engine.series_torque_by_power_nm(E.SERIES_MIN_POWER_W))
+    assert float(t) == pytest.approx(t_lo, rel=1e-3)
+    k, xe = A.to_env_action(3, jnp.asarray(1), jnp.array([1.0, 0.0]))   # series, full power
+    assert float(xe[0]) == pytest.approx(1.0)
+    k, xe = A.to_env_action(3, jnp.asarray(2), x)                  # clutch engaged, x_1
+    assert int(k) == 1 and float(xe[1]) == pytest.approx(0.4)
+    k2, xe2 = A.to_env_action(2, jnp.asarray(1), x)                # 2 modes: unchanged
+    assert int(k2) == 1 and np.array_equal(np.asarray(xe2), np.asarray(x))
+    # Multi-pass masks: EV sees no parameter, series only x_0, clutch only x_1.
+    cfg = replace(A.Config(), action_modes=3, algo="mp-dqn")
+    agent = A.init_agent(cfg, jax.random.PRNGKey(0))
+    c1 = A.first_critic(agent.critics)
+    obs = jnp.array([0.5, 0.2, 0.5])
+    q = lambda xx: A.critic_apply(c1, obs, jnp.asarray(xx), True)  # noqa: E731
+    a, b, d = q([0.3, -0.2]), q([-0.9, -0.2]), q([0.3, 0.7])
+    assert q([0.3, -0.2]).shape == (3,)
+    assert float(a[0]) == float(b[0]) == float(d[0])               # EV: no parameter
+    assert float(a[1]) != float(b[1]) and float(a[1]) == float(d[1])
+    assert float(a[2]) == float(b[2]) and float(a[2]) != float(d[2])
+    with pytest.raises(phev_ems.InputError):
+        replace(A.Config(), action_modes=4).validate()
+
+
+def test_inverting_gradients_never_vanish_at_a_bound_and_push_back_beyond():
+    """bound="inverting": at the lower bound with Q rising in x_0 the full gradient remains
+    (tanh, saturated there, passes almost none); beyond the upper bound it pushes x_0 back."""
+    a = 2.0   # Q_k = a x_0 + const for both k (ReLU unit kept positive by its bias)
+    critic = [dict(w=jnp.array([[0.0], [0.0], [0.0], [a], [0.0]]), b=jnp.array([10.0])),
+              dict(w=jnp.array([[1.0, 1.0]]), b=jnp.array([-10.0, -10.0]))]
+    critics = jax.tree_util.tree_map(lambda c: c[None], critic)
+    obs = jnp.zeros((4, 3))
+
+    def grad_b0(bound, b0):
+        actor = [dict(w=jnp.zeros((3, 2)), b=jnp.array([b0, 0.0]))]   # x = bias, one layer
+        cfg = replace(A.Config(), bound=bound)
+        _, g = A.actor_loss_and_grad(actor, critics, cfg, obs)
+        return float(g[0]["b"][0])
+
+    # Loss = -sum_k Q = -2 a x_0: d loss / d x_0 = -2 a (both k's heads).
+    assert grad_b0("inverting", -1.0) == pytest.approx(-2 * a * 1.0)           # scale (1-p)/2 = 1
+    assert grad_b0("inverting", 0.0) == pytest.approx(-2 * a * 0.5)
+    assert grad_b0("inverting", 1.2) == pytest.approx(-2 * a * -0.1)           # pushed back down
+    assert abs(grad_b0("tanh", -5.0)) < 1e-3 * abs(grad_b0("inverting", -1.0))
+    # Acting clips the unsquashed parameters into [-1, 1].
+    x = A.actor_apply([dict(w=jnp.zeros((3, 2)), b=jnp.array([1.7, -0.3]))], obs[0], "inverting")
+    assert np.allclose(np.asarray(x), [1.0, -0.3])

@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_cmd_cycles)
 
     s = sub.add_parser("simulate", help="run one strategy over a drive cycle")
-    s.add_argument("--strategy", default="cdcs", help="cdcs, ev-only, dp or pdqn-td3")
+    s.add_argument("--strategy", default="cdcs", help="cdcs, ecms, ev-only, dp or pdqn-td3")
     s.add_argument("--cycle", default="wltc", help="built-in name or CSV (time_s,speed_kmh[,grade_pct])")
     s.add_argument("--repeat", type=_positive_int, default=1, help="number of back-to-back cycles")
     s.add_argument("--soc0", type=_float, default=0.8, help="initial state of charge in (0, 1)")

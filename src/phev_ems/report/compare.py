@@ -1,8 +1,9 @@
 """``phev-ems compare``: the paper's Section 5 on the built-in DM-i, end to end.
 
-Trains PDQN-TD3 (every seed) unless a trained run is given, runs DP, CD-CS and PDQN-TD3 on
-3xWLTC, 5xNEDC and 3xCLTC from SOC0 0.8 and 0.3 (no retraining for NEDC and CLTC), and writes
-summary.json, tables.md, report.md and the figures into the output folder.
+Trains PDQN-TD3 (every seed) unless a trained run is given, runs DP, CD-CS, ECMS (a causal
+baseline, not in the paper) and PDQN-TD3 on 3xWLTC, 5xNEDC and 3xCLTC from SOC0 0.8 and 0.3 (no
+retraining for NEDC and CLTC), and writes summary.json, tables.md, report.md and the figures into
+the output folder.
 """
 
 from __future__ import annotations
@@ -20,10 +21,13 @@ from ..cycles import load_cycle
 from ..dp import DPConfig, solve_dp
 from ..dp_study import dp_study, format_study
 from ..simulation import simulate
+from ..strategies import get_strategy
 from ..vehicle import Vehicle, load_vehicle
 from . import figures, paper
 
 EXPERIMENTS = (("wltc", 3), ("nedc", 5), ("cltc", 3))
+BASELINES = ("cdcs", "ecms")
+"""The causal rule-based baselines, simulated with their default parameters on every row."""
 POLICY_FILE = "best_policy.npz"
 """Each seed's checkpoint with the best selection score on the training cycle (3xWLTC at SOC0
 0.8 and 0.3, see rl.train.selection_score); the final policies are in seed_*/policy.npz."""
@@ -96,26 +100,29 @@ def run_compare(cfg: CompareConfig) -> dict:
         label = cyc.label
         summary[label] = {}
         for soc0 in SOC0S:
-            _say(f"{label} SOC0 {soc0}: DP, CD-CS, PDQN-TD3 x {len(policies)}", cfg)
+            _say(f"{label} SOC0 {soc0}: DP, CD-CS, ECMS, PDQN-TD3 x {len(policies)}", cfg)
             t0 = time.perf_counter()
             dp = solve_dp(veh, cyc, soc0, config=dp_cfg).result
             dp_times.append(time.perf_counter() - t0)
-            cd = simulate(veh, cyc, "cdcs", soc0)
-            row = {"dp": dp.summary, "cdcs": cd.summary, "pdqn-td3": {}}
+            base = {b: simulate(veh, cyc, b, soc0) for b in BASELINES}
+            row = {"dp": dp.summary, **{b: r.summary for b, r in base.items()}, "pdqn-td3": {}}
             for seed, pol in policies.items():
                 row["pdqn-td3"][str(seed)] = simulate(veh, cyc, pol, soc0).summary
-            for x in [cd.summary, *row["pdqn-td3"].values()]:
+            for x in [*(row[b] for b in BASELINES), *row["pdqn-td3"].values()]:
                 x["comparable_with_dp"] = comparable(x, dp_cfg.soc_low)
             summary[label][str(soc0)] = row
             if name == "wltc":
                 best_seed = min(row["pdqn-td3"], key=lambda s: row["pdqn-td3"][s]["cost_cny"])
                 trajs[soc0] = {"dp": dp.trajectory, "pdqn-td3": simulate(
-                    veh, cyc, policies[int(best_seed)], soc0).trajectory, "cdcs": cd.trajectory}
+                    veh, cyc, policies[int(best_seed)], soc0).trajectory,
+                    **{b: base[b].trajectory for b in BASELINES}}
     timings["dp_solve_s_mean"] = float(np.mean(dp_times))
     wl_cycle = load_cycle("wltc", 1 if cfg.quick else 3)
     pol0 = next(iter(policies.values()))
     timings["simulate_s_mean"] = min(simulate(veh, wl_cycle, pol0, 0.8).summary["wall_s"]
                                      for _ in range(3))
+    timings["simulate_ecms_s_mean"] = min(
+        simulate(veh, wl_cycle, "ecms", 0.8).summary["wall_s"] for _ in range(3))
 
     _say("DP grid study", cfg)
     study_cycle = load_cycle("wltc", 1 if cfg.quick else 3)
@@ -149,7 +156,8 @@ def run_compare(cfg: CompareConfig) -> dict:
     meta = dict(
         quick=cfg.quick, version=__version__, vehicle=veh.name, seeds=sorted(policies),
         steps=cfg.steps if not cfg.policy else None, policy=cfg.policy,
-        dp=asdict(dp_cfg), python=platform.python_version(), machine=platform.machine(),
+        dp=asdict(dp_cfg), ecms=ecms_params(), python=platform.python_version(),
+        machine=platform.machine(),
         timings=timings,
     )
     doc = dict(meta=meta, runs=summary, dp_study=study)
@@ -165,7 +173,20 @@ def run_compare(cfg: CompareConfig) -> dict:
     return doc
 
 
+def ecms_params() -> dict:
+    """The ECMS baseline's parameters (its defaults, as simulated here)."""
+    e = get_strategy("ecms")
+    return dict(lambda0=float(e.lambda0), k_soc=float(e.k_soc), soc_target=float(e.soc_target),
+                torque_points=int(e.torque_points))
+
+
 # --------------------------------------------------------------------------- tables
+
+NAMES = figures.LABELS
+"""Display names of the strategies (summary keys -> "PDQN-TD3", "CD-CS", "ECMS", "DP")."""
+TABLE3_ORDER = ("pdqn-td3", "cdcs", "ecms", "dp")
+NC = "†"
+"""Mark on a gap to DP whose run (for PDQN-TD3: any seed) is not comparable with DP."""
 
 
 def _stats(row: dict, key: str):
@@ -177,6 +198,27 @@ def _gap(cost: float, dp: float) -> float:
     return (cost - dp) / dp * 100.0
 
 
+def _mark(row: dict, name: str) -> str:
+    """" †" when the strategy's run (any PDQN-TD3 seed) is not comparable with DP, else ""."""
+    runs = row[name].values() if name == "pdqn-td3" else [row[name]]
+    return "" if name == "dp" or all(x["comparable_with_dp"] for x in runs) else f" {NC}"
+
+
+def _improvement(summary: dict, wl: str, base: str) -> list[str]:
+    """Cost reduction of PDQN-TD3 (mean over seeds) relative to ``base`` on ``wl`` [%]."""
+    def pct(s):
+        row = summary[wl][str(s)]
+        return (1 - _stats(row, "cost_cny")[0] / row[base]["cost_cny"]) * 100
+
+    def note(s):
+        ref = paper.IMPROVEMENT_OVER_CDCS.get(s) if base == "cdcs" else None
+        return f" (paper {ref:.1f} %)" if ref is not None else ""
+
+    tail = "" if base == "cdcs" else " (not in the paper)"
+    return [f"Improvement of PDQN-TD3 over {NAMES[base]} (cost): " + ", ".join(
+        f"SOC0 {s}: {pct(s):.1f} %{note(s)}" for s in SOC0S) + tail, ""]
+
+
 def make_tables(summary: dict, study: list, timings: dict, cfg: CompareConfig) -> str:
     wl = next(iter(summary))
     lines = []
@@ -186,8 +228,9 @@ def make_tables(summary: dict, study: list, timings: dict, cfg: CompareConfig) -
     for soc0 in SOC0S:
         row = summary[wl][str(soc0)]
         dp = row["dp"]["cost_cny"]
-        for name in ("pdqn-td3", "cdcs", "dp"):
-            pc, pf, pg = paper.TABLE3[soc0][name]
+        for name in TABLE3_ORDER:
+            p = paper.TABLE3[soc0].get(name)
+            ptxt = f"{p[0]:.2f} | {p[1]:.2f} | {p[2]:.1f}" if p else "n/a | n/a | n/a"
             if name == "pdqn-td3":
                 c, cs = _stats(row, "cost_cny")
                 f, fs = _stats(row, "fuel_l")
@@ -202,35 +245,36 @@ def make_tables(summary: dict, study: list, timings: dict, cfg: CompareConfig) -
                 cells = (f"{x['cost_cny']:.2f}", f"{x['fuel_l']:.3f}",
                          f"{x['electricity_kwh']:.2f}", f"{x['soc_end']:.3f}",
                          f"{x['shortfall_s']:.0f}", f"{_gap(x['cost_cny'], dp):.1f}")
-            lines.append(f"| {soc0} | {name} | " + " | ".join(cells)
-                         + f" | {pc:.2f} | {pf:.2f} | {pg:.1f} |")
+            cells = cells[:-1] + (cells[-1] + _mark(row, name),)
+            lines.append(f"| {soc0} | {NAMES[name]} | " + " | ".join(cells) + f" | {ptxt} |")
     n_out = sum(not x["comparable_with_dp"] for lab in summary for s in summary[lab].values()
-                for x in [s["cdcs"], *s["pdqn-td3"].values()])
+                for x in [*(s[b] for b in BASELINES), *s["pdqn-td3"].values()])
     lines += ["", "Costs include the battery energy (eq. 26), so strategies ending at different SOC "
               "compare fairly, except that DP keeps SOC in [0.3, 0.9]: a run that goes below "
               "0.3 or misses demand solves an easier problem and is not comparable with DP "
-              f"({n_out} such runs in this comparison; `comparable_with_dp` in summary.json).",
-              ""]
-    lines += ["Improvement of PDQN-TD3 over CD-CS (cost): " + ", ".join(
-        f"SOC0 {s}: {(1 - _stats(summary[wl][str(s)], 'cost_cny')[0] / summary[wl][str(s)]['cdcs']['cost_cny']) * 100:.1f} % "
-        f"(paper {paper.IMPROVEMENT_OVER_CDCS[s]:.1f} %)" for s in SOC0S), ""]
+              f"({n_out} such runs in this comparison, {NC} on their gaps to DP (PDQN-TD3: any "
+              "seed); `comparable_with_dp` in summary.json). ECMS is a causal baseline that is "
+              "not in the paper (n/a).", ""]
+    for base in BASELINES:
+        lines += _improvement(summary, wl, base)
 
     lines += [f"### Table 4: clutch engagement share on {wl} [% of steps]", "",
-              "| SOC0 | PDQN-TD3 | CD-CS | DP | paper PDQN-TD3 | paper CD-CS | paper DP |",
-              "|" + "---|" * 7]
+              "| SOC0 | PDQN-TD3 | CD-CS | ECMS | DP | paper PDQN-TD3 | paper CD-CS | paper DP |",
+              "|" + "---|" * 8]
     for soc0 in SOC0S:
         row = summary[wl][str(soc0)]
         m, s = _stats(row, "clutch_engaged_pct")
         p = paper.TABLE4[soc0]
         lines.append(f"| {soc0} | {m:.1f} +- {s:.1f} | {row['cdcs']['clutch_engaged_pct']:.1f} | "
+                     f"{row['ecms']['clutch_engaged_pct']:.1f} | "
                      f"{row['dp']['clutch_engaged_pct']:.1f} | {p['pdqn-td3']:.1f} | "
                      f"{p['cdcs']:.1f} | {p['dp']:.1f} |")
     lines.append("")
 
     others = [k for k in summary if k != wl]
     lines += ["### Table 5: generalization without retraining (cost CNY, gap to DP %)", "",
-              "| cycle | SOC0 | PDQN-TD3 | CD-CS | DP | PDQN gap % | CD-CS gap % | "
-              "paper PDQN / CD-CS / DP |", "|" + "---|" * 8]
+              "| cycle | SOC0 | PDQN-TD3 | CD-CS | ECMS | DP | PDQN gap % | CD-CS gap % | "
+              "ECMS gap % | paper PDQN / CD-CS / DP |", "|" + "---|" * 10]
     for label in others:
         for soc0 in SOC0S:
             row = summary[label][str(soc0)]
@@ -238,9 +282,11 @@ def make_tables(summary: dict, study: list, timings: dict, cfg: CompareConfig) -
             m, s = _stats(row, "cost_cny")
             p = paper.TABLE5.get(label, {}).get(soc0)
             ptxt = f"{p['pdqn-td3']:.2f} / {p['cdcs']:.2f} / {p['dp']:.2f}" if p else "n/a"
-            lines.append(f"| {label} | {soc0} | {m:.2f} +- {s:.2f} | {row['cdcs']['cost_cny']:.2f} | "
-                         f"{dp:.2f} | {_gap(m, dp):.1f} | {_gap(row['cdcs']['cost_cny'], dp):.1f} | "
-                         f"{ptxt} |")
+            cd, ec = row["cdcs"]["cost_cny"], row["ecms"]["cost_cny"]
+            lines.append(f"| {label} | {soc0} | {m:.2f} +- {s:.2f} | {cd:.2f} | {ec:.2f} | "
+                         f"{dp:.2f} | {_gap(m, dp):.1f}{_mark(row, 'pdqn-td3')} | "
+                         f"{_gap(cd, dp):.1f}{_mark(row, 'cdcs')} | "
+                         f"{_gap(ec, dp):.1f}{_mark(row, 'ecms')} | {ptxt} |")
     lines.append("")
 
     lines += ["### Compute cost (this machine)", "", "| step | wall time |", "|---|---|"]
@@ -250,10 +296,24 @@ def make_tables(summary: dict, study: list, timings: dict, cfg: CompareConfig) -
                  f"{timings['dp_solve_s_mean']:.2f} s |")
     lines.append(f"| PDQN-TD3 / CD-CS simulation of a whole cycle, mean | "
                  f"{timings['simulate_s_mean'] * 1000:.1f} ms |")
+    if "simulate_ecms_s_mean" in timings:
+        n_ctl = 2 * ecms_params()["torque_points"]
+        lines.append(f"| ECMS simulation of a whole cycle ({n_ctl} controls per step), mean | "
+                     f"{timings['simulate_ecms_s_mean'] * 1000:.1f} ms |")
     lines += ["", "DP needs the whole future speed trace and a full backward pass before the car "
-              "moves; the trained policy is three small matrix products per second of driving.", ""]
+              "moves; the trained policy is three small matrix products per second of driving, "
+              "ECMS a search over DP's control grid at the current SOC only.", ""]
     lines += ["### DP grid study (convergence evidence)", "", format_study(study)]
     return "\n".join(lines)
+
+
+def ecms_line(params: dict) -> str:
+    """One line of the report saying what the ECMS baseline is."""
+    return (f"* ECMS (causal baseline, not in the paper): equivalence factor {params['lambda0']:.1f} "
+            f"at SOC {params['soc_target']:g} with a linear SOC feedback of {params['k_soc']:g} "
+            "per unit SOC, calibrated as the charge-sustaining factor on 3xWLTC; per step the "
+            f"least equivalent cost over DP's control grid ({2 * params['torque_points']} "
+            'controls); docs/model.md "ECMS baseline".')
 
 
 def make_report(meta: dict, tables: str, fig: dict, summary: dict, cfg: CompareConfig) -> str:
@@ -262,7 +322,7 @@ def make_report(meta: dict, tables: str, fig: dict, summary: dict, cfg: CompareC
         head.append("**QUICK RUN: tiny training and DP budgets (a pipeline test); the numbers "
                     "below are not results.**\n")
     head += [
-        "# phev-ems: energy management of a DM-i PHEV, DP vs PDQN-TD3 vs CD-CS", "",
+        "# phev-ems: energy management of a DM-i PHEV, DP vs PDQN-TD3 vs CD-CS vs ECMS", "",
         "## What was run", "",
         f"* phev-ems {meta['version']}, Python {meta['python']} on {meta['machine']}; vehicle: "
         f"{meta['vehicle']} (docs/model.md).",
@@ -273,6 +333,7 @@ def make_report(meta: dict, tables: str, fig: dict, summary: dict, cfg: CompareC
         + "; per seed the checkpoint with the best deterministic evaluation on the training "
         "cycle (3xWLTC at SOC0 0.8 and 0.3; so the 3xWLTC rows are evaluated on the cycle the "
         "checkpoint was selected on), evaluated deterministically, no retraining on NEDC / CLTC.",
+        ecms_line(meta.get("ecms") or ecms_params()),
         f"* DP: {meta['dp']['soc_points']} SOC x {meta['dp']['torque_points']} torque x 2 clutch, "
         f"terminal constraint {meta['dp']['terminal']}, SOC in [{meta['dp']['soc_low']}, "
         f"{meta['dp']['soc_high']}].",
@@ -293,19 +354,26 @@ def discussion(summary: dict) -> list[str]:
     for s in SOC0S:
         row = summary[wl][str(s)]
         dp, cd = row["dp"]["cost_cny"], row["cdcs"]["cost_cny"]
+        ec = row["ecms"]
         pq, _ = _stats(row, "cost_cny")
         order = "DP < PDQN-TD3 < CD-CS" if dp <= pq < cd else (
             "DP < CD-CS <= PDQN-TD3" if dp <= cd <= pq else "an order other than the paper's")
         clutch = (row["cdcs"]["clutch_engaged_pct"], _stats(row, "clutch_engaged_pct")[0],
                   row["dp"]["clutch_engaged_pct"])
+        ec_note = "" if ec["comparable_with_dp"] else (
+            f"; not comparable with DP: min SOC {ec['soc_min']:.3f}, shortfall "
+            f"{ec['shortfall_s']:.0f} s, an easier problem than DP's")
         out.append(
-            f"* {wl}, SOC0 {s}: costs DP {dp:.2f}, PDQN-TD3 {pq:.2f}, CD-CS {cd:.2f} CNY: "
+            f"* {wl}, SOC0 {s}: costs DP {dp:.2f}, PDQN-TD3 {pq:.2f}, CD-CS {cd:.2f}, ECMS "
+            f"{ec['cost_cny']:.2f} CNY: "
             f"{order} (paper: DP < PDQN-TD3 < CD-CS). PDQN-TD3 is {_gap(pq, dp):.1f} % above DP "
             f"(paper {paper.TABLE3[s]['pdqn-td3'][2]} %), CD-CS {_gap(cd, dp):.1f} % "
-            f"(paper {paper.TABLE3[s]['cdcs'][2]} %). Clutch engaged CD-CS {clutch[0]:.1f} %, "
-            f"PDQN-TD3 {clutch[1]:.1f} %, DP {clutch[2]:.1f} % "
-            + ("(CD-CS below both, as in the paper)." if clutch[0] < min(clutch[1:]) else
-               "(not the paper's pattern of CD-CS below both)."))
+            f"(paper {paper.TABLE3[s]['cdcs'][2]} %), ECMS {_gap(ec['cost_cny'], dp):+.1f} % "
+            f"(not in the paper{ec_note}). Clutch engaged CD-CS {clutch[0]:.1f} %, "
+            f"ECMS {ec['clutch_engaged_pct']:.1f} %, PDQN-TD3 {clutch[1]:.1f} %, "
+            f"DP {clutch[2]:.1f} % "
+            + ("(CD-CS below PDQN-TD3 and DP, as in the paper)." if clutch[0] < min(clutch[1:])
+               else "(not the paper's pattern of CD-CS below PDQN-TD3 and DP)."))
     out += ["", "Absolute costs differ from the paper's because its component maps are unpublished: "
             "ours are public ADVISOR maps scaled to Table 1 (a 43 %-peak engine; docs/model.md), so "
             "the whole vehicle is more economical. Compare gaps and orderings, not CNY."]

@@ -13,8 +13,11 @@ import numpy as np  # noqa: E402
 from ..plots import draw_engine_map, draw_motor_map, scatter_engine_points  # noqa: E402
 from ..units import KMH_PER_MPS, rad_per_s_to_rpm  # noqa: E402
 
-COLORS = {"dp": "tab:green", "pdqn-td3": "tab:blue", "cdcs": "tab:red"}
-LABELS = {"dp": "DP", "pdqn-td3": "PDQN-TD3", "cdcs": "CD-CS"}
+COLORS = {"dp": "tab:green", "pdqn-td3": "tab:blue", "cdcs": "tab:red", "ecms": "tab:purple"}
+LABELS = {"dp": "DP", "pdqn-td3": "PDQN-TD3", "cdcs": "CD-CS", "ecms": "ECMS"}
+STYLES = {"ecms": "--"}
+"""Line style per strategy in the SOC figure (solid when not listed): ECMS is dashed, since it
+sustains charge near DP's floor and would otherwise hide under DP's line."""
 
 
 def _save(fig, path: Path) -> Path:
@@ -30,7 +33,7 @@ def soc_figure(trajs: dict, title: str, path: Path) -> Path:
     for name, t in trajs.items():
         soc = np.append(t["soc"], t["soc_next"][-1])
         ax.plot(np.arange(soc.size), soc, color=COLORS.get(name), label=LABELS.get(name, name),
-                lw=1.2)
+                ls=STYLES.get(name, "-"), lw=1.2)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("SOC [-]")
     ax.set_title(title)
@@ -39,10 +42,22 @@ def soc_figure(trajs: dict, title: str, path: Path) -> Path:
     return _save(fig, path)
 
 
+def _panels(n: int, width: float = 6.0, height: float = 5.0):
+    """A figure with ``n`` map panels: one row up to three, else two rows (four: 2 x 2)."""
+    ncols = n if n <= 3 else -(-n // 2)
+    nrows = -(-n // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, height * nrows),
+                             squeeze=False)
+    axes = axes.ravel()
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    return fig, axes[:n]
+
+
 def engine_points_figure(veh, trajs: dict, title: str, path: Path) -> Path:
     """Engine working points on the BSFC map with the optimal line, one panel per strategy."""
-    fig, axes = plt.subplots(1, len(trajs), figsize=(6 * len(trajs), 5), squeeze=False)
-    for ax, (name, t) in zip(axes[0], trajs.items()):
+    fig, axes = _panels(len(trajs))
+    for ax, (name, t) in zip(axes, trajs.items()):
         draw_engine_map(ax, veh)
         on = scatter_engine_points(ax, t, size=5)
         ax.set_title(f"{LABELS.get(name, name)}: engine on {on.mean() * 100:.0f} % of steps")
@@ -53,8 +68,8 @@ def engine_points_figure(veh, trajs: dict, title: str, path: Path) -> Path:
 
 def motor_points_figure(veh, trajs: dict, title: str, path: Path) -> Path:
     """Drive-motor working points on its efficiency map, one panel per strategy."""
-    fig, axes = plt.subplots(1, len(trajs), figsize=(6 * len(trajs), 5), squeeze=False)
-    for ax, (name, t) in zip(axes[0], trajs.items()):
+    fig, axes = _panels(len(trajs))
+    for ax, (name, t) in zip(axes, trajs.items()):
         draw_motor_map(ax, veh)
         ax.scatter(rad_per_s_to_rpm(t["motor_speed_rad_per_s"]), t["motor_torque_nm"], s=3,
                    c=COLORS.get(name, "k"), alpha=0.3)

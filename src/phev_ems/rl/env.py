@@ -31,7 +31,12 @@ SPEED_SCALE_MPS = 40.0
 TORQUE_SCALE_NM = 2000.0
 """Observation scaling of the wheel demand torque [N m]."""
 ENGINE_OFF_FRACTION = 0.1
-"""The lowest 10 % of each torque parameter's range means engine off (torque 0)."""
+"""With the clutch open, the lowest 10 % of the parameter's range means engine off (EV)."""
+SERIES_MIN_POWER_W = 20_000.0
+"""Lowest generator power of series operation [W]. Along the optimal line the fuel per electric
+kWh is 236 g at 40 kW, 256 g at 20 kW, 284 g at 10 kW and 360 g at 5 kW: below ~20 kW, running
+the engine part of the time at an efficient power and driving EV otherwise is always cheaper, so
+that part of the range only adds a poor local optimum next to the engine-off band."""
 SOC_HIGH = 0.9
 SOC_LOW = 0.3
 P_MAX = 0.1
@@ -54,10 +59,14 @@ class EnvParams:
     wheel_speed_rad_per_s: jax.Array
     demand_torque_nm: jax.Array
     baseline_cost_cny: jax.Array
-    """Cost of each step in EV mode: subtracted from the step cost in the reward (see step)."""
+    """Reward-priced cost of each step in EV mode: subtracted in the reward (see step)."""
     soc0_low: float
     soc0_high: float
     reward_scale: float
+    equivalence_factor: float
+    """Weight of the electricity cost in the reward at SOC <= equivalence_soc_low (1: paper)."""
+    equivalence_soc_low: float
+    equivalence_soc_high: float
     dt_s: float = field(metadata=dict(static=True))
     vehicle: Vehicle = field(metadata=dict(static=True))
 
@@ -74,18 +83,44 @@ class EnvState(NamedTuple):
 
 
 def make_env_params(vehicle: Vehicle, cycle: DriveCycle, soc0_range=(0.3, 0.8),
-                    reward_scale: float = 10.0) -> EnvParams:
-    """Environment on ``cycle``; each episode starts at SOC0 ~ U(soc0_range) unless given."""
+                    reward_scale: float = 10.0, equivalence_factor: float = 1.0,
+                    equivalence_soc=(0.31, 0.8)) -> EnvParams:
+    """Environment on ``cycle``; each episode starts at SOC0 ~ U(soc0_range) unless given.
+
+    ``equivalence_factor`` and ``equivalence_soc`` set the reward's electricity weight
+    (:func:`electricity_weight`); ``equivalence_factor=1`` is the paper's reward.
+    """
+    from ..errors import InputError
+
     lo, hi = (check_soc0(s) for s in soc0_range)
     if lo > hi:
-        raise ValueError("soc0_range must be (low, high) with low <= high")
+        raise InputError("soc0_range must be (low, high) with low <= high")
+    ef = float(equivalence_factor)
+    e_lo, e_hi = (float(v) for v in equivalence_soc)
+    if not (np.isfinite(ef) and ef >= 1.0):
+        raise InputError(f"equivalence_factor must be >= 1 (1: the paper's reward), got {ef}")
+    if not 0.0 < e_lo < e_hi < 1.0:
+        raise InputError(f"equivalence_soc must be (low, high) with 0 < low < high < 1, got "
+                         f"({e_lo}, {e_hi})")
     ca = cycle_arrays(vehicle, cycle)
     f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     ev = mechanics(vehicle, f(ca.wheel_speed_rad_per_s), f(ca.demand_torque_nm), 0.0, 0.0)
-    base = step_cost_cny(vehicle, ev.fuel_rate_g_per_s, ev.battery_power_w, ca.dt_s)
+    base = ef * step_cost_cny(vehicle, 0.0, ev.battery_power_w, ca.dt_s)
     return EnvParams(f(ca.speed_mps), f(ca.accel_mps2), f(ca.wheel_speed_rad_per_s),
-                     f(ca.demand_torque_nm), f(base), lo, hi, float(reward_scale),
+                     f(ca.demand_torque_nm), f(base), lo, hi, float(reward_scale), ef, e_lo, e_hi,
                      float(ca.dt_s), vehicle)
+
+
+def electricity_weight(p: EnvParams, soc):
+    """Weight of the electricity cost in the reward, an ECMS-style equivalence factor [-].
+
+    ``1 + (ef - 1) (soc_high - SOC) / (soc_high - soc_low)``, never below 1: battery energy is
+    priced at its tariff at ``soc_high`` (the top of the SOC0 range: plenty to spend) and at
+    ``ef`` times its tariff at ``soc_low`` (charge sustaining: what it costs to make it with the
+    engine), rising on below. With ``ef = 1`` the weight is 1 everywhere (the paper's reward).
+    """
+    u = (p.equivalence_soc_high - soc) / (p.equivalence_soc_high - p.equivalence_soc_low)
+    return 1.0 + (p.equivalence_factor - 1.0) * jnp.maximum(u, 0.0)
 
 
 OBS_LOW = np.array([0.0, -5.0, 0.0], np.float32)
@@ -111,12 +146,18 @@ def decode_action(veh: Vehicle, wheel_speed_rad_per_s, k, x):
 
     The clutch request ``k`` is projected to open where the engine speed would leave its window
     with the clutch engaged (``projected`` True: the paper's p_omega_e case). The parameter
-    ``x[k]`` in [-1, 1] gives the fraction f = (x + 1) / 2 and the level
-    l = (f - 0.1) / 0.9 (f below ENGINE_OFF_FRACTION: engine off, torque 0). Clutch engaged:
-    torque = l T_max(omega_e) at the wheel-coupled engine speed. Clutch open (series, on the
-    optimal line): the engine torque whose generator output is l P_max, so that the parameter is
-    linear in power (along the optimal line torque is very non-linear in power: 90 N m is 14 kW,
-    115 N m is 58 kW).
+    ``x[k]`` in [-1, 1] gives the fraction f = (x + 1) / 2.
+
+    * Clutch engaged (parallel or engine direct drive, both with the engine running):
+      torque = (0.1 + 0.9 f) T_max(omega_e) at the wheel-coupled engine speed.
+    * Clutch open: f below ENGINE_OFF_FRACTION (0.1) is EV (engine off, torque 0); above it the
+      level l = (f - 0.1) / 0.9 runs series on the optimal line at the engine torque whose
+      generator output is l P_max, so that the parameter is linear in power (along the optimal
+      line torque is very non-linear in power: 90 N m is 14 kW, 115 N m is 58 kW).
+
+    An engaged clutch with the engine off would only duplicate EV driving; leaving it out
+    removes a flat region of the clutched parameter where the actor's gradient vanishes. The
+    series floor SERIES_MIN_POWER_W removes the engine's inefficient low-power end.
     """
     k = jnp.asarray(k, jnp.int32)
     # Clutched, the limit depends only on the wheel-coupled speed: one call gives both.
@@ -128,8 +169,11 @@ def decode_action(veh: Vehicle, wheel_speed_rad_per_s, k, x):
     level = jnp.clip((frac - ENGINE_OFF_FRACTION) / (1.0 - ENGINE_OFF_FRACTION), 0.0, 1.0)
     series = veh.engine.series_torque_by_power_nm
     p_max = series.x0 + series.dx * (series.values.shape[0] - 1)
-    t_series = jnp.where(level > 0, series(level * p_max), 0.0)
-    torque = jnp.where(clutch == 1, level * t_max_c, t_series)
+    p_min = jnp.minimum(SERIES_MIN_POWER_W, p_max)
+    t_series = jnp.where(frac >= ENGINE_OFF_FRACTION, series(p_min + level * (p_max - p_min)),
+                         0.0)
+    t_clutched = (ENGINE_OFF_FRACTION + (1.0 - ENGINE_OFF_FRACTION) * frac) * t_max_c
+    torque = jnp.where(clutch == 1, t_clutched, t_series)
     return torque, clutch.astype(jnp.float32), projected
 
 
@@ -172,7 +216,9 @@ def step(p: EnvParams, s: EnvState, k, x):
     unmet = (out.mech.shortfall_nm > 1e-3) | (out.batt.shortfall_w > 1.0)
     penalty = (jnp.where(infeasible, P_INFEASIBLE, 0.0) + jnp.where(unmet, P_SHORTFALL, 0.0)
                + soc_penalty(soc_next))
-    reward = -(out.cost_cny - p.baseline_cost_cny[t] + penalty) * p.reward_scale
+    elec = step_cost_cny(veh, 0.0, out.batt.power_w, p.dt_s)
+    priced = out.cost_cny + (electricity_weight(p, s.soc) - 1.0) * elec
+    reward = -(priced - p.baseline_cost_cny[t] + penalty) * p.reward_scale
     t_next = t + 1
     done = t_next >= p.n_steps
     ns = EnvState(t_next, soc_next, s.ep_cost + out.cost_cny, s.ep_return + reward)
@@ -208,18 +254,25 @@ class DMiEnv(gym.Env):
     ## Action Space
     ``Tuple(Discrete(2), Box(-1, 1, (2,), float32))``: the clutch k (0 open: EV or series;
     1 engaged: parallel or engine direct drive) and one engine-torque parameter per clutch state
-    (P-DQN's x_k); x_k maps to a fraction (x_k + 1)/2 of the maximum engine torque at the
-    resulting engine speed (clutch open: of the maximum generator power on the optimal line), with
-    the lowest 10 % meaning engine off. A clutch request outside the
-    engine's speed window is projected to open (and penalized).
+    (P-DQN's x_k), f = (x_k + 1) / 2 (see :func:`decode_action`):
+
+    | k | f | engine |
+    |---|---|---|
+    | 0 | < 0.1 | off (EV, or energy recovery when braking) |
+    | 0 | 0.1 - 1 | series on the optimal line, generator power 20 kW - P_max, linear in f |
+    | 1 | 0 - 1 | coupled to the wheels, torque (0.1 + 0.9 f) T_max(omega_e) |
+
+    A clutch request outside the engine's speed window is projected to open (and penalized).
 
     ## Reward
-    ``-(r_c - b_t + p_omega_e + p_soc) * reward_scale``: r_c the step cost in CNY (fuel
-    7.6 CNY/L plus battery energy at 1.0 CNY/kWh over eta_b eta_chr), b_t the cost of the same
+    ``-(r_c + (w(SOC) - 1) r_el - b_t + p_omega_e + p_soc) * reward_scale``: r_c the step cost in
+    CNY (fuel 7.6 CNY/L plus battery energy at 1.0 CNY/kWh over eta_b eta_chr), r_el its
+    electricity part, w(SOC) the electricity weight of :func:`electricity_weight` (1 everywhere
+    with ``equivalence_factor=1``, the paper's reward), b_t the reward-priced cost of the same
     step in EV mode (a cycle-only baseline that leaves the optimal policy unchanged),
     p_omega_e = 0.05 CNY on an infeasible step (plus 0.5 CNY when the demand is not met),
     p_soc = 0.1 (SOC - 0.9)/0.9 above 0.9 and 0.1 (0.3 - SOC)/0.3 below 0.3.
-    ``info["cost_cny"]`` is r_c.
+    ``info["cost_cny"]`` is r_c, the true cost.
 
     ## Starting State
     Step 0 of the cycle, SOC0 drawn uniformly from ``soc0_range`` (or fixed by ``soc0``).
@@ -229,7 +282,8 @@ class DMiEnv(gym.Env):
 
     ## Arguments
     ``cycle="wltc"``, ``repeat=3``, ``soc0=None`` (fixed SOC0) or ``soc0_range=(0.3, 0.8)``,
-    ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=10``.
+    ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=10``,
+    ``equivalence_factor=1.0`` and ``equivalence_soc=(0.31, 0.8)`` (the electricity weight).
 
     ## Version History
     v0: initial version.
@@ -238,14 +292,15 @@ class DMiEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, cycle="wltc", repeat=3, soc0=None, soc0_range=(0.3, 0.8), vehicle=None,
-                 reward_scale=10.0):
+                 reward_scale=10.0, equivalence_factor=1.0, equivalence_soc=(0.31, 0.8)):
         from ..cycles import load_cycle
         from ..vehicle import load_vehicle
 
         veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
         cyc = cycle if isinstance(cycle, DriveCycle) else load_cycle(cycle, repeat)
         self._fixed_soc0 = None if soc0 is None else check_soc0(soc0)
-        self.params = make_env_params(veh, cyc, soc0_range, reward_scale)
+        self.params = make_env_params(veh, cyc, soc0_range, reward_scale, equivalence_factor,
+                                      equivalence_soc)
         self.observation_space = spaces.Box(low=OBS_LOW, high=OBS_HIGH, dtype=np.float32)
         self.action_space = spaces.Tuple(
             (spaces.Discrete(2), spaces.Box(-1.0, 1.0, (2,), np.float32)))

@@ -25,7 +25,11 @@ from . import env as E
 ALGOS = ("pdqn-td3", "pdqn", "mp-dqn")
 OBS_DIM = 3
 N_DISCRETE = 2
+"""Discrete actions of the environment (the clutch)."""
 PARAM_DIM = 2
+MODE_PARAMS = {2: ((1.0, 0.0), (0.0, 1.0)), 3: ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0))}
+"""Which parameter each of the agent's discrete actions uses (the multi-pass masks): with 2, the
+clutch states and their x_k; with 3, EV (none), series (x_0) and clutch engaged (x_1)."""
 
 
 @dataclass(frozen=True)
@@ -34,9 +38,10 @@ class Config:
 
     algo: str = "pdqn-td3"
     """pdqn-td3 (twin critics, smoothing, delay), pdqn (single critic) or mp-dqn (multi-pass)."""
-    total_steps: int = 170_000
+    total_steps: int = 345_600
     """Environment steps (one gradient update per step once learning starts); rounded up to
-    whole chunks."""
+    whole chunks. The paper trains ~1.7e5; twice that (64 episodes of 3 x WLTC) lowered the
+    cost further on every seed measured (docs/pdqn_td3.md)."""
     seed: int = 0
     """Seed of all randomness (network init, exploration, SOC0 draws, minibatches)."""
     cycle: str = "wltc"
@@ -47,9 +52,10 @@ class Config:
     """Lower end of the SOC0 randomization U(soc0_low, soc0_high) (paper Section 5.1)."""
     soc0_high: float = 0.8
     """Upper end of the SOC0 randomization."""
-    gamma: float = 0.995
-    """Discount factor (Table 2: 0.99; 0.995 learned a cheaper and steadier final policy here,
-    see docs/pdqn_td3.md)."""
+    gamma: float = 0.5
+    """Discount factor (Table 2: 0.99). With the reward's equivalence factor carrying the value
+    of battery energy, a short horizon suffices and gives far less noisy TD targets
+    (docs/pdqn_td3.md has the measurements)."""
     tau: float = 0.001
     """Soft target update rate (Table 2)."""
     actor_lr: float = 1e-4
@@ -84,8 +90,23 @@ class Config:
     (1.0: constant, as in the paper)."""
     reward_scale: float = 10.0
     """Reward multiplier (CNY per step are ~1e-3; not in the paper)."""
+    equivalence_factor: float = 2.0
+    """Weight of the electricity cost in the reward at SOC <= equivalence_soc_low, falling
+    linearly to 1 at equivalence_soc_high (env.electricity_weight); 1: the paper's reward. 2 is
+    the charge-sustaining equivalence factor of the ECMS baseline (docs/model.md)."""
+    equivalence_soc_low: float = 0.31
+    """SOC where the reward's electricity weight reaches equivalence_factor."""
+    equivalence_soc_high: float = 0.8
+    """SOC where the reward's electricity weight is 1 (the tariff)."""
     chunk_steps: int = 5400
     """Environment steps per compiled chunk; checkpoints, evaluation and progress per chunk."""
+    bound: str = "inverting"
+    """How the actor keeps x in [-1, 1]: tanh, or inverting gradients (both named by the issue;
+    see actor_loss_and_grad)."""
+    action_modes: int = 3
+    """The agent's discrete actions: 2, the paper's (the clutch; clutch open means EV or series
+    through the engine-off band of x_0); 3, EV, series and clutch engaged, so that the critics,
+    not the actor's gradient, choose between EV and series (see to_env_action)."""
 
     def validate(self):
         from ..errors import InputError
@@ -98,6 +119,10 @@ class Config:
                 raise InputError(f"{name} must be >= 1")
         if not 0 < self.soc0_low <= self.soc0_high < 1:
             raise InputError("need 0 < soc0_low <= soc0_high < 1")
+        if self.bound not in BOUNDS:
+            raise InputError(f"unknown bound '{self.bound}' (available: {', '.join(BOUNDS)})")
+        if self.action_modes not in MODE_PARAMS:
+            raise InputError(f"action_modes must be 2 or 3, got {self.action_modes}")
         return self
 
     @property
@@ -137,18 +162,42 @@ def mlp(params, x):
     return x @ params[-1]["w"] + params[-1]["b"]
 
 
-def actor_apply(params, obs):
-    """x(s): both discrete actions' parameters in [-1, 1]."""
-    return jnp.tanh(mlp(params, obs))
+BOUNDS = ("tanh", "inverting")
+
+
+def actor_apply(params, obs, bound: str = "tanh"):
+    """x(s): both discrete actions' parameters in [-1, 1]: tanh of the last layer, or (inverting
+    gradients) the last layer clipped, which the actor update keeps inside the bounds."""
+    out = mlp(params, obs)
+    return jnp.tanh(out) if bound == "tanh" else jnp.clip(out, -1.0, 1.0)
+
+
+def n_modes(critic) -> int:
+    """Number of discrete actions of a critic (its output width; static under jit)."""
+    return critic[-1]["b"].shape[-1]
 
 
 def critic_apply(params, obs, x, multipass: bool):
-    """Q(s, ., x): one value per discrete action. Multi-pass: Q_k from the input with only x_k."""
+    """Q(s, ., x): one value per discrete action. Multi-pass: Q_k from the input with only the
+    parameter of action k (MODE_PARAMS)."""
     if not multipass:
         return mlp(params, jnp.concatenate([obs, x], axis=-1))
-    eye = jnp.eye(N_DISCRETE, PARAM_DIM, dtype=x.dtype)
-    passes = jax.vmap(lambda m: mlp(params, jnp.concatenate([obs, x * m], axis=-1)))(eye)
-    return jnp.stack([passes[k, ..., k] for k in range(N_DISCRETE)], axis=-1)
+    n = n_modes(params)
+    masks = jnp.asarray(MODE_PARAMS[n], dtype=x.dtype)
+    passes = jax.vmap(lambda m: mlp(params, jnp.concatenate([obs, x * m], axis=-1)))(masks)
+    return jnp.stack([passes[k, ..., k] for k in range(n)], axis=-1)
+
+
+def to_env_action(n: int, k, x):
+    """The agent's (discrete action, parameters) as the environment's (clutch, x).
+
+    With 2 actions they are the same. With 3: EV is (0, x_0 = -1), series is (0, x_0) with the
+    agent's x_0 in [-1, 1] mapped onto the environment's series range (-0.8, 1] (above the
+    engine-off band), clutch engaged is (1, x_1)."""
+    if n == 2:
+        return k, x
+    x0 = jnp.where(k == 0, -1.0, jnp.maximum(-0.8 + 0.9 * (x[..., 0] + 1.0), -0.7999))
+    return (k == 2).astype(jnp.int32), jnp.stack([x0, x[..., 1]], axis=-1)
 
 
 def critics_apply(critics, obs, x, multipass: bool):
@@ -185,7 +234,7 @@ def init_agent(cfg: Config, key) -> Agent:
     n_critics = 2 if cfg.twin else 1
     h = cfg.hidden
     actor = mlp_init(ka, [OBS_DIM, h, h, PARAM_DIM])
-    critics = jax.vmap(lambda k: mlp_init(k, [OBS_DIM + PARAM_DIM, h, h, N_DISCRETE]))(
+    critics = jax.vmap(lambda k: mlp_init(k, [OBS_DIM + PARAM_DIM, h, h, cfg.action_modes]))(
         jax.random.split(kc, n_critics))
     a_opt, c_opt = optimizers(cfg)
     copy = lambda t: jax.tree_util.tree_map(jnp.array, t)  # noqa: E731  (distinct buffers)
@@ -204,7 +253,7 @@ class Batch(NamedTuple):
 
 def td_target(cfg: Config, agent: Agent, batch: Batch, key):
     """y = r + gamma (1 - done) max_k min_i Q'_i(s', k, x~(s'))."""
-    x_next = actor_apply(agent.actor_target, batch.next_obs)
+    x_next = actor_apply(agent.actor_target, batch.next_obs, cfg.bound)
     if cfg.smoothing:
         noise = jnp.clip(cfg.policy_noise * jax.random.normal(key, x_next.shape),
                          -cfg.noise_clip, cfg.noise_clip)
@@ -224,8 +273,26 @@ def critic_loss(critics, cfg: Config, batch: Batch, y):
 def actor_loss(actor, critics, cfg: Config, obs):
     """-sum_k Q_1(s, k, x(s)), averaged over the batch."""
     q1 = critic_apply(jax.tree_util.tree_map(lambda a: a[0], critics), obs,
-                      actor_apply(actor, obs), cfg.multipass)
+                      actor_apply(actor, obs, cfg.bound), cfg.multipass)
     return -jnp.mean(jnp.sum(q1, axis=-1))
+
+
+def actor_loss_and_grad(actor, critics, cfg: Config, obs):
+    """The actor loss and its gradient. ``bound="inverting"``: Hausknecht & Stone's inverting
+    gradients (2016) on the unsquashed parameters p: dQ/dp is scaled by (1 - p) / 2 where it
+    pushes p up and by (p + 1) / 2 where it pushes p down, so that p approaches the bounds
+    ever more slowly and is pushed back beyond them, and the gradient never vanishes at a
+    bound as tanh's does (a parameter squashed to -1 stays there)."""
+    if cfg.bound == "tanh":
+        return jax.value_and_grad(actor_loss)(actor, critics, cfg, obs)
+    c1 = jax.tree_util.tree_map(lambda a: a[0], critics)
+    p, vjp = jax.vjp(lambda a: mlp(a, obs), actor)
+    q_sum = lambda x: jnp.sum(critic_apply(c1, obs, x, cfg.multipass))  # noqa: E731
+    q, dq = jax.value_and_grad(q_sum)(p)
+    scale = jnp.where(dq > 0, (1.0 - p) * 0.5, (p + 1.0) * 0.5)
+    n = obs.shape[0]
+    (grads,) = vjp(-dq * scale / n)
+    return -q / n, grads
 
 
 def soft_update(target, online, tau):
@@ -243,7 +310,7 @@ def update(cfg: Config, agent: Agent, batch: Batch, key):
     n = agent.updates + 1
 
     def delayed(_):
-        a_loss, g = jax.value_and_grad(actor_loss)(agent.actor, critics, cfg, batch.obs)
+        a_loss, g = actor_loss_and_grad(agent.actor, critics, cfg, batch.obs)
         u, a_state = a_opt.update(g, agent.actor_opt, agent.actor)
         actor = optax.apply_updates(agent.actor, u)
         return (actor, a_state, soft_update(agent.actor_target, actor, cfg.tau),
@@ -261,7 +328,7 @@ def update(cfg: Config, agent: Agent, batch: Batch, key):
 
 def greedy(cfg: Config, actor, critic1, obs):
     """Deterministic policy: x = x(s), k = argmax_k Q_1(s, k, x)."""
-    x = actor_apply(actor, obs)
+    x = actor_apply(actor, obs, cfg.bound)
     q = critic_apply(critic1, obs, x, cfg.multipass)
     return jnp.argmax(q, axis=-1).astype(jnp.int32), x
 
@@ -281,10 +348,10 @@ def explore(cfg: Config, agent: Agent, obs, step, key):
     k1, k2, k3, k4, k5 = jax.random.split(key, 5)
     k_greedy, x = greedy(cfg, agent.actor, first_critic(agent.critics), obs)
     x = jnp.clip(x + cfg.exploration_noise * jax.random.normal(k1, x.shape), -1.0, 1.0)
-    k_rand = jax.random.randint(k2, (), 0, N_DISCRETE)
+    k_rand = jax.random.randint(k2, (), 0, cfg.action_modes)
     k = jnp.where(jax.random.uniform(k3) < epsilon_at(cfg, step), k_rand, k_greedy)
     warm = step < cfg.learning_starts
-    k = jnp.where(warm, jax.random.randint(k4, (), 0, N_DISCRETE), k)
+    k = jnp.where(warm, jax.random.randint(k4, (), 0, cfg.action_modes), k)
     x = jnp.where(warm, jax.random.uniform(k5, x.shape, jnp.float32, -1.0, 1.0), x)
     return k.astype(jnp.int32), x
 
@@ -350,7 +417,8 @@ def train_chunk(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
     def body(ts: TrainState, _):
         key, k_act, k_upd, k_smp, k_rst = jax.random.split(ts.key, 5)
         k, x = explore(cfg, ts.agent, ts.obs, ts.step, k_act)
-        es, obs2, r, done, info = E.step(params, ts.env_state, k, x)
+        es, obs2, r, done, info = E.step(params, ts.env_state,
+                                         *to_env_action(cfg.action_modes, k, x))
         buf = buffer_add(ts.buffer, ts.obs, k, x, r, obs2, done.astype(jnp.float32))
         ep_cost, ep_return = es.ep_cost, es.ep_return
         es_reset, obs_reset = E.reset(params, k_rst)

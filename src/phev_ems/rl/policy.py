@@ -13,9 +13,10 @@ import numpy as np
 from ..errors import InputError
 from ..strategies.base import Action, Observation, Strategy
 from .env import decode_action, observe
-from .pdqn_td3 import actor_apply, critic_apply
+from .pdqn_td3 import actor_apply, critic_apply, n_modes, to_env_action
 
-FORMAT = "phev-ems-pdqn-policy-v1"
+FORMAT = "phev-ems-pdqn-policy-v2"
+"""v2: clutch engaged always runs the engine (10-100 % of T_max); v1 files decode differently."""
 
 
 @jax.tree_util.register_dataclass
@@ -27,11 +28,13 @@ class PolicyStrategy(Strategy):
     critic: list
     multipass: bool = field(default=False, metadata=dict(static=True))
     name: str = field(default="pdqn-td3", metadata=dict(static=True))
+    bound: str = field(default="inverting", metadata=dict(static=True))
 
     def act(self, veh, state, obs: Observation):
         o = observe(obs.speed_mps, obs.demand_torque_nm, obs.soc)
-        x = actor_apply(self.actor, o)
+        x = actor_apply(self.actor, o, self.bound)
         k = jnp.argmax(critic_apply(self.critic, o, x, self.multipass), axis=-1)
+        k, x = to_env_action(n_modes(self.critic), k, x)
         torque, clutch, _ = decode_action(veh, obs.wheel_speed_rad_per_s, k, x)
         return state, Action(torque, clutch)
 
@@ -51,16 +54,33 @@ def _unflatten(data, prefix):
     return layers
 
 
-def save_policy(path, actor, critic, algo: str, meta: dict | None = None) -> Path:
-    """Write actor and first critic weights plus metadata (JSON) to ``path`` atomically."""
+def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
+    """Write a policy (actor and first-critic weights, algorithm and actor bound) plus metadata
+    (JSON) to ``path`` atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    info = dict(format=FORMAT, algo=algo, **(meta or {}))
+    info = dict(format=FORMAT, algo=policy.name, bound=policy.bound, **(meta or {}))
+    actor, critic = policy.actor, policy.critic
     arrays = {**_flatten("actor", actor), **_flatten("critic", critic)}
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, meta=np.asarray(json.dumps(info)), **arrays)
     tmp.replace(path)
     return path
+
+
+def _check_shapes(actor, critic):
+    """Input and output sizes of the networks must be those of the environment."""
+    from .pdqn_td3 import MODE_PARAMS, OBS_DIM, PARAM_DIM
+
+    for name, layers, n_in, n_out in (("actor", actor, OBS_DIM, (PARAM_DIM,)),
+                                      ("critic", critic, OBS_DIM + PARAM_DIM, tuple(MODE_PARAMS))):
+        if not layers:
+            raise ValueError(f"no {name} layers")
+        shapes = [layer["w"].shape for layer in layers]
+        chained = all(a[1] == b[0] for a, b in zip(shapes[:-1], shapes[1:]))
+        if shapes[0][0] != n_in or shapes[-1][1] not in n_out or not chained:
+            raise ValueError(f"{name} layer shapes {shapes} do not map {n_in} inputs to "
+                             f"{n_out} outputs")
 
 
 def load_policy(path) -> PolicyStrategy:
@@ -73,11 +93,18 @@ def load_policy(path) -> PolicyStrategy:
     try:
         with np.load(p, allow_pickle=False) as data:
             meta = json.loads(str(data["meta"]))
-            if meta.get("format") != FORMAT:
-                raise ValueError("unknown format")
+            fmt = meta.get("format")
+            if fmt != FORMAT:
+                old = str(fmt).startswith("phev-ems-pdqn-policy-")
+                raise ValueError(f"format {fmt!r} is from another phev-ems version, retrain with "
+                                 f"this one" if old else "unknown format")
             actor = _unflatten(data, "actor")
             critic = _unflatten(data, "critic")
+            _check_shapes(actor, critic)
     except (ValueError, KeyError, OSError) as exc:
         raise InputError(f"{path}: not a phev-ems policy file ({exc})") from None
     algo = meta.get("algo", "pdqn-td3")
-    return PolicyStrategy(actor, critic, multipass=algo == "mp-dqn", name=algo)
+    bound = meta.get("bound", "tanh")
+    if bound not in ("tanh", "inverting"):
+        raise InputError(f"{path}: unknown actor bound {bound!r} in the policy file")
+    return PolicyStrategy(actor, critic, multipass=algo == "mp-dqn", name=algo, bound=bound)

@@ -63,7 +63,7 @@ def evaluate(veh: Vehicle, policy: PolicyStrategy, cycle, soc0s=EVAL_SOC0) -> di
 
 def policy_of(cfg: Config, ts: TrainState) -> PolicyStrategy:
     return PolicyStrategy(ts.agent.actor, first_critic(ts.agent.critics),
-                          multipass=cfg.multipass, name=cfg.algo)
+                          multipass=cfg.multipass, name=cfg.algo, bound=cfg.bound)
 
 
 def train_seed(cfg: Config, veh: Vehicle, out: Path, resume: bool = False, progress: bool = True,
@@ -77,7 +77,8 @@ def train_seed(cfg: Config, veh: Vehicle, out: Path, resume: bool = False, progr
     out.mkdir(parents=True, exist_ok=True)
     cycle = load_cycle(cfg.cycle, cfg.repeat)
     eval_cycle = eval_cycle or cycle
-    params = E.make_env_params(veh, cycle, (cfg.soc0_low, cfg.soc0_high), cfg.reward_scale)
+    params = E.make_env_params(veh, cycle, (cfg.soc0_low, cfg.soc0_high), cfg.reward_scale,
+                              cfg.equivalence_factor, (cfg.equivalence_soc_low, cfg.equivalence_soc_high))
     n_chunks = math.ceil(cfg.total_steps / cfg.chunk_steps)
     ts = init_train_state(cfg, params)
     ckpt = out / "checkpoint.npz"
@@ -130,7 +131,7 @@ def train_seed(cfg: Config, veh: Vehicle, out: Path, resume: bool = False, progr
         score = float(np.mean([selection_score(ev[s]) for s in EVAL_SOC0]))
         if score < best:
             best = score
-            save_policy(out / "best_policy.npz", policy.actor, policy.critic, cfg.algo,
+            save_policy(out / "best_policy.npz", policy,
                         dict(seed=cfg.seed, step=step, eval_cost=score))
         _write_metrics(metrics_path, rows)
         _save_state(ckpt, ts, dict(chunks=done_chunks, best=best, rows=rows))
@@ -145,8 +146,7 @@ def train_seed(cfg: Config, veh: Vehicle, out: Path, resume: bool = False, progr
     if bar is not None:
         bar.close()
     policy = policy_of(cfg, ts)
-    save_policy(out / "policy.npz", policy.actor, policy.critic, cfg.algo,
-                dict(seed=cfg.seed, step=done_chunks * cfg.chunk_steps))
+    save_policy(out / "policy.npz", policy, dict(seed=cfg.seed, step=done_chunks * cfg.chunk_steps))
     ev = evaluate(veh, policy, eval_cycle)
     result = dict(seed=cfg.seed, steps=done_chunks * cfg.chunk_steps,
                   train_sps=float(np.nanmean([r["charts/sps"] for r in rows[1:]] or [math.nan])),

@@ -5,14 +5,16 @@ from __future__ import annotations
 from ..errors import InputError
 from .base import Action, Observation, Strategy
 from .cdcs import CDCS
+from .ecms import ECMS
 from .ev_only import EVOnly
 from .replay import ActionSequence
 
-_REGISTRY = {"cdcs": CDCS, "ev-only": EVOnly}
+_REGISTRY = {"cdcs": CDCS, "ecms": ECMS, "ev-only": EVOnly}
 
 
 def get_strategy(name_or_strategy) -> Strategy:
-    """A strategy object from a name (``cdcs``, ``ev-only``) or a :class:`Strategy` as is."""
+    """A strategy object from a name (``cdcs``, ``ecms``, ``ev-only``; default parameters) or a
+    :class:`Strategy` as is."""
     if isinstance(name_or_strategy, Strategy):
         return name_or_strategy
     key = str(name_or_strategy).strip().lower()
@@ -33,5 +35,5 @@ def available() -> list[str]:
     return sorted(_REGISTRY) + ["dp", "pdqn-td3"]
 
 
-__all__ = ["Action", "Observation", "Strategy", "CDCS", "EVOnly", "ActionSequence",
+__all__ = ["Action", "Observation", "Strategy", "CDCS", "ECMS", "EVOnly", "ActionSequence",
            "get_strategy", "available"]

@@ -1,0 +1,163 @@
+"""ECMS: the equivalent consumption minimization strategy, a causal baseline.
+
+On every step the strategy evaluates all controls of DP's grid (clutch open/engaged x engine
+torque) at the current SOC and takes the one with the smallest equivalent cost
+
+    J(u) = C_fuel(u) + lambda(SOC) C_el(u),    lambda(SOC) = lambda0 + k_soc (SOC_target - SOC),
+
+where ``C_fuel`` and ``C_el`` are the fuel and electricity parts of the simulator's step cost
+(paper eq. 26) [CNY] and ``lambda`` [-] weighs the electricity (negative when charging) against
+the fuel. Controls that are mechanically infeasible, or that the battery cannot serve at this SOC,
+are excluded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import InputError
+from ..powertrain import battery, mechanics, step_cost_cny
+from ..powertrain.step import TORQUE_TOL_NM
+from .base import Action, Observation, Strategy
+
+BIG = 1.0e6
+"""Equivalent cost of an excluded control [CNY]; finite, so no inf/NaN arithmetic."""
+SERVED_TOL_W = 1.0
+"""A battery request is served when the exchanged power is within this of it [W] (the summary's
+battery-shortfall threshold)."""
+
+
+def _controls(veh, torque_points: int):
+    # Imported here: phev_ems.dp imports this package (ActionSequence), so a module-level import
+    # would be circular.
+    from ..dp import control_grid
+
+    return control_grid(veh, torque_points)
+
+
+def _step_period(obs: Observation):
+    """The cycle's sample period [s], recovered from the whole-cycle observations.
+
+    Strategies are not told ``dt``. With step-mean speeds ``vm_k = (v_k + v_{k+1}) / 2`` and
+    forward-difference accelerations ``a_k = (v_{k+1} - v_k) / dt`` (see ``wheel_demand``),
+    ``vm_{k+1} - vm_k = dt (a_k + a_{k+1}) / 2`` holds exactly; ``dt`` is its least-squares
+    solution over the cycle, 1 s for a cycle without any acceleration. (The arg-min of ``J`` does
+    not depend on ``dt``; only the battery check does.)
+    """
+    vm, a = obs.speed_mps, obs.accel_mps2
+    x = 0.5 * (a[1:] + a[:-1])
+    y = vm[1:] - vm[:-1]
+    sxx = jnp.sum(x * x)
+    return jnp.where(sxx > 0, jnp.sum(x * y) / jnp.where(sxx > 0, sxx, 1.0), 1.0)
+
+
+def _number(label: str, value):
+    """``value`` as a float array for validation; None for a tracer or a pytree placeholder."""
+    if isinstance(value, jax.core.Tracer):
+        return None
+    if isinstance(value, str):
+        raise InputError(f"ecms: {label} must be a number, got {value!r}")
+    if isinstance(value, (bool, int, float, np.number, np.ndarray, jax.Array)):
+        return np.asarray(value, float)
+    # jit, vmap and tree_map rebuild the dataclass with tracers, None or sentinel objects.
+    return None
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ECMS(Strategy):
+    """Equivalent consumption minimization with a linear SOC feedback on the equivalence factor.
+
+    Parameters
+    ----------
+    lambda0 : float, default 2.0 [-]
+        Equivalence factor at ``soc_target``: the weight on the electricity cost [CNY per CNY of
+        grid electricity at the tariff]. 2.0 is the charge-sustaining value, the weight at which
+        the strategy just sustains charge on 3 x WLTC started at the target (docs/model.md,
+        "ECMS baseline"). 1.0 would value battery energy at the tariff.
+    k_soc : float, default 2.0 [1/SOC, i.e. per unit SOC]
+        SOC feedback gain: ``lambda = lambda0 + k_soc (soc_target - SOC)``, clipped at 0. With the
+        defaults the weight falls to ~1 (the tariff) at SOC 0.8, so a charged battery is spent
+        almost as cheaply as grid electricity, and rises as SOC drops below the target.
+    soc_target : float, default 0.31 [-]
+        SOC the feedback holds in charge sustaining (just above DP's 0.3 floor).
+    torque_points : int, default 121 (static)
+        Engine torque grid points over [0, max torque], as in DP's control grid
+        (:func:`phev_ems.dp.control_grid`): 2 x ``torque_points`` controls per step.
+
+    Per step, the controls' fuel cost [CNY], battery terminal power [W] (with and without
+    regeneration: the common step cuts it at SOC >= ``soc_max``) and mechanical feasibility are
+    tabulated once for the whole cycle in :meth:`prepare`; :meth:`act` only runs the battery at
+    the current SOC. Excluded controls: engine request outside its limits, unmet wheel demand,
+    a battery request beyond its limits, or SOC ending below ``soc_min``. Ties go to the first
+    control (clutch open, then lower torque). If no control is admissible: below ``soc_min`` (a
+    run started there) the least ``J`` among the controls the battery serves as requested, i.e.
+    charging; otherwise the one leaving the least power undelivered (EV on a tie).
+    """
+
+    lambda0: float = 2.0
+    k_soc: float = 2.0
+    soc_target: float = 0.31
+    torque_points: int = field(default=121, metadata=dict(static=True))
+    name: str = field(default="ecms", metadata=dict(static=True))
+
+    def __post_init__(self):
+        tp = self.torque_points
+        if isinstance(tp, bool) or not isinstance(tp, (int, np.integer)) or tp < 2:
+            raise InputError(f"ecms: torque_points must be an integer >= 2, got {tp!r}")
+        checks = (("lambda0", lambda v: v >= 0.0, ">= 0"),
+                  ("k_soc", lambda v: v >= 0.0, ">= 0"),
+                  ("soc_target", lambda v: (v > 0.0) & (v < 1.0), "in (0, 1)"))
+        for label, ok, what in checks:
+            raw = getattr(self, label)
+            v = _number(label, raw)
+            if v is not None and not (np.all(np.isfinite(v)) and np.all(ok(v))):
+                raise InputError(f"ecms: {label} must be a finite number {what}, got {raw!r}")
+
+    def prepare(self, veh, obs: Observation):
+        torque, clutch = _controls(veh, self.torque_points)
+        dt = _step_period(obs)
+        w = obs.wheel_speed_rad_per_s[:, None]
+        d = obs.demand_torque_nm[:, None]
+        m_on = mechanics(veh, w, d, torque[None, :], clutch[None, :], True)
+        m_off = mechanics(veh, w, d, torque[None, :], clutch[None, :], False)
+        # Only the battery power depends on regen_ok (it limits the generating motor torque,
+        # i.e. braking steps): fuel, engine limits and the drive shortfall are the same.
+        ok = m_on.engine_ok & (m_on.shortfall_nm <= TORQUE_TOL_NM)
+        return dict(
+            fuel_cny=step_cost_cny(veh, m_on.fuel_rate_g_per_s, 0.0, dt),
+            p_on_w=m_on.battery_power_w, p_off_w=m_off.battery_power_w,
+            ok=ok, engine_ok=m_on.engine_ok, shortfall_nm=m_on.shortfall_nm,
+            dt_s=jnp.broadcast_to(dt, obs.speed_mps.shape),
+        )
+
+    def equivalence_factor(self, soc):
+        """lambda(SOC) [-], the weight on the electricity cost."""
+        return jnp.maximum(self.lambda0 + self.k_soc * (self.soc_target - soc), 0.0)
+
+    def act(self, veh, state, obs: Observation):
+        p = obs.prep
+        torque, clutch = _controls(veh, self.torque_points)
+        soc, dt = obs.soc, p["dt_s"]
+        regen = soc < veh.battery.soc_max
+        p_batt = jnp.where(regen, p["p_on_w"], p["p_off_w"])
+        b = battery(veh, soc, p_batt, dt)
+        elec = step_cost_cny(veh, 0.0, p_batt, dt)
+        j = p["fuel_cny"] + self.equivalence_factor(soc) * elec
+        feasible = p["ok"] & b.ok & (b.soc_next >= veh.battery.soc_min)
+        score = jnp.where(feasible, jnp.minimum(j, BIG / 2), BIG)
+        u = jnp.argmin(score)
+        # Nothing admissible. (a) SOC started below soc_min: the least J among the controls the
+        # battery serves as requested (charging ones), which climbs back to the floor.
+        served = p["ok"] & (jnp.abs(b.shortfall_w) <= SERVED_TOL_W)
+        u_served = jnp.argmin(jnp.where(served, j, jnp.inf))
+        # (b) Otherwise the engine-admissible control with the least undelivered power (wheel
+        # shortfall plus battery shortfall) [W]; ties go to EV (control 0).
+        lack = p["shortfall_nm"] * obs.wheel_speed_rad_per_s + jnp.abs(b.shortfall_w)
+        u_lack = jnp.argmin(jnp.where(p["engine_ok"], lack, jnp.inf))
+        u = jnp.where(score[u] < BIG, u, jnp.where(jnp.any(served), u_served, u_lack))
+        return state, Action(jnp.asarray(torque)[u], jnp.asarray(clutch)[u])

@@ -1,0 +1,186 @@
+"""ECMS baseline: beats CD-CS, never beats DP on DP's problem, behaves monotonically in lambda0,
+picks the minimum of its objective over the common step, rejects bad parameters."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phev_ems
+from phev_ems import InputError, simulate
+from phev_ems.cli import main
+from phev_ems.cycles import cycle_from_arrays
+from phev_ems.dp import control_grid, solve_dp
+from phev_ems.powertrain import mechanics, step, step_cost_cny
+from phev_ems.simulation import cycle_arrays
+from phev_ems.strategies import ECMS, Observation, available, get_strategy
+from phev_ems.strategies.ecms import _step_period
+
+
+@pytest.fixture(scope="module")
+def wltc():
+    return phev_ems.load_cycle("wltc")
+
+
+def obs_of(veh, cycle):
+    """Whole-cycle observations as simulate() builds them (soc None)."""
+    ca = cycle_arrays(veh, cycle)
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return Observation(jnp.arange(ca.speed_mps.size), f(ca.speed_mps), f(ca.accel_mps2),
+                       f(ca.wheel_speed_rad_per_s), f(ca.demand_torque_nm), None), ca
+
+
+def test_registered():
+    s = get_strategy("ecms")
+    assert isinstance(s, ECMS) and s.name == "ecms" and "ecms" in available()
+    assert (s.lambda0, s.k_soc, s.soc_target, s.torque_points) == (2.0, 2.0, 0.31, 121)
+    # lambda falls to about the tariff (1) at SOC 0.8 and is lambda0 at the target.
+    assert float(s.equivalence_factor(0.8)) == pytest.approx(1.02)
+    assert float(s.equivalence_factor(0.31)) == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("soc0", [0.8, 0.3])
+def test_beats_cdcs_within_limits(veh, wltc, limits, soc0):
+    """1 x WLTC: cheaper than CD-CS, demand always met, SOC inside [soc_min, 1]."""
+    res = simulate(veh, wltc, "ecms", soc0)
+    s, cd = res.summary, simulate(veh, wltc, "cdcs", soc0).summary
+    assert s["cost_cny"] < cd["cost_cny"] - 0.5, (s["cost_cny"], cd["cost_cny"])
+    assert s["shortfall_s"] == 0
+    assert np.all(res.trajectory["feasible"])
+    assert veh.battery.soc_min <= s["soc_min"] and s["soc_max"] <= 1.0
+    if soc0 == 0.3:
+        assert abs(s["soc_end"] - 0.3) < 0.01  # charge sustaining near soc_target
+    limits(res.trajectory, f"ecms {soc0}")
+
+
+@pytest.mark.parametrize("soc0", [0.8, 0.5])
+def test_dp_never_beaten_by_ecms(veh, soc0):
+    """1 x NEDC: DP's replayed cost <= ECMS's when ECMS's whole SOC path stays in DP's window
+    [0.3, 0.9] and ends at >= 0.3 (as in test_dp.py). From SOC0 0.3 ECMS dips below 0.3 (its
+    target is 0.31, the dips are brief) and so solves a looser problem; that case is not compared.
+    """
+    cyc = phev_ems.load_cycle("nedc")
+    e = simulate(veh, cyc, "ecms", soc0).summary
+    assert e["soc_min"] >= 0.3 - 5e-4 and e["soc_max"] <= 0.9 and e["soc_end"] >= 0.3
+    assert e["shortfall_s"] == 0
+    dp = solve_dp(veh, cyc, soc0).result.summary
+    assert dp["cost_cny"] <= e["cost_cny"] + 1e-6, (dp["cost_cny"], e["cost_cny"])
+
+
+def test_larger_lambda0_burns_more_fuel_and_keeps_more_charge(veh, wltc):
+    lo = simulate(veh, wltc, ECMS(lambda0=1.8), 0.5).summary
+    hi = simulate(veh, wltc, ECMS(lambda0=2.2), 0.5).summary
+    assert hi["fuel_l"] > lo["fuel_l"] + 0.1
+    assert hi["soc_end"] > lo["soc_end"] + 0.05
+    assert lo["shortfall_s"] == hi["shortfall_s"] == 0
+
+
+def one_step(obs, prep, t, soc):
+    """Step ``t``'s observation at ``soc``, with its slice of ``prep``."""
+    pick = lambda a: a[t]  # noqa: E731
+    return Observation(obs.t[t], obs.speed_mps[t], obs.accel_mps2[t],
+                       obs.wheel_speed_rad_per_s[t], obs.demand_torque_nm[t], jnp.float32(soc),
+                       jax.tree.map(pick, prep))
+
+
+# Mild and hard acceleration, clutchable speeds (> 54.6 km/h), cruise, braking, standstill, and
+# 0 -> 60 km/h in 1 s at the end, which no control can deliver.
+SMALL_KMH = [0.0, 8.0, 20.0, 35.0, 50.0, 62.0, 70.0, 70.0, 65.0, 45.0, 20.0, 0.0, 0.0, 60.0, 60.0]
+
+
+def test_act_is_the_argmin_over_the_common_step(veh):
+    """On every step of a short cycle and at SOC 0.21 ... 0.95, the action equals the minimum of
+    fuel + lambda electricity evaluated control by control with powertrain.step (regeneration
+    cut at soc_max included). On the step where nothing is feasible, it is the
+    engine-admissible control leaving the least power undelivered (wheel plus battery)."""
+    strat = ECMS()
+    cyc = cycle_from_arrays("small", np.arange(len(SMALL_KMH), dtype=float), SMALL_KMH)
+    obs, ca = obs_of(veh, cyc)
+    prep = jax.jit(strat.prepare, static_argnums=0)(veh, obs)
+    torque, clutch = control_grid(veh, strat.torque_points)
+    act = jax.jit(strat.act, static_argnums=0)
+    step_all = jax.jit(step, static_argnums=0)
+    impossible = 0
+    for t in range(ca.speed_mps.size):
+        for soc in (0.21, 0.31, 0.5, 0.8, 0.95):
+            _, a = act(veh, (), one_step(obs, prep, t, soc))
+            out = step_all(veh, jnp.float32(soc), ca.wheel_speed_rad_per_s[t],
+                           ca.demand_torque_nm[t], torque, clutch, ca.dt_s)
+            feas = np.asarray(out.feasible)
+            if feas.any():
+                fuel = step_cost_cny(veh, out.mech.fuel_rate_g_per_s, 0.0, ca.dt_s)
+                elec = step_cost_cny(veh, 0.0, out.batt.power_w, ca.dt_s)
+                score = np.where(feas, np.asarray(fuel + strat.equivalence_factor(soc) * elec),
+                                 np.inf)
+            else:
+                impossible += 1
+                score = np.asarray(out.mech.shortfall_nm * ca.wheel_speed_rad_per_s[t]
+                                   + out.batt.shortfall_w)
+                score = np.where(np.asarray(out.mech.engine_ok), score, np.inf)
+            u = int(np.argmin(score))
+            assert np.isfinite(score[u]), (t, soc)
+            assert (float(a.engine_torque_nm), float(a.clutch)) == (torque[u], clutch[u]), (t, soc)
+    assert impossible == 5  # the last step, at every SOC
+
+
+def test_below_soc_min_climbs_back_to_the_floor(veh):
+    """From SOC0 0.15 (below soc_min) no control is admissible: ECMS charges with the least J
+    among the controls the battery serves, reaches the floor within a minute and then sustains."""
+    res = simulate(veh, phev_ems.load_cycle("nedc"), "ecms", 0.15)
+    s, tr = res.summary, res.trajectory
+    assert s["shortfall_s"] == 0
+    assert all(np.all(np.isfinite(np.asarray(v, float))) for v in tr.values())
+    back = int(np.argmax(tr["soc"] >= veh.battery.soc_min))
+    assert 0 < back <= 60
+    assert np.all(tr["feasible"][back:]) and np.all(tr["soc"][back:] >= veh.battery.soc_min)
+    assert abs(s["soc_end"] - 0.31) < 0.01
+
+
+def test_only_battery_power_depends_on_regen(veh, wltc):
+    """prepare() keeps one fuel / feasibility table: regen_ok changes only the battery power."""
+    _, ca = obs_of(veh, wltc)
+    torque, clutch = control_grid(veh, 121)
+    w, d = ca.wheel_speed_rad_per_s[:, None], ca.demand_torque_nm[:, None]
+    mech = jax.jit(mechanics, static_argnums=0)
+    on = mech(veh, w, d, torque[None], clutch[None], jnp.asarray(True))
+    off = mech(veh, w, d, torque[None], clutch[None], jnp.asarray(False))
+    for k in ("fuel_rate_g_per_s", "engine_ok", "shortfall_nm"):
+        assert np.array_equal(np.asarray(getattr(on, k)), np.asarray(getattr(off, k))), k
+    assert not np.array_equal(np.asarray(on.battery_power_w), np.asarray(off.battery_power_w))
+
+
+def test_step_period_recovered_from_observations(veh, wltc):
+    obs, _ = obs_of(veh, wltc)
+    assert float(_step_period(obs)) == pytest.approx(1.0, rel=1e-5)
+    coarse = cycle_from_arrays("wltc2s", wltc.time_s[::2], wltc.speed_mps[::2] * 3.6)
+    obs2, _ = obs_of(veh, coarse)
+    assert float(_step_period(obs2)) == pytest.approx(2.0, rel=1e-5)
+    flat = cycle_from_arrays("flat", np.arange(5.0), np.full(5, 50.0))
+    assert float(_step_period(obs_of(veh, flat)[0])) == 1.0
+
+
+@pytest.mark.parametrize("kwargs, fragment", [
+    (dict(lambda0=-0.1), "lambda0"),
+    (dict(lambda0=float("nan")), "lambda0"),
+    (dict(lambda0="2"), "lambda0"),
+    (dict(k_soc=float("inf")), "k_soc"),
+    (dict(k_soc=-1.0), "k_soc"),
+    (dict(soc_target=0.0), "soc_target"),
+    (dict(soc_target=1.0), "soc_target"),
+    (dict(soc_target=float("nan")), "soc_target"),
+    (dict(torque_points=1), "torque_points"),
+    (dict(torque_points=2.5), "torque_points"),
+])
+def test_bad_parameters(kwargs, fragment):
+    with pytest.raises(InputError, match=fragment) as exc:
+        ECMS(**kwargs)
+    assert "\n" not in str(exc.value)
+
+
+def test_cli_simulate_ecms_json(capsys):
+    assert main(["simulate", "--strategy", "ecms", "--cycle", "nedc", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["strategy"] == "ecms" and s["cycle"] == "nedc" and s["shortfall_s"] == 0
+    assert np.isfinite(s["cost_cny"]) and s["cost_cny"] > 0
