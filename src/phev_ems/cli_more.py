@@ -96,7 +96,7 @@ def _cmd_compare(args) -> int:
 def add_commands(sub):
     from .cli import _float, _positive_int
 
-    c = sub.add_parser("compare", help="the paper's experiment: DP, CD-CS and PDQN-TD3 on "
+    c = sub.add_parser("compare", help="the paper's experiment: DP, CD-CS, ECMS and PDQN-TD3 on "
                        "3xWLTC, 5xNEDC and 3xCLTC, tables, figures and a report")
     c.add_argument("--out", default="results")
     c.add_argument("--policy", default=None, help="trained run folder or policy file (skip training)")

@@ -9,10 +9,18 @@ terminal constraint is configurable.
   rate, battery terminal power, mechanical feasibility) is computed once per (step, control) with
   the common vectorized :func:`~phev_ems.powertrain.mechanics`; only
   :func:`~phev_ems.powertrain.battery` is evaluated per (SOC grid point, control).
-* Backward pass: the cost-to-go is linearly interpolated at the continuous next SOC; next states
-  off the grid and infeasible pairs cost ``BIG``. The last step checks the terminal constraint on
-  the exact next SOC (no interpolation), which removes the terminal border error; the grid study
-  (``phev-ems dp-study``) shows the remaining grid dependence.
+* Backward pass: the cost-to-go is interpolated at the continuous next SOC; next states outside
+  the step's feasible SOC interval and infeasible pairs cost ``BIG``. The last step checks the
+  terminal constraint on the exact next SOC (no interpolation). Earlier steps carry the exact
+  feasible interval [lo_k, hi_k] (the SOCs from which the terminal constraint can still be met,
+  by a Newton step on the most-charging / most-discharging control) and the cost-to-go at its
+  ends: the boundary-line method of Sundstrom, Ambuhl and Guzzella (2010). Interpolation never
+  mixes a feasible grid value with an infeasible (BIG) one, which would turn the constraint into
+  a smeared penalty of ~BIG per grid cell whenever a bound falls between grid points (a terminal
+  constraint inside the SOC window, or steps that must discharge from the window floor); the
+  grid study (``phev-ems dp-study``) shows the remaining grid dependence. When the interval is
+  provably the window on every step (the default problem: terminal bound = window edge, and
+  every step can hold the SOC at either edge) the tracking is skipped, at no cost.
 * Forward pass from the actual SOC0, re-choosing the control at the actual SOC with the
   interpolated cost-to-go; the action sequence is then replayed through
   :func:`~phev_ems.simulate` so that the summary comes from the same pipeline as every strategy.
@@ -40,6 +48,12 @@ BIG = 1.0e6
 """Cost of an infeasible (step, SOC, control) [CNY]; finite so interpolation stays defined."""
 CHUNK = 450
 """Backward-pass steps per compiled chunk (the progress bar advances per chunk)."""
+SOC_TOL = 1e-6
+"""Tolerance of the SOC window and terminal constraints [-]."""
+EDGE_TOL = 5e-7
+"""A bound this close to a grid point or window edge is taken as on it [-]: a grid point this far
+outside the feasible interval still counts as feasible (it is, within ``SOC_TOL``); farther out
+the interpolation replaces it by the bound."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +130,11 @@ class DPSolution:
     """The replay of the action sequence through :func:`~phev_ems.simulate`."""
     backward_s: float
     forward_s: float
+    soc_lower: np.ndarray | None = None
+    """Lower end of the exact feasible SOC interval at the start of every step and the end
+    (n_steps + 1,): below it the terminal constraint cannot be met [-]."""
+    soc_upper: np.ndarray | None = None
+    """Upper end of the feasible SOC interval (n_steps + 1,) [-]."""
 
 
 def control_grid(veh: Vehicle, torque_points: int):
@@ -141,22 +160,53 @@ def _stage_tables(veh: Vehicle, wheel, demand, torque, clutch, dt_s):
     return p_on, c_on, p_off, c_off
 
 
-def _interp(values, soc, soc0, dsoc, quadratic=True):
-    """Cost-to-go at ``soc`` from its grid values; BIG off the grid.
+def _interp(values, soc, soc0, dsoc, quadratic=True, bounds=None):
+    """Cost-to-go at ``soc`` from its grid values; BIG off the grid or outside ``bounds``.
 
     Linear interpolation, corrected by the local quadratic through the nearest grid point and its
     two neighbours and clipped to their range. Plain linear interpolation of a convex cost-to-go
     overestimates it by ~curvature * dsoc * |dSOC| on every step, an error that accumulates over
     thousands of steps (about 1 % on 3xWLTC at 61 SOC points); the quadratic term removes the
-    first-order part. Where a neighbour is infeasible (>= BIG / 2) it falls back to linear.
+    first-order part.
+
+    ``bounds = (lo, v_lo, hi, v_hi)`` is the exact feasible SOC interval of this step and the
+    cost-to-go at its ends (boundary-line method, see :func:`_bounds_newton`). Outside it the
+    value is BIG; in a cell cut by a bound, the infeasible grid end is replaced by the bound and
+    its value, and the quadratic correction is used only where all three grid points are inside
+    the interval. Without it, a cell between an infeasible (BIG) and a feasible grid point would
+    blend them into a huge but "finite" value: a soft penalty that smears the constraint and that
+    the clipped quadratic turns into free SOC (a whole cell per step) next to the wall.
     """
     n = values.shape[0]
     u = (soc - soc0) / dsoc
-    inside = (u >= -1e-4) & (u <= n - 1 + 1e-4)
-    u = jnp.clip(u, 0.0, n - 1.0)
+    if bounds is None:
+        inside = (u >= -1e-4) & (u <= n - 1 + 1e-4)
+        u = jnp.clip(u, 0.0, n - 1.0)
+    else:
+        lo, v_lo, hi, v_hi = bounds
+        u_lo = jnp.maximum((lo - soc0) / dsoc, 0.0)
+        u_hi = jnp.minimum((hi - soc0) / dsoc, n - 1.0)
+        inside = (u >= u_lo - 1e-4) & (u <= u_hi + 1e-4)
+        u = jnp.clip(u, u_lo, u_hi)
     i = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, n - 2)
     f = u - i
-    lin = values[i] * (1.0 - f) + values[i + 1] * f
+    va, vb = values[i], values[i + 1]
+    if bounds is not None:
+        # First and last grid points inside [lo, hi]; a cell cut by a bound interpolates between
+        # the bound and its feasible grid end (scalars first, so the per-point work stays small).
+        e = EDGE_TOL / dsoc
+        ia = jnp.ceil(u_lo - e).astype(jnp.int32)
+        ib = jnp.floor(u_hi + e).astype(jnp.int32)
+        r_lo = 1.0 / jnp.maximum(ia - u_lo, 1e-6)
+        r_hi = 1.0 / jnp.maximum(u_hi - ib, 1e-6)
+        r_both = 1.0 / jnp.maximum(u_hi - u_lo, 1e-6)
+        a_out = i < ia
+        b_out = i + 1 > ib
+        f = jnp.where(a_out, (u - u_lo) * jnp.where(b_out, r_both, r_lo),
+                      jnp.where(b_out, (u - ib) * r_hi, f))
+        va = jnp.where(a_out, v_lo, va)
+        vb = jnp.where(b_out, v_hi, vb)
+    lin = va * (1.0 - f) + vb * f
     if not quadratic:
         return jnp.where(inside, lin, BIG)
     j = jnp.clip(jnp.round(u).astype(jnp.int32), 1, n - 2)
@@ -165,6 +215,8 @@ def _interp(values, soc, soc0, dsoc, quadratic=True):
     quad = v0 + 0.5 * g * (vp - vm) + 0.5 * g * g * (vp - 2.0 * v0 + vm)
     quad = jnp.clip(quad, jnp.minimum(jnp.minimum(vm, v0), vp), jnp.maximum(jnp.maximum(vm, v0), vp))
     finite = jnp.maximum(jnp.maximum(vm, v0), vp) < BIG / 2
+    if bounds is not None:
+        finite = finite & (j - 1 >= ia) & (j + 1 <= ib)
     v = jnp.where(finite, quad, lin)
     return jnp.where(inside, v, BIG)
 
@@ -179,59 +231,149 @@ def _q_values(veh, soc, p_on, c_on, p_off, c_off, dt_s, window, future):
     p = jnp.where(regen, p_on[None, :], p_off[None, :])
     c = jnp.where(regen, c_on[None, :], c_off[None, :])
     b = battery(veh, s, p, dt_s)
-    ok = b.ok & (b.soc_next >= window[0] - 1e-6) & (b.soc_next <= window[1] + 1e-6)
+    ok = b.ok & (b.soc_next >= window[0] - SOC_TOL) & (b.soc_next <= window[1] + SOC_TOL)
     q = c + future(b.soc_next)
     return jnp.where(ok & (c < BIG), jnp.minimum(q, BIG), BIG)
 
 
 def _terminal_fn(lo, hi):
     def term(soc):
-        return jnp.where((soc >= lo - 1e-6) & (soc <= hi + 1e-6), 0.0, BIG)
+        return jnp.where((soc >= lo - SOC_TOL) & (soc <= hi + SOC_TOL), 0.0, BIG)
     return term
 
 
-def _backward_chunk(veh, quadratic, grid, p_on, c_on, p_off, c_off, v_next, dt_s, window):
+def _bounds_newton(veh, lo1, hi1, s_lo, s_hi, p_on, c_on, p_off, c_off, dt_s, window):
+    """One Newton step, from ``s_lo`` / ``s_hi``, for the feasible SOC interval [lo, hi] of a step
+    given that of the next step, [lo1, hi1].
+
+    ``lo`` solves ``max_u soc_next(lo, u) = lo1`` (the most-charging feasible control) and ``hi``
+    solves ``min_u soc_next(hi, u) = hi1`` (the most-discharging one), with unit slope:
+    d soc_next / d soc = 1 - O(1e-4), so one step from ``lo1`` / ``hi1`` is off by ~3e-7 (on the
+    safe side) and a second one by float32 rounding. Both are clipped to the window. Where no
+    control is feasible at the start point the bound stays there; its value is then BIG.
+    """
+    s = jnp.stack([s_lo, s_hi])[:, None]
+    regen = s < veh.battery.soc_max
+    p = jnp.where(regen, p_on[None, :], p_off[None, :])
+    c = jnp.where(regen, c_on[None, :], c_off[None, :])
+    b = battery(veh, s, p, dt_s)
+    ok = b.ok & (c < BIG)
+    up = jnp.max(jnp.where(ok[0] & (b.soc_next[0] <= hi1 + SOC_TOL), b.soc_next[0], -jnp.inf))
+    down = jnp.min(jnp.where(ok[1] & (b.soc_next[1] >= lo1 - SOC_TOL), b.soc_next[1], jnp.inf))
+    lo = jnp.where(jnp.isfinite(up), s_lo + (lo1 - up), s_lo)
+    hi = jnp.where(jnp.isfinite(down), s_hi + (hi1 - down), s_hi)
+    lo = jnp.clip(lo, window[0], window[1]).astype(jnp.float32)
+    hi = jnp.clip(hi, window[0], window[1]).astype(jnp.float32)
+    return lo, hi
+
+
+def _window_binds(veh, p_on, c_on, p_off, c_off, dt_s, window):
+    """Whether the feasible interval can leave the window edges on some step (tables of shape
+    (N, U)). It cannot if on every step, started at the lower (upper) edge, some feasible control
+    keeps the SOC within ``EDGE_TOL`` below (above) it: then, with the terminal interval equal to
+    the window, every step's feasible interval is the window and the bounds need no tracking.
+
+    Cheap: per step only the most-charging (most-discharging) control that the battery accepts
+    with a margin is checked, through :func:`~phev_ems.powertrain.battery`. The margin makes the
+    test err only towards "binds" (exact tracking), never the other way.
+    """
+    b = veh.battery
+    q = b.capacity_c / dt_s
+    binds = []
+    for edge, charging in ((window[0], True), (window[1], False)):
+        s = jnp.float32(edge)
+        regen = s < b.soc_max
+        p = jnp.where(regen, p_on, p_off)
+        c = jnp.where(regen, c_on, c_off)
+        voc = b.ocv_v(s)
+        if charging:  # the battery accepts p >= p_lim (current limit); take the smallest p
+            i = jnp.minimum(b.max_charge_current_a, (1.0 - s) * q)
+            p_lim = -(voc * i + b.r_charge_ohm(s) * i * i) * (1.0 - 1e-5)
+            cand = jnp.min(jnp.where((c < BIG) & (p >= p_lim), p, jnp.inf), axis=1)
+        else:  # p <= p_lim (current / SOC limit, peak power); take the largest p
+            r = b.r_discharge_ohm(s)
+            i = jnp.minimum(b.max_discharge_current_a, jnp.maximum((s - b.soc_min) * q, 0.0))
+            p_lim = jnp.where(i < voc / (2.0 * r), voc * i - r * i * i, voc * voc / (4.0 * r))
+            p_lim = p_lim * (1.0 - 1e-5)
+            cand = jnp.max(jnp.where((c < BIG) & (p <= p_lim), p, -jnp.inf), axis=1)
+        ok_cand = jnp.isfinite(cand)
+        bs = battery(veh, s, jnp.where(ok_cand, cand, 0.0), dt_s)
+        inside = (bs.soc_next >= window[0] - SOC_TOL) & (bs.soc_next <= window[1] + SOC_TOL)
+        holds = (bs.soc_next >= s - EDGE_TOL) if charging else (bs.soc_next <= s + EDGE_TOL)
+        binds.append(jnp.any(~(ok_cand & bs.ok & inside & holds)))
+    return binds[0] | binds[1]
+
+
+_window_binds_jit = jax.jit(_window_binds, static_argnums=0)
+
+
+def _step_values(veh, grid, tables, dt_s, window, nxt_bounds, future, bounded=True):
+    """One Bellman step: cost-to-go on the grid, and the exact feasible SOC interval of the step
+    with the cost-to-go at its ends (boundary-line method). ``bounded=False``: the interval is
+    known to be the window (see :func:`_window_binds`)."""
+    lo1, hi1 = nxt_bounds[0], nxt_bounds[2]
+    v = jnp.min(_q_values(veh, grid, *tables, dt_s, window, future), axis=1)
+    if not bounded:
+        return v, (lo1, v[0], hi1, v[-1])
+    lo, hi = _bounds_newton(veh, lo1, hi1, lo1, hi1, *tables, dt_s, window)
+
+    # The bounds need refining, and their values computing, only where one is inside the window.
+    def refine():
+        lo2, hi2 = _bounds_newton(veh, lo1, hi1, lo, hi, *tables, dt_s, window)
+        vb = jnp.min(_q_values(veh, jnp.stack([lo2, hi2]), *tables, dt_s, window, future), axis=1)
+        return lo2, vb[0], hi2, vb[1]
+
+    active = (lo > grid[0] + EDGE_TOL) | (hi < grid[-1] - EDGE_TOL)
+    bnd = jax.lax.cond(active, refine, lambda: (lo, v[0], hi, v[-1]))
+    return v, bnd
+
+
+def _backward_chunk(veh, quadratic, bounded, grid, p_on, c_on, p_off, c_off, v_next, bounds_next,
+                    dt_s, window):
     """Backward recursion over a chunk of steps (arrays of shape (C, U)), from its last step."""
     soc0, dsoc = grid[0], (grid[-1] - grid[0]) / (grid.shape[0] - 1)
 
-    def body(v, tables):
-        q = _q_values(veh, grid, *tables, dt_s, window,
-                      lambda s: _interp(v, s, soc0, dsoc, quadratic))
-        v_new = jnp.min(q, axis=1)
-        return v_new, v_new
+    def body(carry, tables):
+        v, bnd = carry
+        v_new, bnd_new = _step_values(veh, grid, tables, dt_s, window, bnd,
+                                      lambda s: _interp(v, s, soc0, dsoc, quadratic,
+                                                        bnd if bounded else None), bounded)
+        return (v_new, bnd_new), (v_new, bnd_new)
 
-    v_first, vs = jax.lax.scan(body, v_next, (p_on, c_on, p_off, c_off), reverse=True)
-    return v_first, vs
+    first, (vs, bs) = jax.lax.scan(body, (v_next, bounds_next), (p_on, c_on, p_off, c_off),
+                                   reverse=True)
+    return first, vs, bs
 
 
-_backward_chunk_jit = jax.jit(_backward_chunk, static_argnums=(0, 1))
+_backward_chunk_jit = jax.jit(_backward_chunk, static_argnums=(0, 1, 2))
 _stage_tables_jit = jax.jit(_stage_tables, static_argnums=0)
 
 
-def _forward(veh, quadratic, grid, values, p_on, c_on, p_off, c_off, soc_start, dt_s, window,
-             term_lo_hi):
+def _forward(veh, quadratic, bounded, grid, values, bounds, p_on, c_on, p_off, c_off, soc_start,
+             dt_s, window, term_lo_hi):
     """Forward pass from the actual SOC0: index of the best control on every step."""
     soc0, dsoc = grid[0], (grid[-1] - grid[0]) / (grid.shape[0] - 1)
     n = p_on.shape[0]
     term = _terminal_fn(*term_lo_hi)
 
     def body(soc, x):
-        k, a, b, c, d, v_next = x
+        k, a, b, c, d, v_next, bnd = x
         q = _q_values(veh, soc[None], a, b, c, d, dt_s, window,
                       lambda s: jnp.where(k == n - 1, term(s),
-                                          _interp(v_next, s, soc0, dsoc, quadratic)))[0]
+                                          _interp(v_next, s, soc0, dsoc, quadratic,
+                                                  bnd if bounded else None)))[0]
         u = jnp.argmin(q)
         regen = soc < veh.battery.soc_max
         p = jnp.where(regen, a[u], c[u])
         soc_next = battery(veh, soc, p, dt_s).soc_next
         return soc_next, (u, q[u])
 
-    xs = (jnp.arange(n), p_on, c_on, p_off, c_off, values[1:])
+    xs = (jnp.arange(n), p_on, c_on, p_off, c_off, values[1:], tuple(x[1:] for x in bounds))
     _, (u, q) = jax.lax.scan(body, jnp.asarray(soc_start, jnp.float32), xs)
     return u, q
 
 
-_forward_jit = jax.jit(_forward, static_argnums=(0, 1))
+_forward_jit = jax.jit(_forward, static_argnums=(0, 1, 2))
 
 
 def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int | None = None,
@@ -260,11 +402,17 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
                                jnp.asarray(ca.demand_torque_nm, jnp.float32), jnp.asarray(torque),
                                jnp.asarray(clutch), dt)
 
-    # Last step: exact terminal constraint at the continuous next SOC.
+    # Last step: exact terminal constraint at the continuous next SOC. Every step also carries
+    # its exact feasible SOC interval and the cost-to-go at its ends (boundary-line method).
     term = _terminal_fn(term_lo, term_hi)
     last = [t[n - 1] for t in tables]
-    v_last = _last_step_values_jit(vehicle, grid, *last, dt, window, term_lo, term_hi)
+    v_last, b_last = _last_step_values_jit(vehicle, grid, *last, dt, window, term_lo, term_hi)
     v_terminal = term(grid)
+    b_terminal = (max(term_lo, cfg.soc_low), 0.0, min(term_hi, cfg.soc_high), 0.0)
+    # Track the feasible interval only if it can differ from the window (the default problem
+    # never needs it: its terminal bound is the window edge, which every step can hold).
+    bounded = (b_terminal[0] > cfg.soc_low + EDGE_TOL or b_terminal[2] < cfg.soc_high - EDGE_TOL
+               or bool(_window_binds_jit(vehicle, *tables, dt, window)))
 
     # Steps n-2 .. 0 in chunks of CHUNK steps; the first chunk is padded at its start with
     # neutral steps (zero power, zero cost) whose values are discarded.
@@ -272,32 +420,39 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     n_chunks = max(1, math.ceil(m / CHUNK)) if m > 0 else 0
     pad = n_chunks * CHUNK - m
     padded = [jnp.concatenate([jnp.zeros((pad, t.shape[1]), t.dtype), t[: n - 1]]) for t in tables]
-    values = [None] * n_chunks
-    v = v_last
+    values, bounds = [None] * n_chunks, [None] * n_chunks
+    v, bnd = v_last, b_last
     bar = _progress(n_chunks, progress, cfg)
     for j in reversed(range(n_chunks)):
         sl = slice(j * CHUNK, (j + 1) * CHUNK)
-        v, vs = _backward_chunk_jit(vehicle, quad, grid, *(t[sl] for t in padded), v, dt, window)
-        values[j] = vs
+        (v, bnd), vs, bs = _backward_chunk_jit(vehicle, quad, bounded, grid,
+                                               *(t[sl] for t in padded), v, bnd, dt, window)
+        values[j], bounds[j] = vs, bs
         if bar is not None:
             bar.update(1)
     if bar is not None:
         bar.close()
+    tail = [jnp.stack([jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)])
+            for x, y in zip(b_last, b_terminal)]
     if n_chunks:
-        v_all = jnp.concatenate(values)[pad:]
-        value = jnp.concatenate([v_all, v_last[None], v_terminal[None]])
+        value = jnp.concatenate([jnp.concatenate(values)[pad:], v_last[None], v_terminal[None]])
+        bound = tuple(jnp.concatenate([jnp.concatenate([bs[i] for bs in bounds])[pad:], tail[i]])
+                      for i in range(4))
     else:
         value = jnp.stack([v_last, v_terminal])
+        bound = tuple(tail)
     value = jax.block_until_ready(value)
     t_back = time.perf_counter() - t_start
 
     t1 = time.perf_counter()
-    u, _ = _forward_jit(vehicle, quad, grid, value, *tables, soc0, dt, window, (term_lo, term_hi))
+    u, _ = _forward_jit(vehicle, quad, bounded, grid, value, bound, *tables, soc0, dt, window,
+                        (term_lo, term_hi))
     u = np.asarray(u)
     t_fwd = time.perf_counter() - t1
     value_np = np.asarray(value, float)
     grid_np = np.asarray(grid, float)
-    dp_cost = float(np.interp(soc0, grid_np, value_np[0]))
+    bound_np = [np.asarray(x, float) for x in bound]
+    dp_cost = _value_at(grid_np, value_np[0], *(x[0] for x in bound_np), soc0)
     if dp_cost >= BIG / 2:
         raise InputError(f"DP found no feasible solution from SOC0 {soc0:g} with terminal "
                          f"constraint '{cfg.terminal}' on this cycle")
@@ -309,16 +464,36 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     res.summary["dp_replay_error_pct"] = abs(res.summary["cost_cny"] - dp_cost) / abs(dp_cost) * 100
     res.extra.update(dp_backward_s=t_back, dp_forward_s=t_fwd, soc_points=cfg.soc_points,
                      torque_points=cfg.torque_points, terminal=cfg.terminal)
-    return DPSolution(grid_np, value_np, torque[u], clutch[u], dp_cost, res, t_back, t_fwd)
+    return DPSolution(grid_np, value_np, torque[u], clutch[u], dp_cost, res, t_back, t_fwd,
+                      bound_np[0], bound_np[2])
 
 
 def _last_step_values(veh, grid, p_on, c_on, p_off, c_off, dt, window, lo, hi):
-    """Cost-to-go at the last step: the exact terminal constraint on the continuous next SOC."""
-    q = _q_values(veh, grid, p_on, c_on, p_off, c_off, dt, window, _terminal_fn(lo, hi))
-    return jnp.min(q, axis=-1)
+    """Cost-to-go at the last step: the exact terminal constraint on the continuous next SOC.
+
+    Also returns the feasible interval of the last step and the values at its ends."""
+    lo = jnp.clip(jnp.float32(lo), window[0], window[1])
+    hi = jnp.clip(jnp.float32(hi), window[0], window[1])
+    zero = jnp.float32(0.0)
+    return _step_values(veh, grid, (p_on, c_on, p_off, c_off), dt, window, (lo, zero, hi, zero),
+                        _terminal_fn(lo, hi))
 
 
 _last_step_values_jit = jax.jit(_last_step_values, static_argnums=0)
+
+
+def _value_at(grid, values, lo, v_lo, hi, v_hi, soc):
+    """Cost-to-go at ``soc`` [CNY] (float64, linear, inside the feasible interval [lo, hi] with
+    the bound values at its ends; np.interp on the grid where both cell ends are feasible)."""
+    if soc < lo - SOC_TOL or soc > hi + SOC_TOL:
+        return BIG
+    keep = (grid >= lo - EDGE_TOL) & (grid <= hi + EDGE_TOL)
+    x, y = grid[keep], values[keep]
+    if x.size == 0 or x[0] > lo + EDGE_TOL:
+        x, y = np.concatenate([[lo], x]), np.concatenate([[v_lo], y])
+    if x[-1] < hi - EDGE_TOL:
+        x, y = np.concatenate([x, [hi]]), np.concatenate([y, [v_hi]])
+    return float(np.interp(min(max(soc, lo), hi), x, y))
 
 
 def _progress(total: int, enabled: bool, cfg: DPConfig):
