@@ -101,7 +101,7 @@ def add_commands(sub):
     c.add_argument("--out", default="results")
     c.add_argument("--policy", default=None, help="trained run folder or policy file (skip training)")
     c.add_argument("--seeds", default="0,1,2,3,4")
-    c.add_argument("--steps", type=_positive_int, default=345_600)
+    c.add_argument("--steps", type=_positive_int, default=518_400)
     c.add_argument("--quick", action="store_true", help="tiny budgets (pipeline test)")
     c.set_defaults(func=_cmd_compare)
 
@@ -109,7 +109,7 @@ def add_commands(sub):
     t.add_argument("--algo", default="pdqn-td3", choices=("pdqn-td3", "pdqn", "mp-dqn"))
     t.add_argument("--cycle", default="wltc")
     t.add_argument("--repeat", type=_positive_int, default=3)
-    t.add_argument("--steps", type=_positive_int, default=345_600)
+    t.add_argument("--steps", type=_positive_int, default=518_400)
     t.add_argument("--seeds", default="0")
     t.add_argument("--vehicle", default=None)
     t.add_argument("--out", default=None, help="run folder (default runs/ALGO)")

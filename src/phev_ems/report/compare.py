@@ -40,7 +40,7 @@ class CompareConfig:
     policy: str | None = None
     """A trained run folder (with seed_*/policy.npz) or one policy file; None: train."""
     seeds: tuple = (0, 1, 2, 3, 4)
-    steps: int = 345_600
+    steps: int = 518_400
     quick: bool = False
     """Tiny budgets (short training, coarse DP): the same pipeline, for tests."""
     progress: bool = True

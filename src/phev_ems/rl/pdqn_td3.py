@@ -38,10 +38,10 @@ class Config:
 
     algo: str = "pdqn-td3"
     """pdqn-td3 (twin critics, smoothing, delay), pdqn (single critic) or mp-dqn (multi-pass)."""
-    total_steps: int = 345_600
+    total_steps: int = 518_400
     """Environment steps (one gradient update per step once learning starts); rounded up to
-    whole chunks. The paper trains ~1.7e5; twice that (64 episodes of 3 x WLTC) lowered the
-    cost further on every seed measured (docs/pdqn_td3.md)."""
+    whole chunks. The paper trains ~1.7e5; 96 episodes of 3 x WLTC (3 x 172,800) kept lowering
+    the cost on the seeds measured (docs/pdqn_td3.md)."""
     seed: int = 0
     """Seed of all randomness (network init, exploration, SOC0 draws, minibatches)."""
     cycle: str = "wltc"
