@@ -16,7 +16,6 @@ from phev_ems.dp import control_grid, solve_dp
 from phev_ems.powertrain import mechanics, step, step_cost_cny
 from phev_ems.simulation import cycle_arrays
 from phev_ems.strategies import ECMS, Observation, available, get_strategy
-from phev_ems.strategies.ecms import _step_period
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +28,8 @@ def obs_of(veh, cycle):
     ca = cycle_arrays(veh, cycle)
     f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     return Observation(jnp.arange(ca.speed_mps.size), f(ca.speed_mps), f(ca.accel_mps2),
-                       f(ca.wheel_speed_rad_per_s), f(ca.demand_torque_nm), None), ca
+                       f(ca.wheel_speed_rad_per_s), f(ca.demand_torque_nm), None, None,
+                       ca.dt_s), ca
 
 
 def test_registered():
@@ -82,7 +82,7 @@ def one_step(obs, prep, t, soc):
     pick = lambda a: a[t]  # noqa: E731
     return Observation(obs.t[t], obs.speed_mps[t], obs.accel_mps2[t],
                        obs.wheel_speed_rad_per_s[t], obs.demand_torque_nm[t], jnp.float32(soc),
-                       jax.tree.map(pick, prep))
+                       jax.tree.map(pick, prep), obs.dt_s)
 
 
 # Mild and hard acceleration, clutchable speeds (> 54.6 km/h), cruise, braking, standstill, and
@@ -151,14 +151,15 @@ def test_only_battery_power_depends_on_regen(veh, wltc):
     assert not np.array_equal(np.asarray(on.battery_power_w), np.asarray(off.battery_power_w))
 
 
-def test_step_period_recovered_from_observations(veh, wltc):
-    obs, _ = obs_of(veh, wltc)
-    assert float(_step_period(obs)) == pytest.approx(1.0, rel=1e-5)
+def test_two_second_cycle(veh, wltc):
+    """A 2-s cycle: the strategy gets the cycle's step from the simulator (battery check and SOC
+    per step of 2 s), meets the demand and keeps SOC in its window."""
     coarse = cycle_from_arrays("wltc2s", wltc.time_s[::2], wltc.speed_mps[::2] * 3.6)
-    obs2, _ = obs_of(veh, coarse)
-    assert float(_step_period(obs2)) == pytest.approx(2.0, rel=1e-5)
-    flat = cycle_from_arrays("flat", np.arange(5.0), np.full(5, 50.0))
-    assert float(_step_period(obs_of(veh, flat)[0])) == 1.0
+    assert obs_of(veh, coarse)[0].dt_s == pytest.approx(2.0)
+    s = phev_ems.simulate(veh, coarse, "ecms", 0.5).summary
+    assert s["shortfall_s"] == 0 and veh.battery.soc_min <= s["soc_min"] <= s["soc_max"] <= 1.0
+    one = phev_ems.simulate(veh, wltc, "ecms", 0.5).summary
+    assert s["fuel_l"] == pytest.approx(one["fuel_l"], rel=0.35, abs=0.05)
 
 
 @pytest.mark.parametrize("kwargs, fragment", [

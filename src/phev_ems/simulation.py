@@ -64,13 +64,13 @@ def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0,
     def body(carry, x):
         soc, state = carry
         t, v, a, w, td, prep = x
-        state, act = strategy.act(veh, state, Observation(t, v, a, w, td, soc, prep))
+        state, act = strategy.act(veh, state, Observation(t, v, a, w, td, soc, prep, dt_s))
         out = step(veh, soc, w, td, act.engine_torque_nm, act.clutch, dt_s)
         return (out.batt.soc_next, state), (soc, act.engine_torque_nm, act.clutch)
 
     n = speed.shape[0]
     ts = jnp.arange(n)
-    prep = strategy.prepare(veh, Observation(ts, speed, accel, wheel, demand, None))
+    prep = strategy.prepare(veh, Observation(ts, speed, accel, wheel, demand, None, None, dt_s))
     xs = (ts, speed, accel, wheel, demand, prep)
     carry0 = (jnp.asarray(soc0, jnp.float32), strategy.init_state())
     _, (soc, torque_req, clutch) = jax.lax.scan(body, carry0, xs, unroll=UNROLL)

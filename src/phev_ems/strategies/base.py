@@ -26,6 +26,7 @@ class Observation(NamedTuple):
     demand_torque_nm: jnp.ndarray       # wheel torque demand, eq. (3) [N m]
     soc: jnp.ndarray                    # battery state of charge at the start of the step [-]
     prep: Any = None                    # this step's slice of Strategy.prepare(...), if any
+    dt_s: Any = None                    # the cycle's time step [s]
 
 
 class Action(NamedTuple):

@@ -39,22 +39,6 @@ def _controls(veh, torque_points: int):
     return control_grid(veh, torque_points)
 
 
-def _step_period(obs: Observation):
-    """The cycle's sample period [s], recovered from the whole-cycle observations.
-
-    Strategies are not told ``dt``. With step-mean speeds ``vm_k = (v_k + v_{k+1}) / 2`` and
-    forward-difference accelerations ``a_k = (v_{k+1} - v_k) / dt`` (see ``wheel_demand``),
-    ``vm_{k+1} - vm_k = dt (a_k + a_{k+1}) / 2`` holds exactly; ``dt`` is its least-squares
-    solution over the cycle, 1 s for a cycle without any acceleration. (The arg-min of ``J`` does
-    not depend on ``dt``; only the battery check does.)
-    """
-    vm, a = obs.speed_mps, obs.accel_mps2
-    x = 0.5 * (a[1:] + a[:-1])
-    y = vm[1:] - vm[:-1]
-    sxx = jnp.sum(x * x)
-    return jnp.where(sxx > 0, jnp.sum(x * y) / jnp.where(sxx > 0, sxx, 1.0), 1.0)
-
-
 def _number(label: str, value):
     """``value`` as a float array for validation; None for a tracer or a pytree placeholder."""
     if isinstance(value, jax.core.Tracer):
@@ -120,7 +104,7 @@ class ECMS(Strategy):
 
     def prepare(self, veh, obs: Observation):
         torque, clutch = _controls(veh, self.torque_points)
-        dt = _step_period(obs)
+        dt = obs.dt_s
         w = obs.wheel_speed_rad_per_s[:, None]
         d = obs.demand_torque_nm[:, None]
         m_on = mechanics(veh, w, d, torque[None, :], clutch[None, :], True)
@@ -132,7 +116,6 @@ class ECMS(Strategy):
             fuel_cny=step_cost_cny(veh, m_on.fuel_rate_g_per_s, 0.0, dt),
             p_on_w=m_on.battery_power_w, p_off_w=m_off.battery_power_w,
             ok=ok, engine_ok=m_on.engine_ok, shortfall_nm=m_on.shortfall_nm,
-            dt_s=jnp.broadcast_to(dt, obs.speed_mps.shape),
         )
 
     def equivalence_factor(self, soc):
@@ -142,7 +125,7 @@ class ECMS(Strategy):
     def act(self, veh, state, obs: Observation):
         p = obs.prep
         torque, clutch = _controls(veh, self.torque_points)
-        soc, dt = obs.soc, p["dt_s"]
+        soc, dt = obs.soc, obs.dt_s
         regen = soc < veh.battery.soc_max
         p_batt = jnp.where(regen, p["p_on_w"], p["p_off_w"])
         b = battery(veh, soc, p_batt, dt)
