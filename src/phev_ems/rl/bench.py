@@ -7,15 +7,14 @@ import time
 import jax
 
 from ..cycles import load_cycle
-from . import env as E
 from .pdqn_td3 import Config, init_train_state, train_chunk_jit
+from .train import env_params_of
 
 
 def rl_rows(veh, quick: bool = False):
     """Environment steps per second with one gradient update per step (after compile)."""
     cfg = Config()
-    params = E.make_env_params(veh, load_cycle("wltc", 3), (0.3, 0.8), cfg.reward_scale,
-                              cfg.equivalence_factor, (cfg.equivalence_soc_low, cfg.equivalence_soc_high))
+    params = env_params_of(cfg, veh, load_cycle("wltc", 3))
     ts = init_train_state(cfg, params)
     ts, _ = train_chunk_jit(cfg, params, ts, cfg.chunk_steps)  # compile + fill the buffer
     jax.block_until_ready(ts)

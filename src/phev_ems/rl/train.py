@@ -61,6 +61,13 @@ def evaluate(veh: Vehicle, policy: PolicyStrategy, cycle, soc0s=EVAL_SOC0) -> di
     return {s: simulate(veh, cycle, policy, s).summary for s in soc0s}
 
 
+def env_params_of(cfg: Config, veh: Vehicle, cycle) -> E.EnvParams:
+    """The training environment of ``cfg`` on ``cycle`` (SOC0 range and reward settings)."""
+    return E.make_env_params(veh, cycle, (cfg.soc0_low, cfg.soc0_high), cfg.reward_scale,
+                             cfg.equivalence_factor,
+                             (cfg.equivalence_soc_low, cfg.equivalence_soc_high))
+
+
 def policy_of(cfg: Config, ts: TrainState) -> PolicyStrategy:
     return PolicyStrategy(ts.agent.actor, first_critic(ts.agent.critics),
                           multipass=cfg.multipass, name=cfg.algo, bound=cfg.bound)
@@ -77,8 +84,7 @@ def train_seed(cfg: Config, veh: Vehicle, out: Path, resume: bool = False, progr
     out.mkdir(parents=True, exist_ok=True)
     cycle = load_cycle(cfg.cycle, cfg.repeat)
     eval_cycle = eval_cycle or cycle
-    params = E.make_env_params(veh, cycle, (cfg.soc0_low, cfg.soc0_high), cfg.reward_scale,
-                              cfg.equivalence_factor, (cfg.equivalence_soc_low, cfg.equivalence_soc_high))
+    params = env_params_of(cfg, veh, cycle)
     n_chunks = math.ceil(cfg.total_steps / cfg.chunk_steps)
     ts = init_train_state(cfg, params)
     ckpt = out / "checkpoint.npz"
