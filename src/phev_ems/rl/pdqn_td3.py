@@ -1,8 +1,11 @@
 """PDQN-TD3: a parameterized-action DQN with TD3's twin critics, target smoothing and delayed
 updates (paper Sections 3-4, Algorithm 1, Table 2). Readable top to bottom; pure JAX + optax.
 
-* Actor x(s; mu): the continuous parameters of both discrete actions, tanh-bounded to [-1, 1]^2.
-* Critics Q_i(s, x), i = 1, 2: one Q-value per discrete action (the clutch state).
+* Actor x(s; mu): the continuous parameters (series power, clutched engine torque) in
+  [-1, 1]^2, bounded by inverting gradients (default) or tanh.
+* Critics Q_i(s, x), i = 1, 2: one Q-value per discrete action (default: EV, series, clutch
+  engaged, mapped onto the environment's clutch action by ``to_env_action``; or the paper's two
+  clutch states).
 * Target: y = r + gamma (1 - done) max_k min_i Q'_i(s', k, x~(s')),
   x~ = clip(x'(s') + clip(N(0, sigma), -c, c), -1, 1).
 * Both critics minimize the squared TD error; every ``policy_delay`` updates the actor minimizes

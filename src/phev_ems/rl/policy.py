@@ -13,7 +13,7 @@ import numpy as np
 from ..errors import InputError
 from ..strategies.base import Action, Observation, Strategy
 from .env import decode_action, observe
-from .pdqn_td3 import actor_apply, critic_apply, n_modes, to_env_action
+from .pdqn_td3 import BOUNDS, actor_apply, critic_apply, n_modes, to_env_action
 
 FORMAT = "phev-ems-pdqn-policy-v2"
 """v2: clutch engaged always runs the engine (10-100 % of T_max); v1 files decode differently."""
@@ -105,6 +105,6 @@ def load_policy(path) -> PolicyStrategy:
         raise InputError(f"{path}: not a phev-ems policy file ({exc})") from None
     algo = meta.get("algo", "pdqn-td3")
     bound = meta.get("bound", "tanh")
-    if bound not in ("tanh", "inverting"):
+    if bound not in BOUNDS:
         raise InputError(f"{path}: unknown actor bound {bound!r} in the policy file")
     return PolicyStrategy(actor, critic, multipass=algo == "mp-dqn", name=algo, bound=bound)
