@@ -11,7 +11,8 @@ from numpy.testing import assert_allclose
 
 import phev_ems
 from phev_ems.cycles import cycle_from_arrays
-from phev_ems.dp import DPConfig, control_grid, solve_dp
+from phev_ems.dp import DPConfig, solve_dp
+from phev_ems.powertrain.controls import control_grid
 from phev_ems.powertrain import step
 from phev_ems.simulation import cycle_arrays
 from phev_ems.strategies import CDCS, EVOnly, get_strategy

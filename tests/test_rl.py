@@ -11,6 +11,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 import phev_ems
+from phev_ems.rl import actions as X
 from phev_ems.rl import env as E
 from phev_ems.rl import pdqn_td3 as A
 from phev_ems.rl.policy import PolicyStrategy, load_policy, save_policy
@@ -64,20 +65,20 @@ def test_soc_penalty_signs():
 def test_decode_action_projection(veh):
     # At 20 km/h the engine cannot turn fast enough to close the clutch: projected to open.
     w_slow = (20 / 3.6) / veh.body.tyre_radius_m
-    t, c, proj = E.decode_action(veh, w_slow, 1, jnp.array([0.0, 1.0]))
+    t, c, proj = X.decode_action(veh, w_slow, 1, jnp.array([0.0, 1.0]))
     assert float(c) == 0.0 and bool(proj)
     # Lowest 10 % of the parameter range: engine off.
-    t, c, proj = E.decode_action(veh, w_slow, 0, jnp.array([-0.85, 0.0]))
+    t, c, proj = X.decode_action(veh, w_slow, 0, jnp.array([-0.85, 0.0]))
     assert float(t) == 0.0 and not bool(proj)
     # Full parameter at 100 km/h with the clutch engaged: the engine's maximum there.
     w_fast = (100 / 3.6) / veh.body.tyre_radius_m
-    t, c, _ = E.decode_action(veh, w_fast, 1, jnp.array([-1.0, 1.0]))
+    t, c, _ = X.decode_action(veh, w_fast, 1, jnp.array([-1.0, 1.0]))
     w_e = w_fast * veh.transmission.engine_to_wheel_ratio
     assert float(c) == 1.0
     t_max = float(veh.engine.max_torque_curve_nm(w_e))
     assert_allclose(float(t), t_max, rtol=1e-5)
     # Clutch engaged always runs the engine: the lowest parameter is 10 % of T_max.
-    t, c, _ = E.decode_action(veh, w_fast, 1, jnp.array([0.0, -1.0]))
+    t, c, _ = X.decode_action(veh, w_fast, 1, jnp.array([0.0, -1.0]))
     assert float(c) == 1.0
     assert_allclose(float(t), 0.1 * t_max, rtol=1e-5)
 
@@ -89,10 +90,10 @@ def test_series_runs_at_or_above_its_minimum_power(veh, x0):
     from phev_ems.powertrain import mechanics
 
     w = (30 / 3.6) / veh.body.tyre_radius_m
-    t, c, _ = E.decode_action(veh, w, 0, jnp.array([x0, 0.0]))
+    t, c, _ = X.decode_action(veh, w, 0, jnp.array([x0, 0.0]))
     assert float(c) == 0.0 and float(t) > 0
     gen_w = -float(mechanics(veh, w, 0.0, t, 0.0).battery_power_w)  # demand 0: all to the battery
-    lo = E.SERIES_MIN_POWER_W
+    lo = X.SERIES_MIN_POWER_W
     frac = (x0 + 1) / 2
     expect = lo + (frac - 0.1) / 0.9 * (61.8e3 - lo)
     assert gen_w == pytest.approx(expect, rel=0.03, abs=600)
@@ -104,7 +105,8 @@ def test_electricity_weight_and_shaped_reward(veh):
     from phev_ems.powertrain import step as pt_step, step_cost_cny
 
     cyc = phev_ems.load_cycle("wltc")
-    p = E.make_env_params(veh, cyc, equivalence_factor=2.0, equivalence_soc=(0.31, 0.8))
+    p = E.make_env_params(veh, cyc, E.EnvConfig(equivalence_factor=2.0, equivalence_soc_low=0.31,
+                                                equivalence_soc_high=0.8))
     w = lambda soc: float(E.electricity_weight(p, jnp.float32(soc)))  # noqa: E731
     assert w(0.8) == pytest.approx(1.0) and w(0.9) == pytest.approx(1.0)
     assert w(0.31) == pytest.approx(2.0, rel=1e-6)
@@ -117,7 +119,7 @@ def test_electricity_weight_and_shaped_reward(veh):
         s = E.EnvState(jnp.asarray(t), jnp.float32(soc), jnp.float32(0), jnp.float32(0))
         for k, x in ((0, [-1.0, 0.0]), (0, [0.3, 0.0]), (1, [0.0, 0.2])):
             _, _, r, _, info = E.step(p, s, k, jnp.asarray(x, jnp.float32))
-            torque, clutch, proj = E.decode_action(veh, p.wheel_speed_rad_per_s[t], k,
+            torque, clutch, proj = X.decode_action(veh, p.wheel_speed_rad_per_s[t], k,
                                                    jnp.asarray(x))
             out = pt_step(veh, soc, p.wheel_speed_rad_per_s[t], p.demand_torque_nm[t], torque,
                           clutch, 1.0)
@@ -128,9 +130,10 @@ def test_electricity_weight_and_shaped_reward(veh):
             assert float(r) == pytest.approx(expect, rel=1e-5, abs=1e-6)
             assert float(info["cost_cny"]) == pytest.approx(float(out.cost_cny), rel=1e-6)
     for bad in (dict(equivalence_factor=0.5), dict(equivalence_factor=float("nan")),
-                dict(equivalence_soc=(0.8, 0.3)), dict(equivalence_soc=(0.0, 0.8))):
+                dict(equivalence_soc_low=0.8, equivalence_soc_high=0.3),
+                dict(equivalence_soc_low=0.0, equivalence_soc_high=0.8)):
         with pytest.raises(phev_ems.InputError):
-            E.make_env_params(veh, cyc, **bad)
+            E.make_env_params(veh, cyc, E.EnvConfig(**bad))
 
 
 def _tiny_agent(cfg):
@@ -202,7 +205,7 @@ SHORT = dict(cycle="nedc", repeat=1, total_steps=4 * 1180, chunk_steps=1180, lea
 
 
 def test_seeded_determinism_save_load_and_resume(veh, tmp_path):
-    cfg = replace(A.Config(), **SHORT)
+    cfg = A.configure(A.Config(), **SHORT)
     a = train_seed(cfg, veh, tmp_path / "a", progress=False)
     b = train_seed(cfg, veh, tmp_path / "b", progress=False)
     assert a["eval"]["0.8"]["cost_cny"] == pytest.approx(b["eval"]["0.8"]["cost_cny"], rel=1e-9)
@@ -222,6 +225,33 @@ def test_seeded_determinism_save_load_and_resume(veh, tmp_path):
     assert s2["cost_cny"] == pytest.approx(s1["cost_cny"], rel=1e-9)
     for name in ("metrics.csv", "checkpoint.npz", "best_policy.npz"):
         assert (tmp_path / "a" / name).is_file()
+
+
+def test_resume_checks_config_and_damage(veh, tmp_path):
+    """A checkpoint is resumed only by the run that wrote it: other settings, another car or a
+    damaged file are refused with a clear message naming the problem."""
+    cfg = A.configure(A.Config(), **SHORT)
+    train_seed(cfg, veh, tmp_path / "r", progress=False, stop_after_chunks=1)
+    with pytest.raises(phev_ems.InputError, match="gamma"):
+        train_seed(replace(cfg, gamma=0.9), veh, tmp_path / "r", resume=True, progress=False)
+    with pytest.raises(phev_ems.InputError, match="env.repeat"):
+        train_seed(A.configure(cfg, repeat=2), veh, tmp_path / "r", resume=True, progress=False)
+    other = replace(veh, body=replace(veh.body, mass_kg=veh.body.mass_kg + 1.0))
+    with pytest.raises(phev_ems.InputError, match="vehicle"):
+        train_seed(cfg, other, tmp_path / "r", resume=True, progress=False)
+    ckpt = tmp_path / "r" / "checkpoint.npz"
+    data = bytearray(ckpt.read_bytes())
+    ckpt.write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(phev_ems.InputError, match="damaged checkpoint"):
+        train_seed(cfg, veh, tmp_path / "r", resume=True, progress=False)
+
+
+def test_configure_routes_settings_and_rejects_unknown():
+    cfg = A.configure(A.Config(), cycle="nedc", gamma=0.7)
+    assert cfg.env.cycle == "nedc" and cfg.gamma == 0.7
+    assert cfg.env.equivalence_factor == 2.0 and A.Config().env.cycle == "wltc"
+    with pytest.raises(phev_ems.InputError, match="did you mean 'gamma'"):
+        A.configure(A.Config(), gama=0.7)
 
 
 def test_bad_policy_file(tmp_path):
@@ -253,10 +283,10 @@ def test_short_training_learns(veh, tmp_path):
     unmet demand and SOC-below-window penalties) clearly below the untrained policy's."""
     from phev_ems.rl.train import evaluate, policy_of, selection_score
 
-    cfg = replace(A.Config(), cycle="nedc", repeat=1, total_steps=8 * 1180, chunk_steps=1180,
-                  learning_starts=512, buffer_size=20_000, epsilon_decay_steps=4000, seed=1)
+    cfg = A.configure(A.Config(), cycle="nedc", repeat=1, total_steps=8 * 1180, chunk_steps=1180,
+                      learning_starts=512, buffer_size=20_000, epsilon_decay_steps=4000, seed=1)
     cyc = phev_ems.load_cycle("nedc")
-    params = E.make_env_params(veh, cyc, (0.3, 0.8), cfg.reward_scale)
+    params = E.make_env_params(veh, cyc, E.EnvConfig(reward_scale=cfg.env.reward_scale))
     untrained = evaluate(veh, policy_of(cfg, A.init_train_state(cfg, params)), cyc)
     before = np.mean([selection_score(untrained[s]) for s in (0.8, 0.3)])
     train_seed(cfg, veh, tmp_path / "run", progress=False)
@@ -271,19 +301,19 @@ def test_three_action_modes_map_onto_the_env_action(veh):
     the environment's Tuple(Discrete(2), Box(2)) action."""
     w = (100 / 3.6) / veh.body.tyre_radius_m
     x = jnp.array([-1.0, 0.4])
-    k, xe = A.to_env_action(3, jnp.asarray(0), x)                  # EV
-    t, c, _ = E.decode_action(veh, w, k, xe)
+    k, xe = X.to_env_action(3, jnp.asarray(0), x)                  # EV
+    t, c, _ = X.decode_action(veh, w, k, xe)
     assert int(k) == 0 and float(t) == 0.0
-    k, xe = A.to_env_action(3, jnp.asarray(1), x)                  # series at its lowest power
-    t, c, _ = E.decode_action(veh, w, k, xe)
+    k, xe = X.to_env_action(3, jnp.asarray(1), x)                  # series at its lowest power
+    t, c, _ = X.decode_action(veh, w, k, xe)
     assert int(k) == 0 and float(c) == 0.0 and float(t) > 0
-    t_lo = float(veh.engine.series_torque_by_power_nm(E.SERIES_MIN_POWER_W))
+    t_lo = float(veh.engine.series_torque_by_power_nm(X.SERIES_MIN_POWER_W))
     assert float(t) == pytest.approx(t_lo, rel=1e-3)
-    k, xe = A.to_env_action(3, jnp.asarray(1), jnp.array([1.0, 0.0]))   # series, full power
+    k, xe = X.to_env_action(3, jnp.asarray(1), jnp.array([1.0, 0.0]))   # series, full power
     assert float(xe[0]) == pytest.approx(1.0)
-    k, xe = A.to_env_action(3, jnp.asarray(2), x)                  # clutch engaged, x_1
+    k, xe = X.to_env_action(3, jnp.asarray(2), x)                  # clutch engaged, x_1
     assert int(k) == 1 and float(xe[1]) == pytest.approx(0.4)
-    k2, xe2 = A.to_env_action(2, jnp.asarray(1), x)                # 2 modes: unchanged
+    k2, xe2 = X.to_env_action(2, jnp.asarray(1), x)                # 2 modes: unchanged
     assert int(k2) == 1 and np.array_equal(np.asarray(xe2), np.asarray(x))
     # Multi-pass masks: EV sees no parameter, series only x_0, clutch only x_1.
     cfg = replace(A.Config(), action_modes=3, algo="mp-dqn")

@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from .cli_args import Parser, number, positive_int
+from .defaults import ALGOS, PAPER_SOC_LOW, SOC_POINTS, TORQUE_POINTS
 from .errors import InputError
 
 
@@ -50,20 +52,25 @@ def _cmd_simulate(args) -> int:
     cycle = load_cycle(args.cycle, args.repeat)
     veh = load_vehicle(args.vehicle)
     name = args.strategy.strip().lower()
+    if name != "dp" and args.terminal_soc != "min":
+        raise InputError("--terminal-soc is a DP setting (--strategy dp)")
     if name == "dp":
         from .dp import DPConfig, solve_dp
 
         cfg = DPConfig(soc_points=args.soc_points, torque_points=args.torque_points,
                        terminal=args.terminal_soc, interpolation=args.interpolation)
         result = solve_dp(veh, cycle, soc0, config=cfg, progress=not args.json).result
-    elif name in ("pdqn-td3", "pdqn", "mp-dqn"):
+    elif name in ALGOS:
         if not args.policy:
             raise InputError(f"--strategy {name} needs --policy FILE (a trained policy.npz)")
         from .rl.policy import load_policy
 
         result = simulate(veh, cycle, load_policy(args.policy), soc0)
     else:
-        result = simulate(veh, cycle, get_strategy(name), soc0)
+        if args.policy:
+            raise InputError(f"--policy is for the trained strategies ({', '.join(ALGOS)}), not "
+                             f"for --strategy {args.strategy}")
+        result = simulate(veh, cycle, get_strategy(args.strategy.strip()), soc0)
     s = result.summary
     if s["shortfall_s"] > 0:
         print(f"warning: the vehicle could not meet the demand on {s['shortfall_s']:.0f} s of the "
@@ -79,45 +86,25 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
-def _float(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit status 2
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="phev-ems", description="Energy management of a DM-i plug-in hybrid.")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = Parser(prog="phev-ems", description="Energy management of a DM-i plug-in hybrid.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     c = sub.add_parser("cycles", help="list the built-in drive cycles")
     c.set_defaults(func=_cmd_cycles)
 
     s = sub.add_parser("simulate", help="run one strategy over a drive cycle")
-    s.add_argument("--strategy", default="cdcs", help="cdcs, ecms, ev-only, dp or pdqn-td3")
+    s.add_argument("--strategy", default="cdcs", help="cdcs, ecms, ev-only, dp, pdqn-td3 (with "
+                   "--policy), or your own: FILE.py:NAME or package.module:NAME (default: cdcs)")
     s.add_argument("--cycle", default="wltc", help="built-in name or CSV (time_s,speed_kmh[,grade_pct])")
-    s.add_argument("--repeat", type=_positive_int, default=1, help="number of back-to-back cycles")
-    s.add_argument("--soc0", type=_float, default=0.8, help="initial state of charge in (0, 1)")
+    s.add_argument("--repeat", type=positive_int, default=1, help="number of back-to-back cycles")
+    s.add_argument("--soc0", type=number, default=0.8, help="initial state of charge in (0, 1)")
     s.add_argument("--vehicle", default=None, help="vehicle TOML file (default: built-in DM-i)")
     s.add_argument("--policy", default=None, help="trained policy file (pdqn-td3)")
-    s.add_argument("--soc-points", type=_positive_int, default=61, help="DP SOC grid points")
-    s.add_argument("--torque-points", type=_positive_int, default=121, help="DP engine-torque grid points")
-    s.add_argument("--terminal-soc", default="min", help="DP terminal constraint: min (SOC_N >= 0.3), "
+    s.add_argument("--soc-points", type=positive_int, default=SOC_POINTS, help="DP SOC grid points")
+    s.add_argument("--torque-points", type=positive_int, default=TORQUE_POINTS,
+                   help="DP engine-torque grid points")
+    s.add_argument("--terminal-soc", default="min", help=f"DP terminal constraint: min (SOC_N >= {PAPER_SOC_LOW}), "
                    "free, >=VALUE or band:WIDTH")
     s.add_argument("--interpolation", default="quadratic", choices=("linear", "quadratic"),
                    help="DP cost-to-go interpolation")

@@ -4,18 +4,21 @@ from __future__ import annotations
 
 import json
 
+from .cli_args import int_list, number, positive_int, seed_list
+from .defaults import ALGOS, EVAL_SOC0, TRAIN_SEEDS, TRAIN_STEPS
+
 
 def _cmd_dp_study(args) -> int:
     from .cycles import load_cycle
-    from .dp_study import SOC_GRIDS, TORQUE_GRIDS, dp_study, format_study, write_study
+    from .dp.study import SOC_GRIDS, TORQUE_GRIDS, dp_study, format_study, write_study
     from .simulation import check_soc0
     from .vehicle import load_vehicle
 
     soc0 = check_soc0(args.soc0)
     cycle = load_cycle(args.cycle, args.repeat)
     veh = load_vehicle(args.vehicle)
-    socs = _int_list(args.soc_grids) if args.soc_grids else SOC_GRIDS
-    torques = _int_list(args.torque_grids) if args.torque_grids else TORQUE_GRIDS
+    socs = int_list(args.soc_grids) if args.soc_grids else SOC_GRIDS
+    torques = int_list(args.torque_grids) if args.torque_grids else TORQUE_GRIDS
     rows = dp_study(veh, cycle, soc0, socs, torques, terminal=args.terminal_soc,
                     interpolation=args.interpolation, progress=not args.json)
     title = (f"DP grid study: {cycle.label} from SOC0 {soc0:g}, terminal {args.terminal_soc}, "
@@ -33,28 +36,15 @@ def _cmd_dp_study(args) -> int:
     return 0
 
 
-def _int_list(text: str) -> list[int]:
-    from .errors import InputError
-
-    try:
-        vals = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise InputError(f"expected a comma-separated list of integers, got {text!r}") from None
-    if not vals or min(vals) < 3:
-        raise InputError(f"grid sizes must be integers >= 3, got {text!r}")
-    return vals
-
-
 def _cmd_train(args) -> int:
-    from dataclasses import replace
 
-    from .rl.pdqn_td3 import Config
-    from .rl.train import EVAL_SOC0, train
+    from .rl.pdqn_td3 import Config, configure
+    from .rl.train import train
     from .vehicle import load_vehicle
 
-    seeds = _seed_list(args.seeds)
-    cfg = replace(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
-                  total_steps=args.steps).validate()
+    seeds = seed_list(args.seeds)
+    cfg = configure(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
+                    total_steps=args.steps).validate()
     out = args.out or f"runs/{args.algo}"
     veh = load_vehicle(args.vehicle)
     summary = train(cfg, seeds, out, veh=veh, resume=args.resume, progress=not args.json)
@@ -72,44 +62,30 @@ def _cmd_train(args) -> int:
     return 0
 
 
-def _seed_list(text: str) -> list[int]:
-    from .errors import InputError
-
-    try:
-        seeds = [int(x) for x in str(text).split(",") if x.strip()]
-    except ValueError:
-        raise InputError(f"--seeds must be comma-separated integers, got {text!r}") from None
-    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
-        raise InputError(f"--seeds must be distinct non-negative integers, got {text!r}")
-    return seeds
-
-
 def _cmd_compare(args) -> int:
     from .report.compare import CompareConfig, run_compare
 
-    cfg = CompareConfig(out=args.out, policy=args.policy, seeds=tuple(_seed_list(args.seeds)),
+    cfg = CompareConfig(out=args.out, policy=args.policy, seeds=tuple(seed_list(args.seeds)),
                         steps=args.steps, quick=args.quick, progress=True)
     run_compare(cfg)
     return 0
 
 
 def add_commands(sub):
-    from .cli import _float, _positive_int
-
     c = sub.add_parser("compare", help="the paper's experiment: DP, CD-CS, ECMS and PDQN-TD3 on "
                        "3xWLTC, 5xNEDC and 3xCLTC, tables, figures and a report")
     c.add_argument("--out", default="results")
     c.add_argument("--policy", default=None, help="trained run folder or policy file (skip training)")
-    c.add_argument("--seeds", default="0,1,2,3,4")
-    c.add_argument("--steps", type=_positive_int, default=518_400)
+    c.add_argument("--seeds", default=",".join(map(str, TRAIN_SEEDS)))
+    c.add_argument("--steps", type=positive_int, default=TRAIN_STEPS)
     c.add_argument("--quick", action="store_true", help="tiny budgets (pipeline test)")
     c.set_defaults(func=_cmd_compare)
 
     t = sub.add_parser("train", help="train the PDQN-TD3 agent (or an ablation variant)")
-    t.add_argument("--algo", default="pdqn-td3", choices=("pdqn-td3", "pdqn", "mp-dqn"))
+    t.add_argument("--algo", default=ALGOS[0], choices=ALGOS)
     t.add_argument("--cycle", default="wltc")
-    t.add_argument("--repeat", type=_positive_int, default=3)
-    t.add_argument("--steps", type=_positive_int, default=518_400)
+    t.add_argument("--repeat", type=positive_int, default=3)
+    t.add_argument("--steps", type=positive_int, default=TRAIN_STEPS)
     t.add_argument("--seeds", default="0")
     t.add_argument("--vehicle", default=None)
     t.add_argument("--out", default=None, help="run folder (default runs/ALGO)")
@@ -119,8 +95,8 @@ def add_commands(sub):
 
     d = sub.add_parser("dp-study", help="DP cost and time over SOC and torque grids")
     d.add_argument("--cycle", default="wltc")
-    d.add_argument("--repeat", type=_positive_int, default=3)
-    d.add_argument("--soc0", type=_float, default=0.8)
+    d.add_argument("--repeat", type=positive_int, default=3)
+    d.add_argument("--soc0", type=number, default=0.8)
     d.add_argument("--vehicle", default=None)
     d.add_argument("--soc-grids", default=None, help="comma list (default 61,121,241,601)")
     d.add_argument("--torque-grids", default=None, help="comma list (default 61,121,241)")

@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .cycles import DriveCycle
+from .defaults import POWER_TOL_W, TORQUE_TOL_NM
 from .errors import InputError
 from .powertrain import MODE_NAMES, step, wheel_demand
-from .powertrain.step import TORQUE_TOL_NM
 from .strategies import Observation, Strategy, get_strategy
 from .units import G_PER_KG, J_PER_KWH
 from .vehicle import Vehicle
@@ -188,7 +188,7 @@ def summarize(veh: Vehicle, cycle: DriveCycle, traj: dict, strategy: str, soc0: 
         engine_on_pct=float(np.mean(on) * 100.0),
         engine_starts=starts,
         shortfall_s=float(np.sum((np.asarray(traj["shortfall_nm"]) > TORQUE_TOL_NM)
-                                 | (np.asarray(traj["battery_shortfall_w"]) > 1.0)) * dt),
+                                 | (np.asarray(traj["battery_shortfall_w"]) > POWER_TOL_W)) * dt),
         wall_s=float(wall_s),
     )
     return {k: s[k] for k in SUMMARY_KEYS}

@@ -1,11 +1,27 @@
-"""The DM-i powertrain model: road load, the common step and its parts."""
+"""The DM-i powertrain model: road load, the common step and its parts, and the evaluation of a
+control grid on a whole cycle (:mod:`.controls`)."""
 
+from .battery import BatteryStep, battery, power_limits
 from .road_load import wheel_demand
-from .step import (EV, ENGINE_DIRECT, MECH_BRAKE, MODE_NAMES, PARALLEL, REGEN, SERIES,
-                   Mechanics, StepOut, battery, engine_limits, mechanics, step, step_cost_cny)
+from .step import (
+                   ENGINE_DIRECT,
+                   EV,
+                   MECH_BRAKE,
+                   MODE_NAMES,
+                   PARALLEL,
+                   REGEN,
+                   SERIES,
+                   Mechanics,
+                   StepOut,
+                   engine_limits,
+                   mechanics,
+                   regen_allowed,
+                   step,
+                   step_cost_cny,
+)
 
 __all__ = [
-    "wheel_demand", "mechanics", "battery", "step", "step_cost_cny", "engine_limits",
-    "Mechanics", "StepOut", "MODE_NAMES", "EV", "SERIES", "PARALLEL", "ENGINE_DIRECT", "REGEN",
-    "MECH_BRAKE",
+    "wheel_demand", "mechanics", "battery", "power_limits", "step", "step_cost_cny",
+    "engine_limits", "regen_allowed", "Mechanics", "StepOut", "BatteryStep", "MODE_NAMES", "EV",
+    "SERIES", "PARALLEL", "ENGINE_DIRECT", "REGEN", "MECH_BRAKE",
 ]

@@ -1,12 +1,14 @@
 """The common powertrain step: written once, vectorized, used by every strategy.
 
-The step is split in two pure functions so that Dynamic Programming can evaluate the
-SOC-independent part once per (time step, control):
+The step is split in two pure functions so that Dynamic Programming and ECMS can evaluate the
+SOC-independent part once per (time step, control) (:mod:`phev_ems.powertrain.controls`):
 
 * :func:`mechanics` turns (wheel speed, wheel demand, engine torque request, clutch) into the
   operating points of engine, generator, drive motor and brake, the fuel rate and the battery
-  terminal power. It does not depend on SOC except through the flag ``regen_ok``.
-* :func:`battery` integrates the Rint battery over one step at a given SOC.
+  terminal power. It does not depend on SOC except through the flag ``regen_ok``
+  (:func:`regen_allowed`).
+* :func:`~phev_ems.powertrain.battery.battery` integrates the Rint battery over one step at a
+  given SOC.
 
 :func:`step` composes them. All inputs broadcast, all outputs are arrays of the broadcast shape.
 Speeds in rad/s, torques in N m, powers in W, SOC in [0, 1], time in s.
@@ -18,17 +20,14 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from ..defaults import DIRECT_DRIVE_TOL_NM, TORQUE_TOL_NM
 from ..units import G_PER_KG, J_PER_KWH
 from ..vehicle import Vehicle
+from .battery import BatteryStep, battery
 
 # Operating modes reported on every step.
 EV, SERIES, PARALLEL, ENGINE_DIRECT, REGEN, MECH_BRAKE = range(6)
 MODE_NAMES = ("ev", "series", "parallel", "engine_direct", "regen", "mech_brake")
-
-TORQUE_TOL_NM = 1e-3
-"""A requested torque more than this above the applied one is reported as infeasible [N m]."""
-DIRECT_DRIVE_TOL_NM = 0.5
-"""With the engine on and clutched, a motor torque below this counts as engine direct drive [N m]."""
 
 
 class Mechanics(NamedTuple):
@@ -82,47 +81,34 @@ def engine_limits(veh: Vehicle, wheel_speed_rad_per_s, engine_torque_nm, clutch)
     return speed, t_max, speed_ok
 
 
-def mechanics(veh: Vehicle, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,
-              regen_ok=True) -> Mechanics:
-    """Operating point of every component for one step (paper eqs. 4-11).
+def regen_allowed(veh: Vehicle, soc):
+    """The regeneration rule: the drive motor may generate while SOC < ``soc_max`` (paper
+    Section 5.3); at and above it the mechanical brake takes all negative torque."""
+    return jnp.asarray(soc) < veh.battery.soc_max
 
-    Parameters
-    ----------
-    wheel_speed_rad_per_s : wheel speed, step mean [rad/s]
-    demand_torque_nm : torque demanded at the wheels, eq. (3) [N m]
-    engine_torque_nm : requested engine torque [N m]; 0 means engine off
-    clutch : 1 engaged (engine coupled to the wheels), 0 open (engine drives the generator)
-    regen_ok : False stops the drive motor from generating (the battery is full); the
-        mechanical brake then takes all negative torque.
-    """
-    tr, mot, gen = veh.transmission, veh.motor, veh.generator
-    wheel = jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
-    demand = jnp.asarray(demand_torque_nm, jnp.float32)
-    t_req = jnp.asarray(engine_torque_nm, jnp.float32)
-    k_c = (jnp.asarray(clutch) > 0.5).astype(jnp.float32)
 
-    # Engine: speed from eq. (5) or the optimal line, torque projected into its limits, eq. (4).
-    speed_req, t_max, speed_ok = engine_limits(veh, wheel, t_req, k_c)
-    t_e = jnp.clip(t_req, 0.0, t_max)
-    on = t_e > 0.0
-    eng_speed = jnp.where(on | (k_c > 0), speed_req, 0.0)
-    fuel = jnp.where(on, veh.engine.fuel_rate_g_per_s(eng_speed, t_e), 0.0)
-    # The clutch may only close inside the engine's speed window, whatever the torque.
-    engine_ok = (t_req <= t_e + TORQUE_TOL_NM) & (t_req >= 0.0) & speed_ok
+def _generator_point(veh: Vehicle, engine_speed, engine_torque, k_c):
+    """Generator speed [rad/s], torque [N m] and electric output [W], eqs. (10)-(11) in
+    power-consistent form: omega_g = i_g omega_e, T_g = T_e eta / i_g (clutch open only)."""
+    tr = veh.transmission
+    gen_speed = engine_speed * tr.engine_to_generator_ratio * (1.0 - k_c)
+    gen_torque = engine_torque * tr.engine_generator_efficiency / tr.engine_to_generator_ratio * (
+        1.0 - k_c)
+    gen_power = gen_torque * gen_speed * veh.generator.efficiency(gen_speed, gen_torque)
+    return gen_speed, gen_torque, gen_power
 
-    # Generator, eqs. (10)-(11) in power-consistent form: omega_g = i_g omega_e, T_g = T_e eta / i_g.
-    gen_speed = eng_speed * tr.engine_to_generator_ratio * (1.0 - k_c)
-    gen_torque = t_e * tr.engine_generator_efficiency / tr.engine_to_generator_ratio * (1.0 - k_c)
-    gen_power = gen_torque * gen_speed * gen.efficiency(gen_speed, gen_torque)
 
-    # Drive motor and brake split, eqs. (6)-(9).
-    t_mb = demand - t_e * tr.engine_to_wheel_ratio * tr.efficiency * k_c  # at the wheel
+def _motor_and_brake(veh: Vehicle, wheel, demand, engine_torque, k_c, gen_power, regen_ok):
+    """Drive motor and mechanical brake split, eqs. (6)-(9): (motor speed [rad/s], motor torque
+    [N m], motor electric power [W], brake torque at the wheel [N m], shortfall at the wheel
+    [N m], > 0 when the positive demand is not met)."""
+    tr, mot, b = veh.transmission, veh.motor, veh.battery
+    t_mb = demand - engine_torque * tr.engine_to_wheel_ratio * tr.efficiency * k_c  # at the wheel
     m_speed = wheel * tr.motor_to_wheel_ratio
     t_env = jnp.where(m_speed <= mot.max_speed_rad_per_s, mot.max_torque_curve_nm(m_speed), 0.0)
     # Generating torque: the envelope, and no more than the battery can take at its charge-current
     # limit (at nominal voltage, a conservative power: the terminal voltage is higher when
     # charging); the mechanical brake takes the rest.
-    b = veh.battery
     p_room = jnp.maximum(b.max_charge_current_a * b.nominal_voltage_v + b.aux_power_w - gen_power,
                          0.0)
     # With the map's best efficiency the electric power T w eta(T) can never exceed the room.
@@ -137,61 +123,58 @@ def mechanics(veh: Vehicle, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
     eta_m = mot.efficiency(m_speed, t_m)
     p_mech = t_m * m_speed
     m_power = jnp.where(p_mech > 0, p_mech / eta_m, p_mech * eta_m)
+    return m_speed, t_m, m_power, brake, jnp.maximum(shortfall, 0.0)
 
-    p_batt = m_power + veh.battery.aux_power_w - gen_power
 
-    direct = jnp.abs(t_m) < DIRECT_DRIVE_TOL_NM
+def _mode(engine_on, k_c, demand, motor_torque):
+    """Operating mode of each step (EV, SERIES, PARALLEL, ENGINE_DIRECT, REGEN, MECH_BRAKE)."""
+    direct = jnp.abs(motor_torque) < DIRECT_DRIVE_TOL_NM
     mode = jnp.where(
-        on,
+        engine_on,
         jnp.where(k_c > 0, jnp.where(direct, ENGINE_DIRECT, PARALLEL), SERIES),
-        jnp.where(demand < 0, jnp.where(t_m < 0, REGEN, MECH_BRAKE), EV),
+        jnp.where(demand < 0, jnp.where(motor_torque < 0, REGEN, MECH_BRAKE), EV),
     )
+    return mode.astype(jnp.int32)
+
+
+def mechanics(veh: Vehicle, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,
+              regen_ok=True) -> Mechanics:
+    """Operating point of every component for one step (paper eqs. 4-11).
+
+    Parameters
+    ----------
+    wheel_speed_rad_per_s : wheel speed, step mean [rad/s]
+    demand_torque_nm : torque demanded at the wheels, eq. (3) [N m]
+    engine_torque_nm : requested engine torque [N m]; 0 means engine off
+    clutch : 1 engaged (engine coupled to the wheels), 0 open (engine drives the generator)
+    regen_ok : False stops the drive motor from generating (the battery is full, see
+        :func:`regen_allowed`); the mechanical brake then takes all negative torque.
+    """
+    wheel = jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
+    demand = jnp.asarray(demand_torque_nm, jnp.float32)
+    t_req = jnp.asarray(engine_torque_nm, jnp.float32)
+    k_c = (jnp.asarray(clutch) > 0.5).astype(jnp.float32)
+
+    # Engine: speed from eq. (5) or the optimal line, torque projected into its limits, eq. (4).
+    speed_req, t_max, speed_ok = engine_limits(veh, wheel, t_req, k_c)
+    t_e = jnp.clip(t_req, 0.0, t_max)
+    on = t_e > 0.0
+    eng_speed = jnp.where(on | (k_c > 0), speed_req, 0.0)
+    fuel = jnp.where(on, veh.engine.fuel_rate_g_per_s(eng_speed, t_e), 0.0)
+    # The clutch may only close inside the engine's speed window, whatever the torque.
+    engine_ok = (t_req <= t_e + TORQUE_TOL_NM) & (t_req >= 0.0) & speed_ok
+
+    gen_speed, gen_torque, gen_power = _generator_point(veh, eng_speed, t_e, k_c)
+    m_speed, t_m, m_power, brake, shortfall = _motor_and_brake(veh, wheel, demand, t_e, k_c,
+                                                              gen_power, regen_ok)
+    p_batt = m_power + veh.battery.aux_power_w - gen_power
     return Mechanics(
         engine_speed_rad_per_s=eng_speed, engine_torque_nm=t_e, engine_on=on, clutch=k_c,
         fuel_rate_g_per_s=fuel, generator_speed_rad_per_s=gen_speed, generator_torque_nm=gen_torque,
         generator_power_w=gen_power, motor_speed_rad_per_s=m_speed, motor_torque_nm=t_m,
-        motor_power_w=m_power, brake_torque_nm=brake, shortfall_nm=jnp.maximum(shortfall, 0.0),
-        battery_power_w=p_batt, engine_ok=engine_ok, mode=mode.astype(jnp.int32),
+        motor_power_w=m_power, brake_torque_nm=brake, shortfall_nm=shortfall,
+        battery_power_w=p_batt, engine_ok=engine_ok, mode=_mode(on, k_c, demand, t_m),
     )
-
-
-class BatteryStep(NamedTuple):
-    soc_next: jnp.ndarray
-    current_a: jnp.ndarray
-    ocv_v: jnp.ndarray
-    power_w: jnp.ndarray   # terminal power actually exchanged [W]
-    ok: jnp.ndarray        # the requested power was deliverable within every battery limit
-    shortfall_w: jnp.ndarray  # requested minus exchanged power (> 0: demand not met) [W]
-
-
-def battery(veh: Vehicle, soc, power_w, dt_s) -> BatteryStep:
-    """One step of the Rint battery, paper eqs. (12)-(14).
-
-    ``P_b = V_oc I - R I^2`` is solved for the current with the numerically stable root
-    ``I = 2 P_b / (V_oc + sqrt(V_oc^2 - 4 R P_b))``; SOC falls by ``I dt / Q``. A request the
-    battery cannot serve (beyond the maximum power ``V_oc^2 / 4R``, the current limits, or a SOC
-    leaving [soc_min, 1]) is projected: the current is clipped to what the limits allow, the power
-    actually exchanged follows from it, ``ok`` is False and the difference is reported as
-    ``shortfall_w``. SOC therefore never leaves [min(soc, soc_min), 1] and no NaN can appear.
-    ``ok`` is also False for a step that ends below soc_min (a battery started below its floor).
-    """
-    b = veh.battery
-    soc = jnp.asarray(soc, jnp.float32)
-    p = jnp.asarray(power_w, jnp.float32)
-    voc = b.ocv_v(soc)
-    r = jnp.where(p >= 0, b.r_discharge_ohm(soc), b.r_charge_ohm(soc))
-    p_peak = voc * voc / (4.0 * r)
-    disc = jnp.maximum(voc * voc - 4.0 * r * jnp.minimum(p, p_peak), 0.0)
-    i_req = 2.0 * jnp.minimum(p, p_peak) / (voc + jnp.sqrt(disc))
-    q = b.capacity_c / dt_s
-    i_hi = jnp.minimum(b.max_discharge_current_a, jnp.maximum((soc - b.soc_min) * q, 0.0))
-    i_lo = jnp.maximum(-b.max_charge_current_a, (soc - 1.0) * q)
-    current = jnp.clip(i_req, i_lo, i_hi)
-    clipped = (current != i_req) | (p > p_peak)
-    p_used = jnp.where(clipped, voc * current - r * current * current, p)
-    soc_next = soc - current / q
-    ok = ~clipped & (soc_next >= b.soc_min)
-    return BatteryStep(soc_next, current, voc, p_used, ok, p - p_used)
 
 
 def step_cost_cny(veh: Vehicle, fuel_rate_g_per_s, battery_power_w, dt_s):
@@ -216,9 +199,8 @@ def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
     ``feasible`` is True when the engine request is inside its limits, the demand is met
     (shortfall 0) and the battery stays inside its current limits and SOC window.
     """
-    regen_ok = jnp.asarray(soc) < veh.battery.soc_max
     mech = mechanics(veh, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,
-                     regen_ok)
+                     regen_allowed(veh, soc))
     batt = battery(veh, soc, mech.battery_power_w, dt_s)
     cost = step_cost_cny(veh, mech.fuel_rate_g_per_s, batt.power_w, dt_s)
     feasible = mech.engine_ok & (mech.shortfall_nm <= TORQUE_TOL_NM) & batt.ok

@@ -18,20 +18,20 @@ import numpy as np
 
 from .. import __version__
 from ..cycles import load_cycle
+from ..defaults import EVAL_SOC0, EXPERIMENTS, PAPER_SOC_LOW, TRAIN_SEEDS, TRAIN_STEPS
 from ..dp import DPConfig, solve_dp
-from ..dp_study import dp_study, format_study
+from ..dp.study import dp_study, format_study
 from ..simulation import simulate
 from ..strategies import get_strategy
 from ..vehicle import Vehicle, load_vehicle
 from . import figures, paper
 
-EXPERIMENTS = (("wltc", 3), ("nedc", 5), ("cltc", 3))
 BASELINES = ("cdcs", "ecms")
 """The causal rule-based baselines, simulated with their default parameters on every row."""
 POLICY_FILE = "best_policy.npz"
 """Each seed's checkpoint with the best selection score on the training cycle (3xWLTC at SOC0
 0.8 and 0.3, see rl.train.selection_score); the final policies are in seed_*/policy.npz."""
-SOC0S = (0.8, 0.3)
+SOC0S = EVAL_SOC0
 
 
 @dataclass(frozen=True)
@@ -39,8 +39,8 @@ class CompareConfig:
     out: str = "results"
     policy: str | None = None
     """A trained run folder (with seed_*/policy.npz) or one policy file; None: train."""
-    seeds: tuple = (0, 1, 2, 3, 4)
-    steps: int = 518_400
+    seeds: tuple = TRAIN_SEEDS
+    steps: int = TRAIN_STEPS
     quick: bool = False
     """Tiny budgets (short training, coarse DP): the same pipeline, for tests."""
     progress: bool = True
@@ -53,7 +53,7 @@ def _say(msg: str, cfg: CompareConfig):
 
 def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict):
     """{seed: PolicyStrategy} and the training run folder (None for a single policy file)."""
-    from ..rl.pdqn_td3 import Config
+    from ..rl.pdqn_td3 import Config, configure
     from ..rl.policy import load_policy
     from ..rl.train import train
 
@@ -66,17 +66,17 @@ def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict):
     run = Path(cfg.out) / "training"
     tcfg = replace(Config(), total_steps=cfg.steps)
     if cfg.quick:
-        tcfg = replace(tcfg, total_steps=2 * 1180, chunk_steps=1180, cycle="nedc", repeat=1,
-                       learning_starts=256, buffer_size=10_000, epsilon_decay_steps=1000)
+        tcfg = configure(tcfg, total_steps=2 * 1180, chunk_steps=1180, cycle="nedc", repeat=1,
+                         learning_starts=256, buffer_size=10_000, epsilon_decay_steps=1000)
     _say(f"training {tcfg.algo}: {len(cfg.seeds)} seeds x {tcfg.total_steps} steps on "
-         f"{tcfg.repeat}x{tcfg.cycle}", cfg)
+         f"{tcfg.env.repeat}x{tcfg.env.cycle}", cfg)
     t0 = time.perf_counter()
     train(tcfg, cfg.seeds, run, veh=veh, progress=cfg.progress)
     timings["training_s"] = time.perf_counter() - t0
     return {s: load_policy(run / f"seed_{s}" / POLICY_FILE) for s in cfg.seeds}, run
 
 
-def comparable(summary: dict, soc_low: float = 0.3) -> bool:
+def comparable(summary: dict, soc_low: float = PAPER_SOC_LOW) -> bool:
     """Whether a run solved DP's problem: demand met and SOC kept in DP's window (5e-4 of slack
     for the first idle seconds of a run started at the bound)."""
     return summary["shortfall_s"] == 0 and summary["soc_min"] >= soc_low - 5e-4

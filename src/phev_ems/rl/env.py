@@ -3,8 +3,8 @@ Gymnasium wrapper registered as ``phev_ems/DMi-v0``.
 
 Functional API (pure, jit/vmap-able)::
 
-    params = make_env_params(vehicle, cycle, soc0_range=(0.3, 0.8))
-    state, obs = reset(params, key, soc0=None)        # soc0 None: drawn from soc0_range
+    params = make_env_params(vehicle, cycle, EnvConfig(soc0_low=0.3, soc0_high=0.8))
+    state, obs = reset(params, key, soc0=None)        # soc0 None: drawn from U(soc0_low, soc0_high)
     state, obs, reward, done, info = step(params, state, k, x)
 
 ``k`` is the clutch (discrete action, 0 open / 1 engaged) and ``x`` the continuous parameters of
@@ -21,24 +21,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..cycles import DriveCycle
-from ..powertrain import engine_limits, mechanics, step_cost_cny
+from ..defaults import PAPER_SOC_HIGH, PAPER_SOC_LOW, POWER_TOL_W, TORQUE_TOL_NM
+from ..errors import InputError
+from ..powertrain import mechanics, step_cost_cny
 from ..powertrain import step as pt_step
 from ..simulation import check_soc0, cycle_arrays
 from ..vehicle import Vehicle
+from .actions import decode_action
 
 SPEED_SCALE_MPS = 40.0
 """Observation scaling of the speed [m/s] (144 km/h -> 1)."""
 TORQUE_SCALE_NM = 2000.0
 """Observation scaling of the wheel demand torque [N m]."""
-ENGINE_OFF_FRACTION = 0.1
-"""With the clutch open, the lowest 10 % of the parameter's range means engine off (EV)."""
-SERIES_MIN_POWER_W = 20_000.0
-"""Lowest generator power of series operation [W]. Along the optimal line the fuel per electric
-kWh is 236 g at 40 kW, 256 g at 20 kW, 284 g at 10 kW and 360 g at 5 kW: below ~20 kW, running
-the engine part of the time at an efficient power and driving EV otherwise is always cheaper, so
-that part of the range only adds a poor local optimum next to the engine-off band."""
-SOC_HIGH = 0.9
-SOC_LOW = 0.3
+SOC_HIGH = PAPER_SOC_HIGH
+SOC_LOW = PAPER_SOC_LOW
 P_MAX = 0.1
 """Paper eqs. (27)-(28): p_soc = p_max (SOC - SOC_h)/SOC_h above SOC_h, p_max (SOC_l - SOC)/SOC_l
 below SOC_l (sign corrected), 0 between [CNY]."""
@@ -82,33 +78,64 @@ class EnvState(NamedTuple):
     ep_return: jax.Array  # reward so far in this episode
 
 
-def make_env_params(vehicle: Vehicle, cycle: DriveCycle, soc0_range=(0.3, 0.8),
-                    reward_scale: float = 10.0, equivalence_factor: float = 1.0,
-                    equivalence_soc=(0.31, 0.8)) -> EnvParams:
-    """Environment on ``cycle``; each episode starts at SOC0 ~ U(soc0_range) unless given.
+@dataclass(frozen=True)
+class EnvConfig:
+    """Settings of the environment: the episode (cycle, SOC0 draw) and the reward.
 
-    ``equivalence_factor`` and ``equivalence_soc`` set the reward's electricity weight
-    (:func:`electricity_weight`); ``equivalence_factor=1`` is the paper's reward.
+    Separate from the agent's settings (:class:`phev_ems.rl.pdqn_td3.Config` holds one as
+    ``env``); saved in a run's config.json under ``"env"``.
     """
-    from ..errors import InputError
 
-    lo, hi = (check_soc0(s) for s in soc0_range)
-    if lo > hi:
-        raise InputError("soc0_range must be (low, high) with low <= high")
-    ef = float(equivalence_factor)
-    e_lo, e_hi = (float(v) for v in equivalence_soc)
-    if not (np.isfinite(ef) and ef >= 1.0):
-        raise InputError(f"equivalence_factor must be >= 1 (1: the paper's reward), got {ef}")
-    if not 0.0 < e_lo < e_hi < 1.0:
-        raise InputError(f"equivalence_soc must be (low, high) with 0 < low < high < 1, got "
-                         f"({e_lo}, {e_hi})")
+    cycle: str = "wltc"
+    """Episode cycle (built-in name or CSV path)."""
+    repeat: int = 3
+    """Copies of the cycle per episode (paper: 3 x WLTC)."""
+    soc0_low: float = 0.3
+    """Lower end of the SOC0 randomization U(soc0_low, soc0_high) (paper Section 5.1) [-]."""
+    soc0_high: float = 0.8
+    """Upper end of the SOC0 randomization [-]."""
+    reward_scale: float = 10.0
+    """Reward multiplier (CNY per step are ~1e-3; not in the paper)."""
+    equivalence_factor: float = 1.0
+    """Weight of the electricity cost in the reward at SOC <= equivalence_soc_low, falling
+    linearly to 1 at equivalence_soc_high (:func:`electricity_weight`); 1: the paper's reward."""
+    equivalence_soc_low: float = 0.31
+    """SOC where the reward's electricity weight reaches equivalence_factor [-]."""
+    equivalence_soc_high: float = 0.8
+    """SOC where the reward's electricity weight is 1 (the tariff) [-]."""
+
+    def validate(self) -> "EnvConfig":
+        lo, hi = check_soc0(self.soc0_low), check_soc0(self.soc0_high)
+        if lo > hi:
+            raise InputError("soc0_low must not exceed soc0_high")
+        if isinstance(self.repeat, bool) or not isinstance(self.repeat, int) or self.repeat < 1:
+            raise InputError(f"repeat must be an integer >= 1, got {self.repeat!r}")
+        ef = float(self.equivalence_factor)
+        if not (np.isfinite(ef) and ef >= 1.0):
+            raise InputError(f"equivalence_factor must be >= 1 (1: the paper's reward), got {ef}")
+        e_lo, e_hi = float(self.equivalence_soc_low), float(self.equivalence_soc_high)
+        if not 0.0 < e_lo < e_hi < 1.0:
+            raise InputError(f"equivalence SOCs must satisfy 0 < low < high < 1, got "
+                             f"({e_lo}, {e_hi})")
+        if not (np.isfinite(self.reward_scale) and self.reward_scale > 0):
+            raise InputError(f"reward_scale must be a positive number, got {self.reward_scale}")
+        return self
+
+
+def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | None = None
+                    ) -> EnvParams:
+    """Environment on ``cycle`` (``settings.cycle`` and ``repeat`` are not used here: the caller
+    loads the cycle); each episode starts at SOC0 ~ U(soc0_low, soc0_high) unless given."""
+    s = (settings or EnvConfig()).validate()
     ca = cycle_arrays(vehicle, cycle)
     f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     ev = mechanics(vehicle, f(ca.wheel_speed_rad_per_s), f(ca.demand_torque_nm), 0.0, 0.0)
+    ef = float(s.equivalence_factor)
     base = ef * step_cost_cny(vehicle, 0.0, ev.battery_power_w, ca.dt_s)
     return EnvParams(f(ca.speed_mps), f(ca.accel_mps2), f(ca.wheel_speed_rad_per_s),
-                     f(ca.demand_torque_nm), f(base), lo, hi, float(reward_scale), ef, e_lo, e_hi,
-                     float(ca.dt_s), vehicle)
+                     f(ca.demand_torque_nm), f(base), float(s.soc0_low), float(s.soc0_high),
+                     float(s.reward_scale), ef, float(s.equivalence_soc_low),
+                     float(s.equivalence_soc_high), float(ca.dt_s), vehicle)
 
 
 def electricity_weight(p: EnvParams, soc):
@@ -141,42 +168,6 @@ def _obs_at(p: EnvParams, t, soc):
     return observe(p.speed_mps[i], p.demand_torque_nm[i], soc)
 
 
-def decode_action(veh: Vehicle, wheel_speed_rad_per_s, k, x):
-    """Hybrid action -> (engine torque [N m], clutch, projected).
-
-    The clutch request ``k`` is projected to open where the engine speed would leave its window
-    with the clutch engaged (``projected`` True: the paper's p_omega_e case). The parameter
-    ``x[k]`` in [-1, 1] gives the fraction f = (x + 1) / 2.
-
-    * Clutch engaged (parallel or engine direct drive, both with the engine running):
-      torque = (0.1 + 0.9 f) T_max(omega_e) at the wheel-coupled engine speed.
-    * Clutch open: f below ENGINE_OFF_FRACTION (0.1) is EV (engine off, torque 0); above it the
-      level l = (f - 0.1) / 0.9 runs series on the optimal line at the engine torque whose
-      generator output is l P_max, so that the parameter is linear in power (along the optimal
-      line torque is very non-linear in power: 90 N m is 14 kW, 115 N m is 58 kW).
-
-    An engaged clutch with the engine off would only duplicate EV driving; leaving it out
-    removes a flat region of the clutched parameter where the actor's gradient vanishes. The
-    series floor SERIES_MIN_POWER_W removes the engine's inefficient low-power end.
-    """
-    k = jnp.asarray(k, jnp.int32)
-    # Clutched, the limit depends only on the wheel-coupled speed: one call gives both.
-    _, t_max_c, can_engage = engine_limits(veh, wheel_speed_rad_per_s, 0.0, 1.0)
-    clutch = jnp.where(can_engage, k, 0)
-    projected = (k == 1) & ~can_engage
-    xk = jnp.take_along_axis(x, clutch[..., None], axis=-1)[..., 0] if x.ndim > 1 else x[clutch]
-    frac = (jnp.clip(xk, -1.0, 1.0) + 1.0) * 0.5
-    level = jnp.clip((frac - ENGINE_OFF_FRACTION) / (1.0 - ENGINE_OFF_FRACTION), 0.0, 1.0)
-    series = veh.engine.series_torque_by_power_nm
-    p_max = series.x0 + series.dx * (series.values.shape[0] - 1)
-    p_min = jnp.minimum(SERIES_MIN_POWER_W, p_max)
-    t_series = jnp.where(frac >= ENGINE_OFF_FRACTION, series(p_min + level * (p_max - p_min)),
-                         0.0)
-    t_clutched = (ENGINE_OFF_FRACTION + (1.0 - ENGINE_OFF_FRACTION) * frac) * t_max_c
-    torque = jnp.where(clutch == 1, t_clutched, t_series)
-    return torque, clutch.astype(jnp.float32), projected
-
-
 def soc_penalty(soc):
     """p_soc of eqs. (27)-(28) with the low-SOC sign corrected [CNY]."""
     hi = P_MAX * (soc - SOC_HIGH) / SOC_HIGH
@@ -194,7 +185,7 @@ def reset(p: EnvParams, key, soc0=None):
 
 
 def step(p: EnvParams, s: EnvState, k, x):
-    """One 1-s step: reward R = -(r_c - b_t + p_omega_e + p_soc) * reward_scale, eqs. (25)-(28).
+    """One step (of the cycle's time step): reward R = -(r_c - b_t + p_omega_e + p_soc) * reward_scale, eqs. (25)-(28).
 
     ``b_t`` is the cost the same step would have in EV mode. It depends only on the drive cycle
     (which no action changes), so it shifts every policy's return from a state by the same amount
@@ -213,7 +204,7 @@ def step(p: EnvParams, s: EnvState, k, x):
     out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s)
     soc_next = out.batt.soc_next
     infeasible = projected | ~out.feasible
-    unmet = (out.mech.shortfall_nm > 1e-3) | (out.batt.shortfall_w > 1.0)
+    unmet = (out.mech.shortfall_nm > TORQUE_TOL_NM) | (out.batt.shortfall_w > POWER_TOL_W)
     penalty = (jnp.where(infeasible, P_INFEASIBLE, 0.0) + jnp.where(unmet, P_SHORTFALL, 0.0)
                + soc_penalty(soc_next))
     elec = step_cost_cny(veh, 0.0, out.batt.power_w, p.dt_s)
@@ -237,7 +228,7 @@ class DMiEnv(gym.Env):
     """DM-i PHEV energy management with clutch engagement control (``phev_ems/DMi-v0``).
 
     ## Description
-    A series-parallel plug-in hybrid (BYD DM-i layout) follows a drive cycle at 1 s steps. The
+    A series-parallel plug-in hybrid (BYD DM-i layout) follows a drive cycle step by step. The
     agent chooses the clutch state and the engine torque; the drive motor covers the rest of the
     wheel demand and the battery balances the electric power. Same model as
     :func:`phev_ems.simulate`.
@@ -299,8 +290,12 @@ class DMiEnv(gym.Env):
         veh = vehicle if isinstance(vehicle, Vehicle) else load_vehicle(vehicle)
         cyc = cycle if isinstance(cycle, DriveCycle) else load_cycle(cycle, repeat)
         self._fixed_soc0 = None if soc0 is None else check_soc0(soc0)
-        self.params = make_env_params(veh, cyc, soc0_range, reward_scale, equivalence_factor,
-                                      equivalence_soc)
+        settings = EnvConfig(cycle=cyc.name, repeat=cyc.repeat, soc0_low=soc0_range[0],
+                             soc0_high=soc0_range[1], reward_scale=reward_scale,
+                             equivalence_factor=equivalence_factor,
+                             equivalence_soc_low=equivalence_soc[0],
+                             equivalence_soc_high=equivalence_soc[1])
+        self.params = make_env_params(veh, cyc, settings)
         self.observation_space = spaces.Box(low=OBS_LOW, high=OBS_HIGH, dtype=np.float32)
         self.action_space = spaces.Tuple(
             (spaces.Discrete(2), spaces.Box(-1.0, 1.0, (2,), np.float32)))

@@ -16,23 +16,25 @@ updates (paper Sections 3-4, Algorithm 1, Table 2). Readable top to bottom; pure
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import difflib
+from dataclasses import dataclass, field, fields, replace
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 
+from ..defaults import ALGOS, TRAIN_STEPS
+from ..errors import InputError
 from . import env as E
+from .actions import MODE_PARAMS, PARAM_DIM, to_env_action
 
-ALGOS = ("pdqn-td3", "pdqn", "mp-dqn")
 OBS_DIM = 3
-N_DISCRETE = 2
-"""Discrete actions of the environment (the clutch)."""
-PARAM_DIM = 2
-MODE_PARAMS = {2: ((1.0, 0.0), (0.0, 1.0)), 3: ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0))}
-"""Which parameter each of the agent's discrete actions uses (the multi-pass masks): with 2, the
-clutch states and their x_k; with 3, EV (none), series (x_0) and clutch engaged (x_1)."""
+
+
+def _agent_env() -> E.EnvConfig:
+    """The agent's training environment: the paper's, with the ECMS-style reward weight 2.0."""
+    return E.EnvConfig(equivalence_factor=2.0)
 
 
 @dataclass(frozen=True)
@@ -41,20 +43,16 @@ class Config:
 
     algo: str = "pdqn-td3"
     """pdqn-td3 (twin critics, smoothing, delay), pdqn (single critic) or mp-dqn (multi-pass)."""
-    total_steps: int = 518_400
+    total_steps: int = TRAIN_STEPS
     """Environment steps (one gradient update per step once learning starts); rounded up to
     whole chunks. The paper trains ~1.7e5; 96 episodes of 3 x WLTC (3 x 172,800) kept lowering
     the cost on the seeds measured (docs/pdqn_td3.md)."""
     seed: int = 0
     """Seed of all randomness (network init, exploration, SOC0 draws, minibatches)."""
-    cycle: str = "wltc"
-    """Training cycle (built-in name or CSV path)."""
-    repeat: int = 3
-    """Copies of the cycle per episode (paper: 3 x WLTC)."""
-    soc0_low: float = 0.3
-    """Lower end of the SOC0 randomization U(soc0_low, soc0_high) (paper Section 5.1)."""
-    soc0_high: float = 0.8
-    """Upper end of the SOC0 randomization."""
+    env: E.EnvConfig = field(default_factory=_agent_env)
+    """The training environment (cycle, SOC0 randomization, reward). Its ``equivalence_factor``
+    is 2.0 here, the charge-sustaining equivalence factor of the ECMS baseline (docs/model.md);
+    1.0 is the paper's reward."""
     gamma: float = 0.5
     """Discount factor (Table 2: 0.99). With the reward's equivalence factor carrying the value
     of battery energy, a short horizon suffices and gives far less noisy TD targets
@@ -91,16 +89,6 @@ class Config:
     lr_final_fraction: float = 1.0
     """Both learning rates decay linearly to this fraction of their start over the run
     (1.0: constant, as in the paper)."""
-    reward_scale: float = 10.0
-    """Reward multiplier (CNY per step are ~1e-3; not in the paper)."""
-    equivalence_factor: float = 2.0
-    """Weight of the electricity cost in the reward at SOC <= equivalence_soc_low, falling
-    linearly to 1 at equivalence_soc_high (env.electricity_weight); 1: the paper's reward. 2 is
-    the charge-sustaining equivalence factor of the ECMS baseline (docs/model.md)."""
-    equivalence_soc_low: float = 0.31
-    """SOC where the reward's electricity weight reaches equivalence_factor."""
-    equivalence_soc_high: float = 0.8
-    """SOC where the reward's electricity weight is 1 (the tariff)."""
     chunk_steps: int = 5400
     """Environment steps per compiled chunk; checkpoints, evaluation and progress per chunk."""
     bound: str = "inverting"
@@ -112,16 +100,13 @@ class Config:
     not the actor's gradient, choose between EV and series (see to_env_action)."""
 
     def validate(self):
-        from ..errors import InputError
-
         if self.algo not in ALGOS:
             raise InputError(f"unknown algo '{self.algo}' (available: {', '.join(ALGOS)})")
         for name in ("total_steps", "buffer_size", "batch_size", "hidden", "chunk_steps",
-                     "policy_delay", "repeat"):
+                     "policy_delay"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name} must be >= 1")
-        if not 0 < self.soc0_low <= self.soc0_high < 1:
-            raise InputError("need 0 < soc0_low <= soc0_high < 1")
+        self.env.validate()
         if self.bound not in BOUNDS:
             raise InputError(f"unknown bound '{self.bound}' (available: {', '.join(BOUNDS)})")
         if self.action_modes not in MODE_PARAMS:
@@ -143,6 +128,20 @@ class Config:
     @property
     def delay(self) -> int:
         return self.policy_delay if self.algo in ("pdqn-td3", "mp-dqn") else 1
+
+
+def configure(cfg: Config, **overrides) -> Config:
+    """``cfg`` with fields replaced by name, whether they belong to the agent (``gamma``) or to
+    its environment (``cycle``, ``soc0_low``, ...). An unknown name is an InputError."""
+    agent_keys = {f.name for f in fields(Config)} - {"env"}
+    env_keys = {f.name for f in fields(E.EnvConfig)}
+    unknown = sorted(set(overrides) - agent_keys - env_keys)
+    if unknown:
+        near = difflib.get_close_matches(unknown[0], sorted(agent_keys | env_keys), n=1)
+        hint = f" (did you mean '{near[0]}'?)" if near else ""
+        raise InputError(f"unknown training setting '{unknown[0]}'{hint}")
+    env = replace(cfg.env, **{k: v for k, v in overrides.items() if k in env_keys})
+    return replace(cfg, env=env, **{k: v for k, v in overrides.items() if k in agent_keys})
 
 
 # --------------------------------------------------------------------------- networks
@@ -189,18 +188,6 @@ def critic_apply(params, obs, x, multipass: bool):
     masks = jnp.asarray(MODE_PARAMS[n], dtype=x.dtype)
     passes = jax.vmap(lambda m: mlp(params, jnp.concatenate([obs, x * m], axis=-1)))(masks)
     return jnp.stack([passes[k, ..., k] for k in range(n)], axis=-1)
-
-
-def to_env_action(n: int, k, x):
-    """The agent's (discrete action, parameters) as the environment's (clutch, x).
-
-    With 2 actions they are the same. With 3: EV is (0, x_0 = -1), series is (0, x_0) with the
-    agent's x_0 in [-1, 1] mapped onto the environment's series range (-0.8, 1] (above the
-    engine-off band), clutch engaged is (1, x_1)."""
-    if n == 2:
-        return k, x
-    x0 = jnp.where(k == 0, -1.0, jnp.maximum(-0.8 + 0.9 * (x[..., 0] + 1.0), -0.7999))
-    return (k == 2).astype(jnp.int32), jnp.stack([x0, x[..., 1]], axis=-1)
 
 
 def critics_apply(critics, obs, x, multipass: bool):

@@ -3,24 +3,23 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError
-from ..strategies.base import Action, Observation, Strategy
-from .env import decode_action, observe
-from .pdqn_td3 import BOUNDS, actor_apply, critic_apply, n_modes, to_env_action
+from ..strategies.base import Action, Observation, Strategy, strategy_dataclass
+from .actions import MODE_PARAMS, PARAM_DIM, decode_action, to_env_action
+from .env import observe
+from .pdqn_td3 import BOUNDS, OBS_DIM, actor_apply, critic_apply, n_modes
 
 FORMAT = "phev-ems-pdqn-policy-v2"
 """v2: clutch engaged always runs the engine (10-100 % of T_max); v1 files decode differently."""
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@strategy_dataclass
 class PolicyStrategy(Strategy):
     """Deterministic policy: x = x(s), k = argmax_k Q_1(s, k, x), decoded as in the environment."""
 
@@ -63,15 +62,16 @@ def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
     actor, critic = policy.actor, policy.critic
     arrays = {**_flatten("actor", actor), **_flatten("critic", critic)}
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, meta=np.asarray(json.dumps(info)), **arrays)
-    tmp.replace(path)
+    try:
+        np.savez(tmp, meta=np.asarray(json.dumps(info)), **arrays)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 
 def _check_shapes(actor, critic):
     """Input and output sizes of the networks must be those of the environment."""
-    from .pdqn_td3 import MODE_PARAMS, OBS_DIM, PARAM_DIM
-
     for name, layers, n_in, n_out in (("actor", actor, OBS_DIM, (PARAM_DIM,)),
                                       ("critic", critic, OBS_DIM + PARAM_DIM, tuple(MODE_PARAMS))):
         if not layers:
@@ -101,8 +101,9 @@ def load_policy(path) -> PolicyStrategy:
             actor = _unflatten(data, "actor")
             critic = _unflatten(data, "critic")
             _check_shapes(actor, critic)
-    except (ValueError, KeyError, OSError) as exc:
-        raise InputError(f"{path}: not a phev-ems policy file ({exc})") from None
+    except Exception as exc:  # not a zip, CRC error, truncated, bad JSON, missing entries
+        raise InputError(f"{path}: not a readable phev-ems policy file "
+                         f"({type(exc).__name__}: {exc})") from None
     algo = meta.get("algo", "pdqn-td3")
     bound = meta.get("bound", "tanh")
     if bound not in BOUNDS:

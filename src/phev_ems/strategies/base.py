@@ -1,14 +1,27 @@
 """The strategy interface: observation in, action out, optionally with a state.
 
-A strategy is a frozen dataclass registered as a JAX pytree: its numeric parameters are leaves and
-its ``name`` is static, so :func:`phev_ems.simulate` can run it inside one jitted ``lax.scan``.
-``act`` must be written with ``jax.numpy`` (no Python branching on values).
+A strategy is a small class::
+
+    @register_strategy("my-rule")
+    class MyRule(Strategy):
+        power_w: float = 20_000.0          # parameters: fields with defaults
+        def act(self, veh, state, obs):    # jax.numpy only (no Python branching on values)
+            ...
+            return state, Action(engine_torque_nm, clutch)
+
+:func:`register_strategy` (or :func:`strategy_dataclass` without a registry name) turns it into a
+frozen dataclass registered as a JAX pytree: its numeric parameters are leaves and its ``name``
+(and any field made with :func:`static`) is static, so :func:`phev_ems.simulate` runs it inside one
+jitted ``lax.scan``.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import re
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from ..powertrain import engine_limits, mechanics
@@ -37,7 +50,9 @@ class Action(NamedTuple):
 
 
 class Strategy:
-    """Base class. Subclasses are frozen pytree dataclasses with a static ``name`` field."""
+    """Base class of every strategy. Subclasses implement :meth:`act` (and optionally
+    :meth:`init_state` and :meth:`prepare`) and are made frozen pytree dataclasses with a static
+    ``name`` field by :func:`register_strategy` or :func:`strategy_dataclass`."""
 
     name: str
 
@@ -53,6 +68,36 @@ class Strategy:
 
     def act(self, veh: Vehicle, state: Any, obs: Observation) -> tuple[Any, Action]:
         raise NotImplementedError
+
+
+def static(default):
+    """A strategy field that is static under jit (hashed, not traced), e.g. a grid size: use it
+    for every parameter that decides array shapes or Python control flow."""
+    return dataclasses.field(default=default, metadata=dict(static=True))
+
+
+def _kebab(name: str) -> str:
+    return re.sub(r"(?<!^)(?=[A-Z])", "-", name).lower()
+
+
+def strategy_dataclass(cls=None, *, name: str | None = None):
+    """Make a :class:`Strategy` subclass a frozen dataclass and a JAX pytree, with a static
+    ``name`` field (default ``name``, else the class's own default, else its name in kebab case).
+    A class that is already one is returned as is."""
+    if cls is None:
+        return lambda c: strategy_dataclass(c, name=name)
+    if not (isinstance(cls, type) and issubclass(cls, Strategy)):
+        raise TypeError(f"{cls!r} is not a subclass of phev_ems.Strategy")
+    if "__dataclass_fields__" in cls.__dict__:
+        return cls
+    own = dict(cls.__dict__.get("__annotations__", {}))
+    if "name" not in own or name is not None:
+        default = name or cls.__dict__.get("name") or _kebab(cls.__name__)
+        own["name"] = str
+        cls.__annotations__ = own
+        cls.name = static(default)
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    return jax.tree_util.register_dataclass(cls)
 
 
 # --------------------------------------------------------------------------- shared rule helpers

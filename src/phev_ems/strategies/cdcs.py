@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
-import jax
 import jax.numpy as jnp
 
-from .base import (Action, Observation, Strategy, coupled_engine_limit, engine_equivalent_torque,
-                   ev_battery_power, kmh, series_engine_torque)
+from .base import (
+    Action,
+    Observation,
+    Strategy,
+    coupled_engine_limit,
+    engine_equivalent_torque,
+    ev_battery_power,
+    kmh,
+    series_engine_torque,
+)
+from .registry import register_strategy
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@register_strategy("cdcs")
 class CDCS(Strategy):
     """CD-CS rules.
 
@@ -32,7 +37,6 @@ class CDCS(Strategy):
     switch_speed_mps: float = kmh(60.0)
     optimal_torque_nm: float | None = None  # None: the engine map's best-efficiency torque
     charge_gain_w: float = 5e5
-    name: str = field(default="cdcs", metadata=dict(static=True))
 
     def init_state(self):
         return jnp.asarray(False)

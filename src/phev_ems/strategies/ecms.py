@@ -13,30 +13,16 @@ are excluded.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..defaults import INFEASIBLE_COST_CNY as BIG
+from ..defaults import POWER_TOL_W, TORQUE_POINTS
 from ..errors import InputError
-from ..powertrain import battery, mechanics, step_cost_cny
-from ..powertrain.step import TORQUE_TOL_NM
-from .base import Action, Observation, Strategy
-
-BIG = 1.0e6
-"""Equivalent cost of an excluded control [CNY]; finite, so no inf/NaN arithmetic."""
-SERVED_TOL_W = 1.0
-"""A battery request is served when the exchanged power is within this of it [W] (the summary's
-battery-shortfall threshold)."""
-
-
-def _controls(veh, torque_points: int):
-    # Imported here: phev_ems.dp imports this package (ActionSequence), so a module-level import
-    # would be circular.
-    from ..dp import control_grid
-
-    return control_grid(veh, torque_points)
+from ..powertrain.controls import at_soc, control_grid, tabulate
+from .base import Action, Observation, Strategy, static
+from .registry import register_strategy
 
 
 def _number(label: str, value):
@@ -51,8 +37,7 @@ def _number(label: str, value):
     return None
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@register_strategy("ecms")
 class ECMS(Strategy):
     """Equivalent consumption minimization with a linear SOC feedback on the equivalence factor.
 
@@ -71,12 +56,12 @@ class ECMS(Strategy):
         SOC the feedback holds in charge sustaining (just above DP's 0.3 floor).
     torque_points : int, default 121 (static)
         Engine torque grid points over [0, max torque], as in DP's control grid
-        (:func:`phev_ems.dp.control_grid`): 2 x ``torque_points`` controls per step.
+        (:func:`phev_ems.powertrain.controls.control_grid`): 2 x ``torque_points`` controls per step.
 
-    Per step, the controls' fuel cost [CNY], battery terminal power [W] (with and without
-    regeneration: the common step cuts it at SOC >= ``soc_max``) and mechanical feasibility are
-    tabulated once for the whole cycle in :meth:`prepare`; :meth:`act` only runs the battery at
-    the current SOC. Excluded controls: engine request outside its limits, unmet wheel demand,
+    Per step, the controls are tabulated once for the whole cycle in :meth:`prepare`
+    (:func:`phev_ems.powertrain.controls.tabulate`: fuel cost, battery power with and without
+    regeneration, mechanical feasibility); :meth:`act` evaluates them at the current SOC
+    (:func:`phev_ems.powertrain.controls.at_soc`). Excluded controls: engine request outside its limits, unmet wheel demand,
     a battery request beyond its limits, or SOC ending below ``soc_min``. Ties go to the first
     control (clutch open, then lower torque). If no control is admissible: below ``soc_min`` (a
     run started there) the least ``J`` among the controls the battery serves as requested, i.e.
@@ -86,8 +71,7 @@ class ECMS(Strategy):
     lambda0: float = 2.0
     k_soc: float = 2.0
     soc_target: float = 0.31
-    torque_points: int = field(default=121, metadata=dict(static=True))
-    name: str = field(default="ecms", metadata=dict(static=True))
+    torque_points: int = static(TORQUE_POINTS)
 
     def __post_init__(self):
         tp = self.torque_points
@@ -103,44 +87,28 @@ class ECMS(Strategy):
                 raise InputError(f"ecms: {label} must be a finite number {what}, got {raw!r}")
 
     def prepare(self, veh, obs: Observation):
-        torque, clutch = _controls(veh, self.torque_points)
-        dt = obs.dt_s
-        w = obs.wheel_speed_rad_per_s[:, None]
-        d = obs.demand_torque_nm[:, None]
-        m_on = mechanics(veh, w, d, torque[None, :], clutch[None, :], True)
-        m_off = mechanics(veh, w, d, torque[None, :], clutch[None, :], False)
-        # Only the battery power depends on regen_ok (it limits the generating motor torque,
-        # i.e. braking steps): fuel, engine limits and the drive shortfall are the same.
-        ok = m_on.engine_ok & (m_on.shortfall_nm <= TORQUE_TOL_NM)
-        return dict(
-            fuel_cny=step_cost_cny(veh, m_on.fuel_rate_g_per_s, 0.0, dt),
-            p_on_w=m_on.battery_power_w, p_off_w=m_off.battery_power_w,
-            ok=ok, engine_ok=m_on.engine_ok, shortfall_nm=m_on.shortfall_nm,
-        )
+        torque, clutch = control_grid(veh, self.torque_points)
+        return tabulate(veh, obs.wheel_speed_rad_per_s[:, None], obs.demand_torque_nm[:, None],
+                        torque[None, :], clutch[None, :], obs.dt_s)
 
     def equivalence_factor(self, soc):
         """lambda(SOC) [-], the weight on the electricity cost."""
         return jnp.maximum(self.lambda0 + self.k_soc * (self.soc_target - soc), 0.0)
 
     def act(self, veh, state, obs: Observation):
-        p = obs.prep
-        torque, clutch = _controls(veh, self.torque_points)
-        soc, dt = obs.soc, obs.dt_s
-        regen = soc < veh.battery.soc_max
-        p_batt = jnp.where(regen, p["p_on_w"], p["p_off_w"])
-        b = battery(veh, soc, p_batt, dt)
-        elec = step_cost_cny(veh, 0.0, p_batt, dt)
-        j = p["fuel_cny"] + self.equivalence_factor(soc) * elec
-        feasible = p["ok"] & b.ok & (b.soc_next >= veh.battery.soc_min)
-        score = jnp.where(feasible, jnp.minimum(j, BIG / 2), BIG)
+        table = obs.prep
+        torque, clutch = control_grid(veh, self.torque_points)
+        a = at_soc(veh, table, obs.soc, obs.dt_s)
+        j = table.fuel_cny + self.equivalence_factor(obs.soc) * a.electricity_cny
+        score = jnp.where(a.feasible, jnp.minimum(j, BIG / 2), BIG)
         u = jnp.argmin(score)
         # Nothing admissible. (a) SOC started below soc_min: the least J among the controls the
         # battery serves as requested (charging ones), which climbs back to the floor.
-        served = p["ok"] & (jnp.abs(b.shortfall_w) <= SERVED_TOL_W)
+        served = table.drive_ok & (jnp.abs(a.batt.shortfall_w) <= POWER_TOL_W)
         u_served = jnp.argmin(jnp.where(served, j, jnp.inf))
         # (b) Otherwise the engine-admissible control with the least undelivered power (wheel
         # shortfall plus battery shortfall) [W]; ties go to EV (control 0).
-        lack = p["shortfall_nm"] * obs.wheel_speed_rad_per_s + jnp.abs(b.shortfall_w)
-        u_lack = jnp.argmin(jnp.where(p["engine_ok"], lack, jnp.inf))
+        lack = table.shortfall_nm * obs.wheel_speed_rad_per_s + jnp.abs(a.batt.shortfall_w)
+        u_lack = jnp.argmin(jnp.where(table.engine_ok, lack, jnp.inf))
         u = jnp.where(score[u] < BIG, u, jnp.where(jnp.any(served), u_served, u_lack))
         return state, Action(jnp.asarray(torque)[u], jnp.asarray(clutch)[u])

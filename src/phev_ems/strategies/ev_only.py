@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
-import jax
 import jax.numpy as jnp
 
 from .base import Action, Observation, Strategy, ev_battery_power, series_engine_torque
+from .registry import register_strategy
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@register_strategy("ev-only")
 class EVOnly(Strategy):
     """Engine off and clutch open, until SOC falls to ``soc_floor`` (default: the battery's
     ``soc_min`` + 0.02). Below it the engine runs in series mode on the optimal line, covering the
@@ -19,7 +16,6 @@ class EVOnly(Strategy):
 
     soc_floor: float | None = None
     charge_power_w: float = 5000.0
-    name: str = field(default="ev-only", metadata=dict(static=True))
 
     def prepare(self, veh, obs: Observation):
         return series_engine_torque(veh, ev_battery_power(veh, obs) + self.charge_power_w)

@@ -2,24 +2,21 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError
-from .base import Action, Observation, Strategy
+from .base import Action, Observation, Strategy, static, strategy_dataclass
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@strategy_dataclass
 class ActionSequence(Strategy):
     """Replays ``engine_torque_nm[t]`` [N m] and ``clutch[t]`` (0/1) on step ``t``."""
 
     engine_torque_nm: jax.Array
     clutch: jax.Array
-    name: str = field(default="replay", metadata=dict(static=True))
+    name: str = static("replay")
 
     @classmethod
     def from_arrays(cls, engine_torque_nm, clutch, name: str = "replay") -> "ActionSequence":

@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .cycles import DriveCycle
-from .dp import DPConfig, solve_dp
-from .vehicle import Vehicle
+from ..cycles import DriveCycle
+from ..vehicle import Vehicle
+from .problem import DPConfig
+from .solver import solve_dp
 
 SOC_GRIDS = (61, 121, 241, 601)
 TORQUE_GRIDS = (61, 121, 241)

@@ -1,0 +1,50 @@
+"""One home for the package's defaults and numerical tolerances.
+
+Physics parameters live in the vehicle file (``data/vehicles/*.toml``); what is here are the
+settings of the experiments (the paper's SOC window, the evaluation SOC0s, the training budget),
+the names of the algorithms, and the tolerances that decide whether a step met its demand.
+"""
+
+from __future__ import annotations
+
+# --------------------------------------------------------------------------- problem
+
+PAPER_SOC_LOW = 0.3
+"""Lower end of the paper's SOC window (Section 5: SOC kept in [0.3, 0.9]) [-]."""
+PAPER_SOC_HIGH = 0.9
+"""Upper end of the paper's SOC window [-]."""
+EVAL_SOC0 = (0.8, 0.3)
+"""Initial SOCs of the paper's experiments (Tables 3-5), and of every training evaluation [-]."""
+EXPERIMENTS = (("wltc", 3), ("nedc", 5), ("cltc", 3))
+"""The paper's cycles: (built-in cycle, repeats): Table 3 on the first, Table 5 on the others."""
+
+# --------------------------------------------------------------------------- tolerances
+
+TORQUE_TOL_NM = 1e-3
+"""A requested torque more than this above the applied one, or a wheel demand more than this
+above the delivered torque, counts as not met [N m]."""
+POWER_TOL_W = 1.0
+"""A battery request counts as served when the exchanged power is within this of it [W]."""
+DIRECT_DRIVE_TOL_NM = 0.5
+"""With the engine on and clutched, a motor torque below this counts as engine direct drive [N m]."""
+SOC_TOL = 1e-6
+"""Tolerance of SOC window and terminal constraints [-]."""
+INFEASIBLE_COST_CNY = 1.0e6
+"""Cost of an excluded (infeasible) control in DP and ECMS [CNY]; finite so arithmetic on it never
+produces inf or NaN."""
+
+# --------------------------------------------------------------------------- strategies
+
+TORQUE_POINTS = 121
+"""Engine torque grid points over [0, max torque] of DP and ECMS (paper: 121)."""
+SOC_POINTS = 61
+"""DP SOC grid points (paper: 61)."""
+
+# --------------------------------------------------------------------------- reinforcement learning
+
+ALGOS = ("pdqn-td3", "pdqn", "mp-dqn")
+"""Agents of :mod:`phev_ems.rl`: PDQN-TD3 and its ablations."""
+TRAIN_STEPS = 518_400
+"""Default training budget per seed [environment steps]: 96 episodes of 3 x WLTC."""
+TRAIN_SEEDS = (0, 1, 2, 3, 4)
+"""Seeds of ``phev-ems compare``."""

@@ -1,0 +1,87 @@
+"""The DP problem: grids, SOC window and terminal constraint, validated."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ..defaults import (
+    INFEASIBLE_COST_CNY,
+    PAPER_SOC_HIGH,
+    PAPER_SOC_LOW,
+    SOC_POINTS,
+    SOC_TOL,
+    TORQUE_POINTS,
+)
+from ..errors import InputError
+
+BIG = INFEASIBLE_COST_CNY
+"""Cost of an infeasible (step, SOC, control) [CNY]; finite so interpolation stays defined."""
+EDGE_TOL = 5e-7
+"""A bound this close to a grid point or window edge is taken as on it [-]: a grid point this far
+outside the feasible interval still counts as feasible (it is, within ``SOC_TOL``); farther out
+the interpolation replaces it by the bound."""
+
+__all__ = ["BIG", "EDGE_TOL", "SOC_TOL", "DPConfig"]
+
+
+@dataclass(frozen=True)
+class DPConfig:
+    """Grids and constraints of the DP problem."""
+
+    soc_points: int = SOC_POINTS
+    """SOC grid points over [soc_low, soc_high] (paper: 61)."""
+    torque_points: int = TORQUE_POINTS
+    """Engine torque grid points over [0, max torque]; torque 0 = engine off (paper: 121)."""
+    soc_low: float = PAPER_SOC_LOW
+    """Lower SOC bound, held on every step [-]."""
+    soc_high: float = PAPER_SOC_HIGH
+    """Upper SOC bound, held on every step [-]."""
+    terminal: str = "min"
+    """Terminal constraint: ``min`` (SOC_N >= soc_low), ``free``, ``>=VALUE`` or ``band:WIDTH``
+    (|SOC_N - SOC0| <= WIDTH)."""
+    interpolation: str = "quadratic"
+    """Cost-to-go interpolation: ``linear`` (as in dpm) or ``quadratic`` (linear plus a clipped
+    local quadratic correction, see :func:`phev_ems.dp.interp.interp_value`; 4x smaller replay
+    error at 61 points)."""
+
+    def validate(self, soc0: float) -> tuple[float, float]:
+        """Check the configuration; returns the terminal SOC interval (lo, hi)."""
+        if self.soc_points < 3:
+            raise InputError("DP needs at least 3 SOC grid points")
+        if self.torque_points < 2:
+            raise InputError("DP needs at least 2 engine torque grid points")
+        if not 0.0 < self.soc_low < self.soc_high < 1.0:
+            raise InputError("DP SOC window must satisfy 0 < soc_low < soc_high < 1")
+        if not self.soc_low <= soc0 <= self.soc_high:
+            raise InputError(f"soc0 = {soc0:g} is outside the DP SOC window "
+                             f"[{self.soc_low:g}, {self.soc_high:g}]")
+        if self.interpolation not in ("linear", "quadratic"):
+            raise InputError(f"unknown DP interpolation '{self.interpolation}' (linear, quadratic)")
+        lo, hi = self.terminal_interval(soc0)
+        if lo > self.soc_high or hi < self.soc_low:
+            raise InputError(f"terminal constraint '{self.terminal}' is outside the SOC window")
+        return lo, hi
+
+    def terminal_interval(self, soc0: float) -> tuple[float, float]:
+        """The terminal constraint as an interval (lo, hi) of SOC_N [-]."""
+        t = str(self.terminal).strip().lower()
+        try:
+            if t == "min":
+                return self.soc_low, self.soc_high
+            if t == "free":
+                return -math.inf, math.inf
+            if t.startswith(">="):
+                lo = float(t[2:])
+                if not math.isfinite(lo):
+                    raise ValueError
+                return lo, math.inf
+            if t.startswith("band:"):
+                w = float(t[5:])
+                if not (math.isfinite(w) and w > 0):
+                    raise ValueError
+                return soc0 - w, soc0 + w
+        except ValueError:
+            pass
+        raise InputError(f"unknown terminal constraint '{self.terminal}' "
+                         "(min, free, >=VALUE or band:WIDTH)")

@@ -1,0 +1,80 @@
+"""The hybrid action: how the environment decodes it, and how the agent's discrete actions map onto
+it. One module used by the environment, the agent and the trained-policy strategy.
+
+The environment's action is ``(k, x)``: the clutch ``k`` (0 open, 1 engaged) and one parameter
+per clutch state in [-1, 1] (P-DQN's ``x_k``), decoded by :func:`decode_action` into an engine
+torque request [N m] and a clutch. The agent may use 2 discrete actions (the paper's: the clutch
+states) or 3 (EV, series, clutch engaged), mapped onto ``(k, x)`` by :func:`to_env_action`.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..powertrain import engine_limits
+from ..vehicle import Vehicle
+
+N_DISCRETE = 2
+"""Discrete actions of the environment (the clutch)."""
+PARAM_DIM = 2
+"""Continuous parameters of the environment's action (one per clutch state)."""
+MODE_PARAMS = {2: ((1.0, 0.0), (0.0, 1.0)), 3: ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0))}
+"""Which parameter each of the agent's discrete actions uses (the multi-pass masks): with 2, the
+clutch states and their x_k; with 3, EV (none), series (x_0) and clutch engaged (x_1)."""
+ENGINE_OFF_FRACTION = 0.1
+"""With the clutch open, the lowest 10 % of the parameter's range means engine off (EV)."""
+SERIES_MIN_POWER_W = 20_000.0
+"""Lowest generator power of series operation [W]. Along the optimal line the fuel per electric
+kWh is 236 g at 40 kW, 256 g at 20 kW, 284 g at 10 kW and 360 g at 5 kW: below ~20 kW, running
+the engine part of the time at an efficient power and driving EV otherwise is always cheaper, so
+that part of the range only adds a poor local optimum next to the engine-off band."""
+
+
+def decode_action(veh: Vehicle, wheel_speed_rad_per_s, k, x):
+    """Hybrid action -> (engine torque [N m], clutch, projected).
+
+    The clutch request ``k`` is projected to open where the engine speed would leave its window
+    with the clutch engaged (``projected`` True: the paper's p_omega_e case). The parameter
+    ``x[k]`` in [-1, 1] gives the fraction f = (x + 1) / 2.
+
+    * Clutch engaged (parallel or engine direct drive, both with the engine running):
+      torque = (0.1 + 0.9 f) T_max(omega_e) at the wheel-coupled engine speed.
+    * Clutch open: f below ENGINE_OFF_FRACTION (0.1) is EV (engine off, torque 0); above it the
+      level l = (f - 0.1) / 0.9 runs series on the optimal line at the engine torque whose
+      generator output is l P_max, so that the parameter is linear in power (along the optimal
+      line torque is very non-linear in power: 90 N m is 14 kW, 115 N m is 58 kW).
+
+    An engaged clutch with the engine off would only duplicate EV driving; leaving it out
+    removes a flat region of the clutched parameter where the actor's gradient vanishes. The
+    series floor SERIES_MIN_POWER_W removes the engine's inefficient low-power end.
+    """
+    k = jnp.asarray(k, jnp.int32)
+    # Clutched, the limit depends only on the wheel-coupled speed: one call gives both.
+    _, t_max_c, can_engage = engine_limits(veh, wheel_speed_rad_per_s, 0.0, 1.0)
+    clutch = jnp.where(can_engage, k, 0)
+    projected = (k == 1) & ~can_engage
+    xk = jnp.take_along_axis(x, clutch[..., None], axis=-1)[..., 0] if x.ndim > 1 else x[clutch]
+    frac = (jnp.clip(xk, -1.0, 1.0) + 1.0) * 0.5
+    level = jnp.clip((frac - ENGINE_OFF_FRACTION) / (1.0 - ENGINE_OFF_FRACTION), 0.0, 1.0)
+    series = veh.engine.series_torque_by_power_nm
+    p_max = series.x0 + series.dx * (series.values.shape[0] - 1)
+    p_min = jnp.minimum(SERIES_MIN_POWER_W, p_max)
+    t_series = jnp.where(frac >= ENGINE_OFF_FRACTION, series(p_min + level * (p_max - p_min)),
+                         0.0)
+    t_clutched = (ENGINE_OFF_FRACTION + (1.0 - ENGINE_OFF_FRACTION) * frac) * t_max_c
+    torque = jnp.where(clutch == 1, t_clutched, t_series)
+    return torque, clutch.astype(jnp.float32), projected
+
+
+def to_env_action(n: int, k, x):
+    """The agent's (discrete action, parameters) as the environment's (clutch, x).
+
+    With 2 actions they are the same. With 3: EV is (0, x_0 = -1), series is (0, x_0) with the
+    agent's x_0 in [-1, 1] mapped onto the environment's series range (-0.8, 1] (above the
+    engine-off band), clutch engaged is (1, x_1)."""
+    if n == 2:
+        return k, x
+    x_off = 2.0 * ENGINE_OFF_FRACTION - 1.0   # top of the engine-off band of the env's x_0
+    series = x_off + 0.5 * (1.0 - x_off) * (x[..., 0] + 1.0)
+    x0 = jnp.where(k == 0, -1.0, jnp.maximum(series, x_off + 1e-4))
+    return (k == 2).astype(jnp.int32), jnp.stack([x0, x[..., 1]], axis=-1)
