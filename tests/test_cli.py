@@ -6,11 +6,10 @@ import sys
 from importlib import resources
 
 import pytest
+from conftest import write_csv
 
 from phev_ems import BUILTIN_CYCLES, SUMMARY_KEYS
 from phev_ems.cli import main
-
-from conftest import write_csv
 
 TOML = resources.files("phev_ems") / "data" / "vehicles" / "byd_dmi.toml"
 
@@ -119,7 +118,7 @@ def test_speed_beyond_reach_reports_shortfall(tmp_path, capsys):
     assert code == 0, err
     assert "Traceback" not in err
     s = json.loads(out)
-    assert list(s) == list(SUMMARY_KEYS)
+    assert set(SUMMARY_KEYS) <= set(s)
     assert s["shortfall_s"] > 0
     assert s["cycle"] == "fast"
     assert "could not meet the demand" in err

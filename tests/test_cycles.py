@@ -2,13 +2,12 @@
 
 import numpy as np
 import pytest
+from conftest import F_ROLL, MASS, R_WHEEL, G, write_csv
 from numpy.testing import assert_allclose
 
 import phev_ems
 from phev_ems import InputError, load_cycle
 from phev_ems.powertrain import wheel_demand
-
-from conftest import G, MASS, R_WHEEL, F_ROLL, write_csv
 
 
 @pytest.mark.parametrize("name, duration_s, distance_km", [

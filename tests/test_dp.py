@@ -12,8 +12,8 @@ from numpy.testing import assert_allclose
 import phev_ems
 from phev_ems.cycles import cycle_from_arrays
 from phev_ems.dp import DPConfig, solve_dp
-from phev_ems.powertrain.controls import control_grid
 from phev_ems.powertrain import step
+from phev_ems.powertrain.controls import control_grid
 from phev_ems.simulation import cycle_arrays
 from phev_ems.strategies import CDCS, EVOnly, get_strategy
 
@@ -110,14 +110,10 @@ def test_dp_not_beaten_by_ecms_on_wider_window(veh):
     """The reported case: from SOC0 0.3 with window [0.25, 0.9] and terminal >= 0.3, the ECMS
     path (min 0.287, end 0.309, 3.21 CNY) is feasible, so DP's replay must not cost more (it was
     3.33 CNY; now about 3.13)."""
-    try:
-        ecms = get_strategy("ecms")
-    except phev_ems.InputError:
-        pytest.skip("no ECMS strategy")
     cyc = phev_ems.load_cycle("nedc")
-    e = phev_ems.simulate(veh, cyc, ecms, 0.3).summary
-    if not (e["soc_min"] >= 0.25 and e["soc_end"] >= 0.3 and e["shortfall_s"] == 0):
-        pytest.skip("ECMS path not feasible for this problem")
+    e = phev_ems.simulate(veh, cyc, get_strategy("ecms"), 0.3).summary
+    # The ECMS path is feasible for this DP problem (else the comparison would say nothing).
+    assert e["soc_min"] >= 0.25 and e["soc_end"] >= 0.3 and e["shortfall_s"] == 0, e
     dp = solve_dp(veh, cyc, 0.3, config=DPConfig(soc_low=0.25, terminal=">=0.3")).result.summary
     assert dp["cost_cny"] <= e["cost_cny"], (dp["cost_cny"], e["cost_cny"])
 
@@ -196,8 +192,9 @@ def test_dp_soc0_outside_window(veh):
 
 
 def test_cli_simulate_dp_json(capsys):
-    from phev_ems.cli import main
     import json
+
+    from phev_ems.cli import main
 
     assert main(["simulate", "--strategy", "dp", "--cycle", "nedc", "--soc0", "0.5",
                  "--soc-points", "41", "--json"]) == 0

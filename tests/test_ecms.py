@@ -13,8 +13,8 @@ from phev_ems import InputError, simulate
 from phev_ems.cli import main
 from phev_ems.cycles import cycle_from_arrays
 from phev_ems.dp import solve_dp
-from phev_ems.powertrain.controls import control_grid
 from phev_ems.powertrain import mechanics, step, step_cost_cny
+from phev_ems.powertrain.controls import control_grid
 from phev_ems.simulation import cycle_arrays
 from phev_ems.strategies import ECMS, Observation, available, get_strategy
 

@@ -8,17 +8,42 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import (
+    AUX_W,
+    ELEC_PRICE,
+    ENGINE_MAX_SPEED,
+    ENGINE_MIN_ENGAGE,
+    ETA_B,
+    ETA_CHR,
+    ETA_EG,
+    ETA_T,
+    FUEL_DENSITY,
+    FUEL_PRICE,
+    I_CHG_MAX,
+    I_DIS_MAX,
+    I_ENGINE,
+    I_GEN,
+    I_MOTOR,
+    Q_C,
+    SOC_MIN,
+)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from numpy.testing import assert_allclose
 
-from phev_ems.powertrain import (ENGINE_DIRECT, EV, MECH_BRAKE, PARALLEL, REGEN, SERIES, battery,
-                                 mechanics, step, step_cost_cny)
-
-from conftest import (AUX_W, ELEC_PRICE, ENGINE_MAX_SPEED, ENGINE_MIN_ENGAGE, ETA_B, ETA_CHR,
-                      ETA_EG, ETA_T, FUEL_DENSITY, FUEL_PRICE, I_CHG_MAX, I_DIS_MAX, I_ENGINE,
-                      I_GEN, I_MOTOR, Q_C, SOC_MAX, SOC_MIN)
+from phev_ems.powertrain import (
+    ENGINE_DIRECT,
+    EV,
+    MECH_BRAKE,
+    PARALLEL,
+    REGEN,
+    SERIES,
+    battery,
+    mechanics,
+    step,
+    step_cost_cny,
+)
 
 N = 64  # operating points per hypothesis example
 DT = 1.0

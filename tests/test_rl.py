@@ -102,7 +102,8 @@ def test_series_runs_at_or_above_its_minimum_power(veh, x0):
 def test_electricity_weight_and_shaped_reward(veh):
     """The reward's electricity weight is 1 at the top SOC, the equivalence factor at the low
     one and keeps rising below; the reward is -(cost + (w - 1) electricity - baseline) * scale."""
-    from phev_ems.powertrain import step as pt_step, step_cost_cny
+    from phev_ems.powertrain import step as pt_step
+    from phev_ems.powertrain import step_cost_cny
 
     cyc = phev_ems.load_cycle("wltc")
     p = E.make_env_params(veh, cyc, E.EnvConfig(equivalence_factor=2.0, equivalence_soc_low=0.31,

@@ -5,15 +5,30 @@ from importlib import resources
 
 import numpy as np
 import pytest
+from conftest import (
+    AREA,
+    CD,
+    ENGINE_MAX_SPEED,
+    ENGINE_MIN_ENGAGE,
+    ETA_EG,
+    ETA_T,
+    F_ROLL,
+    I_ENGINE,
+    I_GEN,
+    I_MOTOR,
+    MASS,
+    Q_C,
+    R_WHEEL,
+    RHO,
+    RPM,
+    G,
+)
 from numpy.testing import assert_allclose
 
 import phev_ems
 from phev_ems import InputError, load_vehicle
 from phev_ems.powertrain import wheel_demand
 from phev_ems.vehicle import Body
-
-from conftest import (AREA, CD, ENGINE_MAX_SPEED, ENGINE_MIN_ENGAGE, ETA_EG, ETA_T, F_ROLL, G,
-                      I_ENGINE, I_GEN, I_MOTOR, MASS, Q_C, R_WHEEL, RHO, RPM)
 
 TOML = resources.files("phev_ems") / "data" / "vehicles" / "byd_dmi.toml"
 

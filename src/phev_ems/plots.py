@@ -4,14 +4,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from .units import KMH_PER_MPS, rad_per_s_to_rpm
+from .vehicle import Vehicle
 
-from .units import KMH_PER_MPS, rad_per_s_to_rpm  # noqa: E402
-from .vehicle import Vehicle  # noqa: E402
+
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize, **kw):
+    """A figure and its axes without pyplot: no global state, and the user's Matplotlib backend
+    is left alone (the figure renders with Agg when saved)."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **kw)
 
 
 def bsfc_map(veh: Vehicle):
@@ -74,13 +78,20 @@ def scatter_engine_points(ax, traj, size=6):
     return on
 
 
+def soc_trace(traj):
+    """(time [s], SOC [-]) at every sample of a trajectory: the start of each step and the end
+    of the last (the cycle's own time step, whatever it is)."""
+    t = np.asarray(traj["time_s"], float)
+    dt = t[1] - t[0] if t.size > 1 else 1.0
+    return np.append(t, t[-1] + dt), np.append(traj["soc"], traj["soc_next"][-1])
+
+
 def plot_speed_soc(ax_v, ax_s, traj, label=None):
     t = traj["time_s"]
     if ax_v is not None:
         ax_v.plot(t, traj["speed_mps"] * KMH_PER_MPS, "k-", lw=0.7)
         ax_v.set_ylabel("speed [km/h]")
-    soc = np.append(traj["soc"], traj["soc_next"][-1])
-    ax_s.plot(np.append(t, t[-1] + 1.0), soc, lw=1.2, label=label)
+    ax_s.plot(*soc_trace(traj), lw=1.2, label=label)
     ax_s.set_ylabel("SOC [-]")
     ax_s.set_xlabel("time [s]")
 
@@ -92,20 +103,20 @@ def plot_result(result, out_dir: str | Path) -> list[Path]:
     title = f"{s['strategy']} on {s['repeat']}x{s['cycle']}, SOC0 {s['soc0']:.2f}"
     paths = []
 
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    fig, (a1, a2) = subplots(2, 1, figsize=(10, 6), sharex=True)
     plot_speed_soc(a1, a2, traj)
     a1.set_title(title)
     a2.grid(alpha=0.3)
     paths.append(_save(fig, out / "speed_soc.png"))
 
-    fig, ax = plt.subplots(figsize=(8, 6))
+    fig, ax = subplots(figsize=(8, 6))
     draw_engine_map(ax, veh)
     scatter_engine_points(ax, traj)
     ax.set_title(f"Engine working points, BSFC [g/kWh]: {title}")
     ax.legend(loc="lower right", fontsize=8)
     paths.append(_save(fig, out / "engine_points.png"))
 
-    fig, ax = plt.subplots(figsize=(8, 6))
+    fig, ax = subplots(figsize=(8, 6))
     draw_motor_map(ax, veh)
     ax.scatter(rad_per_s_to_rpm(traj["motor_speed_rad_per_s"]), traj["motor_torque_nm"], s=4,
                c="tab:red", alpha=0.4, label="working points")
@@ -119,6 +130,5 @@ def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     tmp = path.with_name(path.stem + ".tmp.png")
     fig.savefig(tmp, dpi=110)
-    plt.close(fig)
     tmp.replace(path)
     return path

@@ -100,7 +100,8 @@ batch_rollout = jax.jit(jax.vmap(rollout, in_axes=(None, None, None, None, None,
 
 @dataclass
 class SimResult:
-    """Per-step arrays (``trajectory``, SI units, one row per 1-s step) and the ``summary``."""
+    """Per-step arrays (``trajectory``, SI units, one row per step of the cycle) and the
+    ``summary``."""
 
     summary: dict
     trajectory: dict[str, np.ndarray]

@@ -4,14 +4,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ..plots import draw_engine_map, draw_motor_map, scatter_engine_points  # noqa: E402
-from ..units import KMH_PER_MPS, rad_per_s_to_rpm  # noqa: E402
+from ..plots import (
+    draw_engine_map,
+    draw_motor_map,
+    scatter_engine_points,
+    soc_trace,
+    subplots,
+)
+from ..units import KMH_PER_MPS, rad_per_s_to_rpm
 
 COLORS = {"dp": "tab:green", "pdqn-td3": "tab:blue", "cdcs": "tab:red", "ecms": "tab:purple"}
 LABELS = {"dp": "DP", "pdqn-td3": "PDQN-TD3", "cdcs": "CD-CS", "ecms": "ECMS"}
@@ -23,16 +25,14 @@ sustains charge near DP's floor and would otherwise hide under DP's line."""
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
 def soc_figure(trajs: dict, title: str, path: Path) -> Path:
     """SOC over time, one line per strategy."""
-    fig, ax = plt.subplots(figsize=(10, 4.5))
+    fig, ax = subplots(figsize=(10, 4.5))
     for name, t in trajs.items():
-        soc = np.append(t["soc"], t["soc_next"][-1])
-        ax.plot(np.arange(soc.size), soc, color=COLORS.get(name), label=LABELS.get(name, name),
+        ax.plot(*soc_trace(t), color=COLORS.get(name), label=LABELS.get(name, name),
                 ls=STYLES.get(name, "-"), lw=1.2)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("SOC [-]")
@@ -46,7 +46,7 @@ def _panels(n: int, width: float = 6.0, height: float = 5.0):
     """A figure with ``n`` map panels: one row up to three, else two rows (four: 2 x 2)."""
     ncols = n if n <= 3 else -(-n // 2)
     nrows = -(-n // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, height * nrows),
+    fig, axes = subplots(nrows, ncols, figsize=(width * ncols, height * nrows),
                              squeeze=False)
     axes = axes.ravel()
     for ax in axes[n:]:
@@ -80,7 +80,7 @@ def motor_points_figure(veh, trajs: dict, title: str, path: Path) -> Path:
 
 def cycles_figure(cycles: list, path: Path) -> Path:
     """Speed profile of each cycle used."""
-    fig, axes = plt.subplots(len(cycles), 1, figsize=(10, 2.6 * len(cycles)), squeeze=False)
+    fig, axes = subplots(len(cycles), 1, figsize=(10, 2.6 * len(cycles)), squeeze=False)
     for ax, c in zip(axes[:, 0], cycles):
         ax.plot(c.time_s, c.speed_mps * KMH_PER_MPS, "k-", lw=0.8)
         ax.set_ylabel("speed [km/h]")
@@ -92,7 +92,7 @@ def cycles_figure(cycles: list, path: Path) -> Path:
 
 def return_figure(curves: list[dict], path: Path) -> Path:
     """Training episode return against steps: mean and min-max band over seeds."""
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    fig, ax = subplots(figsize=(9, 4.5))
     if curves:
         n = min(len(c["global_step"]) for c in curves)
         steps = curves[0]["global_step"][:n]

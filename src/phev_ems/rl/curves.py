@@ -5,11 +5,9 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from ..plots import subplots
 
 
 def read_metrics(path: Path) -> dict[str, np.ndarray]:
@@ -29,7 +27,7 @@ def plot_learning_curve(run_dir: Path, seed_dirs: list[str], out_name="learning_
         return None
     n = min(len(m["global_step"]) for m in ms)
     steps = ms[0]["global_step"][:n]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig, axes = subplots(1, 2, figsize=(12, 4.5))
     for ax, key, label in (
         (axes[0], "charts/episode_return", "training episode return [-]"),
         (axes[1], "eval/cost_cny_soc0.8", "evaluation cost [CNY]"),
@@ -53,5 +51,4 @@ def plot_learning_curve(run_dir: Path, seed_dirs: list[str], out_name="learning_
     fig.tight_layout()
     path = run_dir / out_name
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path

@@ -77,7 +77,8 @@ def static(default):
 
 
 def _kebab(name: str) -> str:
-    return re.sub(r"(?<!^)(?=[A-Z])", "-", name).lower()
+    """``SeriesAbove`` -> ``series-above``, ``MyCDCS`` -> ``my-cdcs``, ``EVOnly`` -> ``ev-only``."""
+    return re.sub(r"(?<=[a-z0-9])(?=[A-Z])|(?<=[A-Z])(?=[A-Z][a-z])", "-", name).lower()
 
 
 def strategy_dataclass(cls=None, *, name: str | None = None):
