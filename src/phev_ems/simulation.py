@@ -14,15 +14,16 @@ import numpy as np
 from .cycles import DriveCycle
 from .defaults import POWER_TOL_W, TORQUE_TOL_NM
 from .errors import InputError
-from .powertrain import MODE_NAMES, step, wheel_demand
+from .powertrain import MODE_NAMES, end_soc_credit_cny, step, wheel_demand
 from .strategies import Observation, Strategy, get_strategy
 from .units import G_PER_KG, J_PER_KWH
 from .vehicle import Vehicle
 
 SUMMARY_KEYS = (
     "strategy", "cycle", "repeat", "soc0", "soc_end", "soc_min", "soc_max", "distance_km",
-    "fuel_l", "fuel_l_per_100km", "electricity_kwh", "cost_cny", "clutch_engaged_pct",
-    "engine_on_pct", "engine_starts", "shortfall_s", "wall_s",
+    "fuel_l", "fuel_l_per_100km", "electricity_kwh", "cost_cny", "cost_corrected_cny",
+    "end_soc_credit_cny", "clutch_engaged_pct",
+    "engine_on_pct", "engine_starts", "shortfall_s", "projected_s", "wall_s",
 )
 
 TRAJECTORY_COLUMNS = (
@@ -31,7 +32,7 @@ TRAJECTORY_COLUMNS = (
     "generator_speed_rad_per_s", "generator_torque_nm", "generator_power_w",
     "motor_speed_rad_per_s", "motor_torque_nm", "motor_power_w", "brake_torque_nm",
     "shortfall_nm", "battery_shortfall_w", "mode", "battery_power_w", "current_a", "ocv_v", "soc", "soc_next",
-    "fuel_rate_g_per_s", "cost_cny", "feasible",
+    "fuel_rate_g_per_s", "cost_cny", "feasible", "projected",
 )
 
 
@@ -87,6 +88,7 @@ def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0,
         battery_power_w=b.power_w,
         current_a=b.current_a, ocv_v=b.ocv_v, soc=soc, soc_next=b.soc_next,
         fuel_rate_g_per_s=m.fuel_rate_g_per_s, cost_cny=out.cost_cny, feasible=out.feasible,
+        projected=out.projected,
     )
 
 
@@ -133,21 +135,45 @@ def _atomic_write(path: Path, text: str):
     tmp.replace(path)
 
 
-def check_soc0(soc0) -> float:
+def check_soc0(soc0, vehicle: Vehicle | None = None) -> float:
+    """``soc0`` as a float in (0, 1), and inside the vehicle's usable window
+    [soc_min, soc_max] when a vehicle is given; an InputError otherwise."""
     try:
         s = float(soc0)
     except (TypeError, ValueError):
         raise InputError(f"soc0 must be a number in (0, 1), got {soc0!r}") from None
     if not np.isfinite(s) or not 0.0 < s < 1.0:
         raise InputError(f"soc0 must be in (0, 1), got {soc0!r}")
+    if vehicle is not None:
+        lo, hi = float(vehicle.battery.soc_min), float(vehicle.battery.soc_max)
+        if not lo - 1e-9 <= s <= hi + 1e-9:
+            raise InputError(f"soc0 = {s:g} is outside the vehicle's usable SOC window "
+                             f"[{lo:g}, {hi:g}] (battery soc_min / soc_max)")
     return s
+
+
+def check_inputs(vehicle, cycle) -> DriveCycle:
+    """Type checks of the public API's vehicle and cycle arguments (a cycle may be given by
+    name); returns the cycle."""
+    if not isinstance(vehicle, Vehicle):
+        raise InputError(f"vehicle must be a phev_ems.Vehicle (phev_ems.load_vehicle()), got "
+                         f"{type(vehicle).__name__}")
+    if isinstance(cycle, (str, Path)):
+        from .cycles import load_cycle
+
+        cycle = load_cycle(cycle)
+    if not isinstance(cycle, DriveCycle):
+        raise InputError(f"cycle must be a phev_ems.DriveCycle (phev_ems.load_cycle('wltc')) or "
+                         f"a cycle name, got {type(cycle).__name__}")
+    return cycle
 
 
 def simulate(vehicle: Vehicle, cycle: DriveCycle, strategy: str | Strategy, soc0: float
              ) -> SimResult:
     """Run ``strategy`` (a name such as ``"cdcs"`` or a :class:`Strategy`) over ``cycle`` from
     initial SOC ``soc0`` and return the per-step trajectory and the summary."""
-    soc0 = check_soc0(soc0)
+    cycle = check_inputs(vehicle, cycle)
+    soc0 = check_soc0(soc0, vehicle)
     strat = get_strategy(strategy)
     t0 = time.perf_counter()
     ca = cycle_arrays(vehicle, cycle)
@@ -178,18 +204,23 @@ def summarize(veh: Vehicle, cycle: DriveCycle, traj: dict, strategy: str, soc0: 
     on = np.asarray(traj["engine_torque_nm"]) > 0
     starts = int(np.sum(on[1:] & ~on[:-1]) + (1 if on.size and on[0] else 0))
     socs = np.concatenate([np.asarray(traj["soc"], float), np.asarray(traj["soc_next"][-1:], float)])
+    cost = float(np.sum(traj["cost_cny"], dtype=float))
+    credit = float(end_soc_credit_cny(veh, socs[-1]))
     s = dict(
         strategy=strategy, cycle=cycle.name, repeat=int(cycle.repeat), soc0=soc0,
         soc_end=float(socs[-1]), soc_min=float(socs.min()), soc_max=float(socs.max()),
         distance_km=dist_km, fuel_l=fuel_l,
         fuel_l_per_100km=fuel_l / dist_km * 100.0 if dist_km > 0 else 0.0,
         electricity_kwh=float(np.sum(traj["battery_power_w"], dtype=float) * dt / J_PER_KWH),
-        cost_cny=float(np.sum(traj["cost_cny"], dtype=float)),
+        cost_cny=cost,
+        cost_corrected_cny=cost - credit,
+        end_soc_credit_cny=credit,
         clutch_engaged_pct=float(np.mean(np.asarray(traj["clutch"]) > 0.5) * 100.0),
         engine_on_pct=float(np.mean(on) * 100.0),
         engine_starts=starts,
         shortfall_s=float(np.sum((np.asarray(traj["shortfall_nm"]) > TORQUE_TOL_NM)
                                  | (np.asarray(traj["battery_shortfall_w"]) > POWER_TOL_W)) * dt),
+        projected_s=float(np.sum(np.asarray(traj["projected"]))) * dt,
         wall_s=float(wall_s),
     )
     return {k: s[k] for k in SUMMARY_KEYS}

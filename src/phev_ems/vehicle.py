@@ -125,12 +125,24 @@ class Battery:
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class Cost:
-    """Prices and charging efficiencies of the cost, paper eq. (26)."""
+    """Prices and charging efficiencies of the cost, paper eq. (26), and the worth of battery
+    energy left at the end of a trip (the SOC correction of the comparison)."""
 
     fuel_price_cny_per_l: float
     electricity_price_cny_per_kwh: float
     battery_efficiency: float
     charger_efficiency: float
+    end_soc_worth_cny_per_kwh: float = 1.4
+    """Worth of battery energy above the usable floor at the trip end [CNY/kWh]: what a kWh
+    left in the battery saves later in charge sustaining (DP's marginal cost of terminal energy;
+    docs/model.md, "SOC-corrected cost"). At least the grid price over the charging
+    efficiencies, which eq. (26) already credits."""
+
+    @property
+    def grid_energy_cny_per_kwh(self) -> float:
+        """What eq. (26) charges per kWh of battery terminal energy [CNY/kWh]."""
+        return self.electricity_price_cny_per_kwh / (self.battery_efficiency
+                                                     * self.charger_efficiency)
 
 
 @jax.tree_util.register_dataclass
@@ -187,6 +199,10 @@ _SCHEMA: dict[str, dict[str, str]] = {
         battery_efficiency="eff", charger_efficiency="eff",
     ),
 }
+_OPTIONAL: dict[str, dict[str, tuple[str, float]]] = {
+    "cost": dict(end_soc_worth_cny_per_kwh=("nonneg", 1.4)),
+}
+"""Keys that may be left out: (kind, default)."""
 
 
 def _check(section: dict, name: str, where: str, kind: str):
@@ -242,6 +258,14 @@ def load_vehicle(path: str | Path | None = None) -> Vehicle:
         if not isinstance(section, dict):
             raise InputError(f"{label}: missing section [{sec}]")
         cfg[sec] = {k: _check(section, k, f"{label}:{sec}", kind) for k, kind in keys.items()}
+        for k, (kind, default) in _OPTIONAL.get(sec, {}).items():
+            cfg[sec][k] = _check(section, k, f"{label}:{sec}", kind) if k in section else default
+    c = cfg["cost"]
+    grid = c["electricity_price_cny_per_kwh"] / (c["battery_efficiency"] * c["charger_efficiency"])
+    if c["end_soc_worth_cny_per_kwh"] < grid - 1e-9:
+        raise InputError(f"{label}: cost end_soc_worth_cny_per_kwh = "
+                         f"{c['end_soc_worth_cny_per_kwh']:g} is below the grid price of battery "
+                         f"energy ({grid:.3f} CNY/kWh), which eq. (26) already credits")
     b = cfg["battery"]
     if b["soc_min"] >= b["soc_max"]:
         raise InputError(f"{label}: battery soc_min must be below soc_max")

@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from ..defaults import (
     INFEASIBLE_COST_CNY,
-    PAPER_SOC_HIGH,
-    PAPER_SOC_LOW,
     SOC_POINTS,
     SOC_TOL,
     TORQUE_POINTS,
 )
 from ..errors import InputError
+from ..vehicle import Vehicle
 
 BIG = INFEASIBLE_COST_CNY
 """Cost of an infeasible (step, SOC, control) [CNY]; finite so interpolation stays defined."""
@@ -33,25 +32,51 @@ class DPConfig:
     """SOC grid points over [soc_low, soc_high] (paper: 61)."""
     torque_points: int = TORQUE_POINTS
     """Engine torque grid points over [0, max torque]; torque 0 = engine off (paper: 121)."""
-    soc_low: float = PAPER_SOC_LOW
-    """Lower SOC bound, held on every step [-]."""
-    soc_high: float = PAPER_SOC_HIGH
-    """Upper SOC bound, held on every step [-]."""
+    soc_low: float | None = None
+    """Lower SOC bound, held on every step [-]; None: the vehicle's usable floor ``soc_min``,
+    which the battery model holds for every strategy (so DP solves their problem)."""
+    soc_high: float | None = None
+    """Upper SOC bound, held on every step [-]; None: the vehicle's ``soc_max``."""
     terminal: str = "min"
     """Terminal constraint: ``min`` (SOC_N >= soc_low), ``free``, ``>=VALUE`` or ``band:WIDTH``
     (|SOC_N - SOC0| <= WIDTH)."""
+    objective: str = "corrected"
+    """``corrected``: the SOC-corrected cost every strategy is ranked by (eq. 26 minus the worth
+    of the energy left above the usable floor, :func:`phev_ems.powertrain.end_soc_credit_cny`);
+    ``raw``: eq. (26) alone, the paper's DP."""
     interpolation: str = "quadratic"
     """Cost-to-go interpolation: ``linear`` (as in dpm) or ``quadratic`` (linear plus a clipped
     local quadratic correction, see :func:`phev_ems.dp.interp.interp_value`; 4x smaller replay
     error at 61 points)."""
 
+    def window(self, veh: Vehicle) -> tuple[float, float]:
+        """The SOC window held on every step (lo, hi) [-]."""
+        b = veh.battery
+        return (float(b.soc_min if self.soc_low is None else self.soc_low),
+                float(b.soc_max if self.soc_high is None else self.soc_high))
+
+    def resolved(self, veh: Vehicle) -> "DPConfig":
+        """This configuration with the window taken from the vehicle where it is None."""
+        lo, hi = self.window(veh)
+        return replace(self, soc_low=lo, soc_high=hi)
+
     def validate(self, soc0: float) -> tuple[float, float]:
-        """Check the configuration; returns the terminal SOC interval (lo, hi)."""
+        """Check the configuration (resolved, see :meth:`resolved`); returns the terminal SOC
+        interval (lo, hi)."""
+        if self.soc_low is None or self.soc_high is None:
+            raise ValueError("DPConfig.validate needs a resolved window (DPConfig.resolved)")
+        for name in ("soc_points", "torque_points"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise InputError(f"DP {name} must be an integer, got {v!r}")
         if self.soc_points < 3:
             raise InputError("DP needs at least 3 SOC grid points")
         if self.torque_points < 2:
             raise InputError("DP needs at least 2 engine torque grid points")
-        if not 0.0 < self.soc_low < self.soc_high < 1.0:
+        if self.objective not in ("corrected", "raw"):
+            raise InputError(f"unknown DP objective '{self.objective}' (corrected, raw)")
+        if not (math.isfinite(self.soc_low) and math.isfinite(self.soc_high)
+                and 0.0 < self.soc_low < self.soc_high < 1.0):
             raise InputError("DP SOC window must satisfy 0 < soc_low < soc_high < 1")
         if not self.soc_low <= soc0 <= self.soc_high:
             raise InputError(f"soc0 = {soc0:g} is outside the DP SOC window "

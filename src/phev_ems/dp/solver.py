@@ -39,7 +39,7 @@ import numpy as np
 
 from ..cycles import DriveCycle
 from ..errors import InputError
-from ..powertrain.battery import battery
+from ..powertrain.battery import battery, end_soc_credit_cny
 from ..powertrain.controls import (
     ControlTable,
     at_soc,
@@ -47,7 +47,7 @@ from ..powertrain.controls import (
     control_grid,
     cycle_table,
 )
-from ..simulation import SimResult, check_soc0, cycle_arrays, simulate
+from ..simulation import SimResult, check_inputs, check_soc0, cycle_arrays, simulate
 from ..strategies import ActionSequence
 from ..vehicle import Vehicle
 from .boundary import bounds_newton, window_binds
@@ -96,9 +96,12 @@ def _q_values(veh, soc, table: ControlTable, dt_s, window, future):
     return jnp.where(ok, jnp.minimum(q, BIG), BIG)
 
 
-def _terminal_fn(lo, hi):
+def _terminal_fn(veh, lo, hi, corrected: bool):
+    """Terminal cost of SOC_N [CNY]: BIG outside [lo, hi]; inside, minus the worth of the energy
+    left above the usable floor (objective ``corrected``) or 0 (``raw``)."""
     def term(soc):
-        return jnp.where((soc >= lo - SOC_TOL) & (soc <= hi + SOC_TOL), 0.0, BIG)
+        v = -end_soc_credit_cny(veh, soc) if corrected else jnp.zeros_like(soc)
+        return jnp.where((soc >= lo - SOC_TOL) & (soc <= hi + SOC_TOL), v, BIG)
     return term
 
 
@@ -143,12 +146,12 @@ _backward_chunk_jit = jax.jit(_backward_chunk, static_argnums=(0, 1, 2))
 _cycle_table_jit = jax.jit(cycle_table, static_argnums=0)
 
 
-def _forward(veh, quadratic, bounded, grid, values, bounds, table, soc_start, dt_s, window,
-             term_lo_hi):
+def _forward(veh, quadratic, bounded, corrected, grid, values, bounds, table, soc_start, dt_s,
+             window, term_lo_hi):
     """Forward pass from the actual SOC0: index of the best control on every step."""
     soc0, dsoc = grid[0], (grid[-1] - grid[0]) / (grid.shape[0] - 1)
     n = table.fuel_cny.shape[0]
-    term = _terminal_fn(*term_lo_hi)
+    term = _terminal_fn(veh, *term_lo_hi, corrected)
 
     def body(soc, x):
         k, tbl, v_next, bnd = x
@@ -166,20 +169,20 @@ def _forward(veh, quadratic, bounded, grid, values, bounds, table, soc_start, dt
     return u, q
 
 
-_forward_jit = jax.jit(_forward, static_argnums=(0, 1, 2))
+_forward_jit = jax.jit(_forward, static_argnums=(0, 1, 2, 3))
 
 
-def _last_step_values(veh, grid, table, dt, window, lo, hi):
-    """Cost-to-go at the last step: the exact terminal constraint on the continuous next SOC.
+def _last_step_values(veh, corrected, grid, table, dt, window, lo, hi):
+    """Cost-to-go at the last step: the exact terminal cost on the continuous next SOC.
 
     Also returns the feasible interval of the last step and the values at its ends."""
     lo = jnp.clip(jnp.float32(lo), window[0], window[1])
     hi = jnp.clip(jnp.float32(hi), window[0], window[1])
-    zero = jnp.float32(0.0)
-    return _step_values(veh, grid, table, dt, window, (lo, zero, hi, zero), _terminal_fn(lo, hi))
+    term = _terminal_fn(veh, lo, hi, corrected)
+    return _step_values(veh, grid, table, dt, window, (lo, term(lo), hi, term(hi)), term)
 
 
-_last_step_values_jit = jax.jit(_last_step_values, static_argnums=0)
+_last_step_values_jit = jax.jit(_last_step_values, static_argnums=(0, 1))
 
 
 def _backward(veh, cfg: DPConfig, table: ControlTable, grid, dt, window, term, progress):
@@ -188,12 +191,17 @@ def _backward(veh, cfg: DPConfig, table: ControlTable, grid, dt, window, term, p
     term_lo, term_hi = term
     n = table.fuel_cny.shape[0]
     quad = cfg.interpolation == "quadratic"
-    # Last step: exact terminal constraint at the continuous next SOC. Every step also carries
-    # its exact feasible SOC interval and the cost-to-go at its ends (boundary-line method).
+    corrected = cfg.objective == "corrected"
+    # Last step: exact terminal cost at the continuous next SOC. Every step also carries its
+    # exact feasible SOC interval and the cost-to-go at its ends (boundary-line method).
     last = jax.tree_util.tree_map(lambda t: t[n - 1], table)
-    v_last, b_last = _last_step_values_jit(veh, grid, last, dt, window, term_lo, term_hi)
-    v_terminal = _terminal_fn(term_lo, term_hi)(grid)
-    b_terminal = (max(term_lo, cfg.soc_low), 0.0, min(term_hi, cfg.soc_high), 0.0)
+    v_last, b_last = _last_step_values_jit(veh, corrected, grid, last, dt, window, term_lo,
+                                           term_hi)
+    terminal = _terminal_fn(veh, term_lo, term_hi, corrected)
+    v_terminal = terminal(grid)
+    t_lo, t_hi = max(term_lo, cfg.soc_low), min(term_hi, cfg.soc_high)
+    b_terminal = (t_lo, float(terminal(jnp.float32(t_lo))), t_hi,
+                  float(terminal(jnp.float32(t_hi))))
     # Track the feasible interval only if it can differ from the window (the default problem
     # never needs it: its terminal bound is the window edge, which every step can hold).
     bounded = (b_terminal[0] > cfg.soc_low + EDGE_TOL or b_terminal[2] < cfg.soc_high - EDGE_TOL
@@ -239,7 +247,8 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     ``soc_points`` / ``torque_points`` override those of ``config``. The replayed summary carries
     the extra keys ``dp_cost_cny`` (backward value at SOC0) and ``dp_replay_error_pct``.
     """
-    cfg = config or DPConfig()
+    cycle = check_inputs(vehicle, cycle)
+    cfg = (config or DPConfig()).resolved(vehicle)
     if soc_points is not None or torque_points is not None:
         cfg = replace(cfg, soc_points=soc_points or cfg.soc_points,
                       torque_points=torque_points or cfg.torque_points)
@@ -257,8 +266,9 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     t_back = time.perf_counter() - t_start
 
     t1 = time.perf_counter()
-    u, _ = _forward_jit(vehicle, cfg.interpolation == "quadratic", bounded, grid, value, bound,
-                        table, soc0, dt, window, term)
+    u, _ = _forward_jit(vehicle, cfg.interpolation == "quadratic", bounded,
+                        cfg.objective == "corrected", grid, value, bound, table, soc0, dt, window,
+                        term)
     u = np.asarray(u)
     t_fwd = time.perf_counter() - t1
     value_np = np.asarray(value, float)
@@ -268,19 +278,24 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     if dp_cost >= BIG / 2:
         raise InputError(f"DP found no feasible solution from SOC0 {soc0:g} with terminal "
                          f"constraint '{cfg.terminal}' on this cycle")
-    res = _replay(vehicle, cycle, soc0, torque[u], clutch[u], dp_cost, t_start)
+    res = _replay(vehicle, cycle, soc0, torque[u], clutch[u], dp_cost, t_start, cfg)
     res.extra.update(dp_backward_s=t_back, dp_forward_s=t_fwd, soc_points=cfg.soc_points,
-                     torque_points=cfg.torque_points, terminal=cfg.terminal)
+                     torque_points=cfg.torque_points, terminal=cfg.terminal,
+                     objective=cfg.objective)
     return DPSolution(grid_np, value_np, torque[u], clutch[u], dp_cost, res, t_back, t_fwd,
                       bound_np[0], bound_np[2])
 
 
-def _replay(vehicle, cycle, soc0, torque, clutch, dp_cost, t_start) -> SimResult:
-    """The optimal actions replayed through :func:`~phev_ems.simulate`, with the DP keys."""
+def _replay(vehicle, cycle, soc0, torque, clutch, dp_cost, t_start, cfg) -> SimResult:
+    """The optimal actions replayed through :func:`~phev_ems.simulate`, with the DP keys:
+    ``dp_cost_cny`` (the backward value at SOC0, of the DP's objective) and
+    ``dp_replay_error_pct`` (the replay's cost of that objective relative to it)."""
     res = simulate(vehicle, cycle, ActionSequence.from_arrays(torque, clutch, name="dp"), soc0)
-    res.summary["wall_s"] = time.perf_counter() - t_start
-    res.summary["dp_cost_cny"] = dp_cost
-    res.summary["dp_replay_error_pct"] = abs(res.summary["cost_cny"] - dp_cost) / abs(dp_cost) * 100
+    s = res.summary
+    replayed = s["cost_corrected_cny"] if cfg.objective == "corrected" else s["cost_cny"]
+    s["wall_s"] = time.perf_counter() - t_start
+    s["dp_cost_cny"] = dp_cost
+    s["dp_replay_error_pct"] = abs(replayed - dp_cost) / max(abs(dp_cost), 1e-9) * 100
     return res
 
 

@@ -1,7 +1,13 @@
 """The DM-i powertrain model: road load, the common step and its parts, and the evaluation of a
 control grid on a whole cycle (:mod:`.controls`)."""
 
-from .battery import BatteryStep, battery, power_limits
+from .battery import (
+                   BatteryStep,
+                   battery,
+                   end_soc_credit_cny,
+                   power_limits,
+                   stored_energy_kwh,
+)
 from .road_load import wheel_demand
 from .step import (
                    ENGINE_DIRECT,
@@ -21,7 +27,7 @@ from .step import (
 )
 
 __all__ = [
-    "wheel_demand", "mechanics", "battery", "power_limits", "step", "step_cost_cny",
+    "wheel_demand", "mechanics", "battery", "power_limits", "stored_energy_kwh", "end_soc_credit_cny", "step", "step_cost_cny",
     "engine_limits", "regen_allowed", "Mechanics", "StepOut", "BatteryStep", "MODE_NAMES", "EV",
     "SERIES", "PARALLEL", "ENGINE_DIRECT", "REGEN", "MECH_BRAKE",
 ]

@@ -9,6 +9,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from ..maps import Table1D
+from ..units import J_PER_KWH
 from ..vehicle import Vehicle
 
 
@@ -23,11 +25,12 @@ class BatteryStep(NamedTuple):
 
 def current_limits(veh: Vehicle, soc, dt_s):
     """(lowest, highest) current [A] of a step from ``soc``: the charge and discharge current
-    limits, and the currents that would take SOC to 1 or to ``soc_min`` within the step."""
+    limits, and the currents that would take SOC out of the usable window [soc_min, soc_max]
+    within the step (the window every strategy is held to)."""
     b = veh.battery
     q = b.capacity_c / dt_s
     i_hi = jnp.minimum(b.max_discharge_current_a, jnp.maximum((soc - b.soc_min) * q, 0.0))
-    i_lo = jnp.maximum(-b.max_charge_current_a, (soc - 1.0) * q)
+    i_lo = jnp.maximum(-b.max_charge_current_a, jnp.minimum((soc - b.soc_max) * q, 0.0))
     return i_lo, i_hi
 
 
@@ -55,10 +58,11 @@ def battery(veh: Vehicle, soc, power_w, dt_s) -> BatteryStep:
     ``P_b = V_oc I - R I^2`` is solved for the current with the numerically stable root
     ``I = 2 P_b / (V_oc + sqrt(V_oc^2 - 4 R P_b))``; SOC falls by ``I dt / Q``. A request the
     battery cannot serve (beyond the maximum power ``V_oc^2 / 4R``, the current limits, or a SOC
-    leaving [soc_min, 1]) is projected: the current is clipped to what the limits allow, the power
-    actually exchanged follows from it, ``ok`` is False and the difference is reported as
-    ``shortfall_w``. SOC therefore never leaves [min(soc, soc_min), 1] and no NaN can appear.
-    ``ok`` is also False for a step that ends below soc_min (a battery started below its floor).
+    leaving the usable window [soc_min, soc_max]) is projected: the current is clipped to what the
+    limits allow, the power actually exchanged follows from it, ``ok`` is False and the difference
+    is reported as ``shortfall_w``. SOC therefore never leaves [min(soc, soc_min),
+    max(soc, soc_max)] and no NaN can appear. ``ok`` is also False for a step that ends below
+    soc_min (a battery started below its floor).
     """
     b = veh.battery
     soc = jnp.asarray(soc, jnp.float32)
@@ -76,3 +80,25 @@ def battery(veh: Vehicle, soc, power_w, dt_s) -> BatteryStep:
     soc_next = soc - current / q
     ok = ~clipped & (soc_next >= b.soc_min)
     return BatteryStep(soc_next, current, voc, p_used, ok, p - p_used)
+
+
+def stored_energy_kwh(veh: Vehicle, soc_from, soc_to):
+    """Chemical energy between two SOCs, ``Q * integral of V_oc dSOC`` [kWh] (> 0 when
+    ``soc_to > soc_from``): exact for the piecewise-linear OCV table up to the linear
+    interpolation of its running integral."""
+    b = veh.battery
+    ocv = b.ocv_v
+    v = ocv.values
+    cum = jnp.concatenate([jnp.zeros(1, v.dtype), jnp.cumsum(0.5 * (v[1:] + v[:-1]) * ocv.dx)])
+    integral = Table1D(ocv.x0, ocv.dx, cum)
+    return b.capacity_c * (integral(jnp.asarray(soc_to, jnp.float32))
+                           - integral(jnp.asarray(soc_from, jnp.float32))) / J_PER_KWH
+
+
+def end_soc_credit_cny(veh: Vehicle, soc_end):
+    """What the SOC-corrected cost subtracts from the eq. (26) cost for a trip ending at
+    ``soc_end`` [CNY]: the energy above the usable floor ``soc_min`` valued at its worth
+    ``end_soc_worth_cny_per_kwh`` minus the grid price that eq. (26) already credits."""
+    c = veh.cost
+    return (c.end_soc_worth_cny_per_kwh - c.grid_energy_cny_per_kwh) * stored_energy_kwh(
+        veh, veh.battery.soc_min, soc_end)

@@ -18,12 +18,13 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
-from ..defaults import DIRECT_DRIVE_TOL_NM, TORQUE_TOL_NM
+from ..defaults import DIRECT_DRIVE_TOL_NM, POWER_TOL_W, TORQUE_TOL_NM
 from ..units import G_PER_KG, J_PER_KWH
 from ..vehicle import Vehicle
-from .battery import BatteryStep, battery
+from .battery import BatteryStep, battery, power_limits
 
 # Operating modes reported on every step.
 EV, SERIES, PARALLEL, ENGINE_DIRECT, REGEN, MECH_BRAKE = range(6)
@@ -190,18 +191,70 @@ class StepOut(NamedTuple):
     batt: BatteryStep
     cost_cny: jnp.ndarray
     feasible: jnp.ndarray
+    """The requested action was feasible as given: engine request inside its limits, demand met
+    and the battery inside its limits (then it was applied unchanged)."""
+    projected: jnp.ndarray
+    """The requested action could not meet the demand and was replaced (see :func:`step`)."""
+
+
+def _evaluate(veh: Vehicle, soc, wheel, demand, engine_torque_nm, clutch, dt_s):
+    """Mechanics, battery, cost and feasibility of one action as requested."""
+    mech = mechanics(veh, wheel, demand, engine_torque_nm, clutch, regen_allowed(veh, soc))
+    batt = battery(veh, soc, mech.battery_power_w, dt_s)
+    cost = step_cost_cny(veh, mech.fuel_rate_g_per_s, batt.power_w, dt_s)
+    feasible = mech.engine_ok & (mech.shortfall_nm <= TORQUE_TOL_NM) & batt.ok
+    met = (mech.shortfall_nm <= TORQUE_TOL_NM) & (batt.shortfall_w <= POWER_TOL_W)
+    lack_w = mech.shortfall_nm * wheel + jnp.maximum(batt.shortfall_w, 0.0)
+    return StepOut(mech, batt, cost, feasible, jnp.zeros_like(feasible)), met, lack_w
+
+
+def _fallback(veh: Vehicle, soc, wheel, m: Mechanics, dt_s):
+    """The correction of an action that leaves demand undelivered: (engine torque [N m], clutch).
+
+    The engine's output is raised by what is missing, in the action's own clutch state: clutch
+    open (EV or series), the generator is set to the electric power the motor and the auxiliaries
+    need beyond what the battery can give at this SOC (its power limit,
+    :func:`~phev_ems.powertrain.battery.power_limits`); clutched, or where the motor alone cannot
+    deliver the wheel torque, the engine torque is raised by the motor power the battery cannot
+    serve and the torque the motor cannot deliver, up to T_max. 1 % + 100 W of margin keep the
+    corrected request inside the battery limit.
+    """
+    tr, b = veh.transmission, veh.battery
+    _, p_max = power_limits(veh, soc, dt_s)
+    allowed = p_max * 0.99 - 100.0 - b.aux_power_w          # motor power the battery can serve
+    need_gen = jnp.maximum(m.motor_power_w - allowed, 0.0)   # from the generator, clutch open
+    t_series = jnp.where(need_gen > 0, veh.engine.series_torque_by_power_nm(need_gen),
+                         m.engine_torque_nm * (1.0 - m.clutch))
+    _, t_max, can_engage = engine_limits(veh, wheel, 0.0, 1.0)
+    w_e = jnp.maximum(wheel * tr.engine_to_wheel_ratio, 1.0)
+    excess = jnp.maximum(m.motor_power_w - allowed, 0.0) + (1.0 - m.clutch) * m.generator_power_w
+    t_clutched = jnp.minimum(m.engine_torque_nm * m.clutch + excess / (w_e * tr.efficiency)
+                             + m.shortfall_nm / (tr.engine_to_wheel_ratio * tr.efficiency), t_max)
+    clutched = can_engage & ((m.clutch > 0.5) | (m.shortfall_nm > TORQUE_TOL_NM))
+    return jnp.where(clutched, t_clutched, t_series), clutched.astype(jnp.float32)
+
+
+def _pick(use, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(use, x, y), a, b)
 
 
 def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,
          dt_s) -> StepOut:
     """The full powertrain step at a given SOC. Regeneration stops at SOC >= ``soc_max``.
 
-    ``feasible`` is True when the engine request is inside its limits, the demand is met
-    (shortfall 0) and the battery stays inside its current limits and SOC window.
+    The car follows the trace whenever it physically can: an action that leaves demand
+    undelivered (the battery at its floor or power limit, the motor beyond its envelope) is
+    projected onto the correction of :func:`_fallback`, which raises the engine's output by what
+    is missing, if that misses less. ``projected`` marks such steps and ``feasible`` (the request
+    was feasible as given) is then False. An action that meets the demand is applied unchanged.
+    (One correction, not a search: a second candidate evaluated on every step makes XLA split
+    the simulation loop and run it ten times slower.)
     """
-    mech = mechanics(veh, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,
-                     regen_allowed(veh, soc))
-    batt = battery(veh, soc, mech.battery_power_w, dt_s)
-    cost = step_cost_cny(veh, mech.fuel_rate_g_per_s, batt.power_w, dt_s)
-    feasible = mech.engine_ok & (mech.shortfall_nm <= TORQUE_TOL_NM) & batt.ok
-    return StepOut(mech, batt, cost, feasible)
+    w = jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
+    d = jnp.asarray(demand_torque_nm, jnp.float32)
+    req, met, lack = _evaluate(veh, soc, w, d, engine_torque_nm, clutch, dt_s)
+    t_f, k_f = _fallback(veh, soc, w, req.mech, dt_s)
+    alt, _, lack_f = _evaluate(veh, soc, w, d, t_f, k_f, dt_s)
+    use = ~met & (lack_f < lack)
+    out = _pick(use, alt, req)
+    return out._replace(feasible=req.feasible & ~use, projected=use)

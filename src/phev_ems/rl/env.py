@@ -36,8 +36,8 @@ TORQUE_SCALE_NM = 2000.0
 SOC_HIGH = PAPER_SOC_HIGH
 SOC_LOW = PAPER_SOC_LOW
 P_MAX = 0.1
-"""Paper eqs. (27)-(28): p_soc = p_max (SOC - SOC_h)/SOC_h above SOC_h, p_max (SOC_l - SOC)/SOC_l
-below SOC_l (sign corrected), 0 between [CNY]."""
+"""Paper eqs. (27)-(28): p_soc = p_max (SOC - SOC_h)/(1 - SOC_h) above SOC_h,
+p_max (SOC_l - SOC)/SOC_l below SOC_l (sign corrected), 0 between [CNY]."""
 P_INFEASIBLE = 0.05
 """Penalty of an infeasible action, the paper's p_omega_e, applied once per step [CNY]."""
 P_SHORTFALL = 0.5
@@ -169,8 +169,9 @@ def _obs_at(p: EnvParams, t, soc):
 
 
 def soc_penalty(soc):
-    """p_soc of eqs. (27)-(28) with the low-SOC sign corrected [CNY]."""
-    hi = P_MAX * (soc - SOC_HIGH) / SOC_HIGH
+    """p_soc of eqs. (27)-(28) with the low-SOC sign corrected [CNY]: the upper penalty
+    divides by 1 - SOC_h as in the paper."""
+    hi = P_MAX * (soc - SOC_HIGH) / (1.0 - SOC_HIGH)
     lo = P_MAX * (SOC_LOW - soc) / SOC_LOW
     return jnp.where(soc > SOC_HIGH, hi, jnp.where(soc < SOC_LOW, lo, 0.0))
 
@@ -262,7 +263,7 @@ class DMiEnv(gym.Env):
     with ``equivalence_factor=1``, the paper's reward), b_t the reward-priced cost of the same
     step in EV mode (a cycle-only baseline that leaves the optimal policy unchanged),
     p_omega_e = 0.05 CNY on an infeasible step (plus 0.5 CNY when the demand is not met),
-    p_soc = 0.1 (SOC - 0.9)/0.9 above 0.9 and 0.1 (0.3 - SOC)/0.3 below 0.3.
+    p_soc = 0.1 (SOC - 0.9)/(1 - 0.9) above 0.9 and 0.1 (0.3 - SOC)/0.3 below 0.3.
     ``info["cost_cny"]`` is r_c, the true cost.
 
     ## Starting State
