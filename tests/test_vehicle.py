@@ -153,7 +153,7 @@ def test_local_map_file_takes_precedence(tmp_path):
     (("mass_kg = 1500.0", 'mass_kg = "heavy"'), "mass_kg must be a finite number"),
     (("mass_kg = 1500.0", "mass_kg = true"), "mass_kg must be a finite number"),
     (("mass_kg = 1500.0", "mass_kg = nan"), "mass_kg must be a finite number"),
-    (("[cost]", "[costs]"), "missing section [cost]"),
+    (("[cost]", "[costs]"), "unknown section [costs] (did you mean [cost]?)"),
     (("mass_kg = 1500.0", "mass_kg = = 1"), "not valid TOML"),
     (('wot_csv = "maps/engine_advisor_prius_jpn_1nz_wot.csv"', 'wot_csv = "maps/none.csv"'),
      "map file not found: maps/none.csv"),

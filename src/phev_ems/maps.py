@@ -1,18 +1,26 @@
-"""Tables on uniform grids and their JAX interpolation.
+"""Map data: CSV files read with line-numbered validation, and tables on uniform grids.
 
-Every component map is resampled once, at load time, onto a uniform grid so that interpolation
-inside the jitted step is index arithmetic (no search). Lookups outside the grid are clamped to
-its edge; the callers check operating limits themselves and flag what is outside them.
+Every component map is read from a CSV file (:func:`read_text`, :class:`CsvTable`; any bad byte,
+cell or grid is one :class:`~phev_ems.errors.InputError` naming the file and line), then resampled
+once, at load time, onto a uniform grid so that interpolation inside the jitted step is index
+arithmetic (no search). Lookups outside the grid are clamped to its edge; the callers check
+operating limits themselves and flag what is outside them.
 """
 
 from __future__ import annotations
 
+import csv
+import difflib
+import io
 from dataclasses import dataclass
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
+
+from .errors import InputError
 
 
 @jax.tree_util.register_dataclass
@@ -96,3 +104,169 @@ class Table2D:
             float(gx[0]), float(gx[1] - gx[0]), float(gy[0]), float(gy[1] - gy[0]),
             jnp.asarray(vals, jnp.float32),
         )
+
+
+# --------------------------------------------------------------------------- text and CSV files
+
+
+def read_text(path, what: str = "file") -> str:
+    """The text of the UTF-8 file ``path`` (a leading byte-order mark is dropped).
+
+    ``path`` is a path or an ``importlib.resources`` traversable; ``what`` names it in messages
+    ("cycle file", ...). Any OS error (missing, a directory, no permission), binary data or a
+    non-UTF-8 byte raises one :class:`~phev_ems.errors.InputError` line.
+    """
+    label = str(path)
+    try:
+        data = (path if hasattr(path, "read_bytes") else Path(path)).read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{what} not found: {label}") from None
+    except IsADirectoryError:
+        raise InputError(f"{label}: is a directory, not a {what}") from None
+    except PermissionError:
+        raise InputError(f"{label}: cannot read the {what}: permission denied") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{label}: cannot read the {what}: {getattr(exc, 'strerror', None) or exc}") from None
+    if b"\0" in data:
+        line = data[:data.index(b"\0")].count(b"\n") + 1
+        raise InputError(f"{label}: line {line}: binary data (NUL byte), expected a text file")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise InputError(f"{label}: line {line}: byte 0x{data[exc.start]:02x} is not UTF-8 text "
+                         "(save the file as UTF-8)") from None
+
+
+def did_you_mean(word: str, choices, quote: str = "'{}'") -> str:
+    """" (did you mean 'x'?)" for the closest of ``choices`` (written as ``quote``), or ""."""
+    close = difflib.get_close_matches(str(word), [str(c) for c in choices], n=1)
+    return f" (did you mean {quote.format(close[0])}?)" if close else ""
+
+
+@dataclass(frozen=True)
+class CsvTable:
+    """A CSV file with one header row: named numeric columns with line-numbered errors.
+
+    Blank lines are skipped; ``lines`` holds the file line number of each data row.
+    """
+
+    source: str
+    header: tuple[str, ...]
+    rows: tuple[tuple[str, ...], ...]
+    lines: np.ndarray
+
+    @classmethod
+    def parse(cls, text: str, source: str) -> "CsvTable":
+        """Split ``text`` into header and rows; ``source`` names the file in messages."""
+        rows, lines = [], []
+        reader = csv.reader(io.StringIO(text))
+        try:
+            for row in reader:
+                cells = tuple(c.strip() for c in row)
+                if any(cells):
+                    rows.append(cells)
+                    lines.append(reader.line_num)
+        except csv.Error as exc:
+            raise InputError(f"{source}: line {reader.line_num + 1}: not a CSV row ({exc})") from None
+        if not rows:
+            raise InputError(f"{source}: empty file (expected a header row and data rows)")
+        header = list(rows[0])
+        while header and not header[-1]:
+            header.pop()
+        for k, name in enumerate(header):
+            if not name:
+                raise InputError(f"{source}: line {lines[0]}: header column {k + 1} has no name")
+            if name in header[:k]:
+                raise InputError(f"{source}: line {lines[0]}: column '{name}' appears twice")
+        return cls(source, tuple(header), tuple(rows[1:]), np.asarray(lines[1:], int))
+
+    def require(self, *names: str, hint: str = "") -> None:
+        """Raise naming the first of ``names`` that is not a column (with a did-you-mean)."""
+        for name in names:
+            if name not in self.header:
+                raise InputError(
+                    f"{self.source}: missing column '{name}'{did_you_mean(name, self.header)}"
+                    f" (found: {', '.join(self.header)}){hint}")
+
+    def column(self, name: str) -> np.ndarray:
+        """The column ``name`` as finite floats; a bad cell raises naming its line."""
+        self.require(name)
+        k = self.header.index(name)
+        out = np.empty(len(self.rows))
+        for i, row in enumerate(self.rows):
+            cell = row[k] if k < len(row) else ""
+            try:
+                out[i] = float(cell)
+            except ValueError:
+                what = repr(cell) if cell else "empty cell"
+                raise InputError(f"{self.source}: line {self.lines[i]}: {name} is not a number "
+                                 f"({what}, column {k + 1})") from None
+            if not np.isfinite(out[i]):
+                raise InputError(f"{self.source}: line {self.lines[i]}: {name} is NaN or infinite "
+                                 f"({cell!r}, column {k + 1})")
+        return out
+
+    def columns(self, *names: str) -> tuple[np.ndarray, ...]:
+        """Several columns at once (all are checked for presence first)."""
+        self.require(*names)
+        return tuple(self.column(n) for n in names)
+
+    def check(self, name: str, values, ok, rule: str, rows=None) -> None:
+        """Raise at the first False of ``ok``: "line N: <name> = <value> must be <rule>".
+
+        ``values`` are the column ``name`` at the data rows ``rows`` (indices or a mask; default
+        all rows), ``ok`` one flag per value.
+        """
+        bad = np.flatnonzero(~np.asarray(ok, bool))
+        if bad.size:
+            line = (self.lines if rows is None else self.lines[rows])[bad[0]]
+            raise InputError(f"{self.source}: line {line}: {name} = {values[bad[0]]:g} must be {rule}")
+
+    def increasing(self, name: str, values, rows=None) -> None:
+        """Raise unless ``values`` (column ``name`` at ``rows``) strictly increase row by row."""
+        v = np.asarray(values, float)
+        bad = np.flatnonzero(np.diff(v) <= 0)
+        if bad.size:
+            k = bad[0] + 1
+            line = (self.lines if rows is None else self.lines[rows])[k]
+            raise InputError(f"{self.source}: line {line}: {name} = {v[k]:g} must be above the "
+                             f"previous row's {v[k - 1]:g} (strictly increasing)")
+
+    def at_least(self, n: int, what: str = "data rows", got: int | None = None) -> None:
+        """Raise unless there are at least ``n`` data rows (or ``got`` of ``what``)."""
+        got = len(self.rows) if got is None else got
+        if got < n:
+            raise InputError(f"{self.source}: too few points: needs at least {n} {what}, got {got}")
+
+
+def rectilinear_grid(table: CsvTable, x_name: str, y_name: str, x, y, *zs, rows=None):
+    """The grid axes and values (xs, ys, Z1[i, j], ...) of scattered points (x, y, z1, ...) that
+    must fill a full rectilinear grid: every (x, y) pair of the axes exactly once, at least 2 x 2.
+
+    ``rows`` (default all) are the data rows of ``table`` the points come from, for messages.
+    """
+    rows = np.arange(len(table.rows)) if rows is None else np.asarray(rows)
+    xs, ys = np.unique(x), np.unique(y)
+    if xs.size < 2 or ys.size < 2:
+        raise InputError(f"{table.source}: too few points: the map needs at least 2 {x_name} x 2 "
+                         f"{y_name} values, got {xs.size} x {ys.size}")
+    i, j = np.searchsorted(xs, x), np.searchsorted(ys, y)
+    count = np.zeros((xs.size, ys.size), int)
+    np.add.at(count, (i, j), 1)
+    if np.any(count > 1):
+        dup = next(k for k in range(len(x)) if count[i[k], j[k]] > 1 and
+                   np.any((i[:k] == i[k]) & (j[:k] == j[k])))
+        raise InputError(f"{table.source}: line {table.lines[rows[dup]]}: point {x_name} = "
+                         f"{x[dup]:g}, {y_name} = {y[dup]:g} appears twice")
+    if np.any(count == 0):
+        a, b = np.argwhere(count == 0)[0]
+        raise InputError(
+            f"{table.source}: not a full rectilinear grid: {xs.size} {x_name} x {ys.size} {y_name} "
+            f"values need {xs.size * ys.size} points, got {len(x)} (none at {x_name} = {xs[a]:g}, "
+            f"{y_name} = {ys[b]:g})")
+    grids = []
+    for z in zs:
+        grids.append(np.full((xs.size, ys.size), np.nan))
+        grids[-1][i, j] = z
+    return (xs, ys, *grids)

@@ -8,7 +8,6 @@ jitted functions as an ordinary argument.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -19,8 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import InputError
-from .maps import Table1D, Table2D
+from .maps import CsvTable, Table1D, Table2D, read_text, rectilinear_grid
 from .units import RAD_PER_S_PER_RPM, STANDARD_GRAVITY_M_PER_S2
+from .vehicle_schema import validate
 
 _DATA = resources.files("phev_ems") / "data"
 BUILTIN_VEHICLE = "byd_dmi"
@@ -155,152 +155,107 @@ class Vehicle:
 
 # --------------------------------------------------------------------------- TOML loading
 
-_SCHEMA: dict[str, dict[str, str]] = {
-    "body": dict(
-        mass_kg="pos", frontal_area_m2="pos", drag_coefficient="pos", tyre_radius_m="pos",
-        rolling_coefficient="nonneg", air_density_kg_per_m3="pos", rotating_mass_factor="ge1",
-    ),
-    "transmission": dict(
-        motor_to_wheel_ratio="pos", engine_to_wheel_ratio="pos", engine_to_generator_ratio="pos",
-        efficiency="eff", engine_generator_efficiency="eff",
-    ),
-    "engine": dict(
-        max_speed_rpm="pos", max_torque_nm="pos", min_engage_speed_rpm="pos",
-        fuel_lhv_j_per_kg="pos", fuel_density_kg_per_l="pos", target_peak_efficiency="eff",
-        fuel_map_csv="file", wot_csv="file",
-    ),
-    "motor": dict(
-        max_speed_rpm="pos", max_torque_nm="pos", max_power_w="pos",
-        efficiency_map_csv="file", max_torque_csv="file",
-    ),
-    "generator": dict(
-        max_speed_rpm="pos", max_torque_nm="pos", efficiency_map_csv="file", max_torque_csv="file",
-    ),
-    "battery": dict(
-        nominal_voltage_v="pos", capacity_ah="pos", cells_in_series="pos",
-        resistance_at_half_soc_ohm="pos", max_discharge_current_a="pos",
-        max_charge_current_a="pos", soc_min="frac", soc_max="frac", aux_power_w="nonneg",
-        ocv_csv="file", resistance_csv="file", resistance_temperature_k="pos",
-    ),
-    "cost": dict(
-        fuel_price_cny_per_l="nonneg", electricity_price_cny_per_kwh="nonneg",
-        battery_efficiency="eff", charger_efficiency="eff",
-    ),
-}
-
-
-def _check(section: dict, name: str, where: str, kind: str):
-    if name not in section:
-        raise InputError(f"{where}: missing key [{where.split(':')[-1]}] {name}")
-    value = section[name]
-    if kind == "file":
-        if not isinstance(value, str):
-            raise InputError(f"{where}: {name} must be a file name")
-        return value
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InputError(f"{where}: {name} must be a finite number, got {value!r}")
-    value = float(value)
-    bad = {
-        "pos": value <= 0,
-        "nonneg": value < 0,
-        "eff": not 0 < value <= 1,
-        "frac": not 0 < value < 1,
-        "ge1": value < 1,
-    }[kind]
-    if bad:
-        rule = {"pos": "> 0", "nonneg": ">= 0", "eff": "in (0, 1]", "frac": "in (0, 1)",
-                "ge1": ">= 1"}[kind]
-        raise InputError(f"{where}: {name} = {value:g} is not physical (must be {rule})")
-    return value
-
 
 def load_vehicle(path: str | Path | None = None) -> Vehicle:
     """Load a vehicle from a TOML file, or the built-in BYD DM-i when ``path`` is None.
 
-    Raises :class:`~phev_ems.errors.InputError` naming the problem for a missing file, a missing
-    key or a non-physical value.
+    The file must follow :data:`phev_ems.vehicle_schema.SCHEMA` exactly. Raises
+    :class:`~phev_ems.errors.InputError` naming the problem (one line) for an unreadable file, a
+    missing, unknown or non-physical key, or a map CSV that is missing or invalid.
     """
     if path is None:
-        source = _DATA / "vehicles" / f"{BUILTIN_VEHICLE}.toml"
-        text = source.read_text()
-        base = None
-        label = BUILTIN_VEHICLE
+        source, base, label = _DATA / "vehicles" / f"{BUILTIN_VEHICLE}.toml", None, BUILTIN_VEHICLE
+    elif isinstance(path, (str, Path)):
+        source, base, label = Path(path), Path(path).parent, str(path)
     else:
-        p = Path(path)
-        if not p.is_file():
-            raise InputError(f"vehicle file not found: {path}")
-        text = p.read_text()
-        base = p.parent
-        label = str(path)
+        raise InputError(f"vehicle must be a TOML file path, got {type(path).__name__}")
+    text = read_text(source, "vehicle file")
     try:
         raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, RecursionError) as exc:
         raise InputError(f"{label}: not valid TOML ({exc})") from None
-    cfg: dict[str, dict] = {}
-    for sec, keys in _SCHEMA.items():
-        section = raw.get(sec)
-        if not isinstance(section, dict):
-            raise InputError(f"{label}: missing section [{sec}]")
-        cfg[sec] = {k: _check(section, k, f"{label}:{sec}", kind) for k, kind in keys.items()}
-    b = cfg["battery"]
-    if b["soc_min"] >= b["soc_max"]:
-        raise InputError(f"{label}: battery soc_min must be below soc_max")
-
-    def resolve(name: str):
-        if base is not None and (base / name).is_file():
-            return base / name
-        packaged = _DATA / name
-        if packaged.is_file():
-            return packaged
-        raise InputError(f"{label}: map file not found: {name}")
-
-    def read_csv(name: str) -> dict[str, np.ndarray]:
-        f = resolve(name)
-        try:
-            arr = np.genfromtxt(f.open(), delimiter=",", names=True)
-        except ValueError as exc:
-            raise InputError(f"{label}: cannot read {name}: {exc}") from None
-        return {n: np.asarray(arr[n], float) for n in arr.dtype.names}
-
+    cfg, name = validate(raw, label)
+    read = _map_reader(base, label)
     transmission = Transmission(**cfg["transmission"])
-    generator = _build_generator(cfg["generator"], read_csv)
-    engine = _build_engine(cfg["engine"], read_csv)
-    engine = replace(engine, series_torque_by_power_nm=_series_table(engine, generator, transmission))
-    return Vehicle(
+    generator = _build_generator(cfg["generator"], read)
+    engine = _build_engine(cfg["engine"], read)
+    series = _series_table(engine, generator, transmission, label)
+    vehicle = Vehicle(
         body=Body(**cfg["body"]),
         transmission=transmission,
-        engine=engine,
-        motor=_build_motor(cfg["motor"], read_csv),
+        engine=replace(engine, series_torque_by_power_nm=series),
+        motor=_build_motor(cfg["motor"], read),
         generator=generator,
-        battery=_build_battery(cfg["battery"], read_csv),
+        battery=_build_battery(cfg["battery"], read),
         cost=Cost(**cfg["cost"]),
-        name=str(raw.get("name", label)),
+        name=label if name is None else name,
     )
+    _check_finite(vehicle, label)
+    return vehicle
 
 
-# --------------------------------------------------------------------------- map scaling
+def _map_reader(base: Path | None, label: str):
+    """read(name) -> CsvTable of a map file, looked up next to the TOML file, then in the
+    package's data folder."""
+
+    def read(name: str) -> CsvTable:
+        local = None if base is None else base / name
+        try:
+            if local is not None and local.exists():
+                return CsvTable.parse(read_text(local, "map file"), str(local))
+            packaged = _DATA / name
+            if packaged.is_file():
+                return CsvTable.parse(read_text(packaged, "map file"), name)
+        except (OSError, ValueError) as exc:  # a name the OS cannot stat (too long, ...)
+            if isinstance(exc, InputError):
+                raise
+        raise InputError(f"{label}: map file not found: {name}")
+
+    return read
 
 
-def _grid(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray):
-    xs = np.unique(rows)
-    ys = np.unique(cols)
-    z = np.full((xs.size, ys.size), np.nan)
-    z[np.searchsorted(xs, rows), np.searchsorted(ys, cols)] = vals
-    return xs, ys, z
+def _check_finite(vehicle: Vehicle, label: str) -> None:
+    for key, leaf in jax.tree_util.tree_flatten_with_path(vehicle)[0]:
+        if not np.all(np.isfinite(np.asarray(leaf, float))):
+            raise InputError(f"{label}: the maps scaled to these ratings give non-finite values in "
+                             f"{jax.tree_util.keystr(key).lstrip('.')}")
 
 
-def _build_engine(c: dict, read_csv) -> Engine:
-    fuel = read_csv(c["fuel_map_csv"])
-    wot = read_csv(c["wot_csv"])
-    src_speed, src_torque, eff = _grid(fuel["speed_rpm"], fuel["torque_nm"], fuel["efficiency"])
-    _, _, within = _grid(fuel["speed_rpm"], fuel["torque_nm"], fuel["within_wot"])
+# --------------------------------------------------------------------------- engine maps
+
+
+def _read_engine_maps(c: dict, read):
+    """The validated source maps: efficiency grid (speed [rpm] x torque [N m]) with the part
+    above wide-open throttle held, and the WOT curve (speed [rpm], torque [N m])."""
+    fuel = read(c["fuel_map_csv"])
+    speed, torque, eff, within = fuel.columns("speed_rpm", "torque_nm", "efficiency", "within_wot")
+    fuel.check("speed_rpm", speed, speed > 0, "> 0")
+    fuel.check("torque_nm", torque, torque > 0, "> 0 (0 N m is added as engine off)")
+    fuel.check("efficiency", eff, (eff > 0) & (eff <= 1), "in (0, 1]")
+    fuel.check("within_wot", within, (within == 0) | (within == 1), "0 or 1")
+    src_speed, src_torque, eff, within = rectilinear_grid(fuel, "speed_rpm", "torque_nm", speed,
+                                                          torque, eff, within)
     # The source fills the grid above wide-open throttle by repeating values: hold instead the last
     # efficiency within WOT along each speed row.
     for i in range(eff.shape[0]):
         ok = np.flatnonzero(within[i] > 0.5)
+        if ok.size == 0:
+            raise InputError(f"{fuel.source}: no point within WOT (within_wot = 1) at speed_rpm = "
+                             f"{src_speed[i]:g}")
         eff[i, ok[-1] + 1:] = eff[i, ok[-1]]
+    wot = read(c["wot_csv"])
+    wot_speed, wot_torque = wot.columns("speed_rpm", "max_torque_nm")
+    wot.at_least(2)
+    wot.check("speed_rpm", wot_speed, wot_speed > 0, "> 0")
+    wot.increasing("speed_rpm", wot_speed)
+    wot.check("max_torque_nm", wot_torque, wot_torque > 0, "> 0")
+    return src_speed, src_torque, eff, within, wot_speed, wot_torque, fuel.source
+
+
+def _build_engine(c: dict, read) -> Engine:
+    src_speed, src_torque, eff, within, wot_rpm, wot_nm, source = _read_engine_maps(c, read)
     speed_scale = c["max_speed_rpm"] / src_speed.max()
-    torque_scale = c["max_torque_nm"] / wot["max_torque_nm"].max()
+    torque_scale = c["max_torque_nm"] / wot_nm.max()
     eff_scale = c["target_peak_efficiency"] / eff[within > 0.5].max()
     speed_rpm = src_speed * speed_scale
     torque_nm = np.concatenate([[0.0], src_torque * torque_scale])
@@ -308,8 +263,9 @@ def _build_engine(c: dict, read_csv) -> Engine:
 
     w = RAD_PER_S_PER_RPM
     lo_rpm = min(c["min_engage_speed_rpm"], speed_rpm.min())
+    n_speed = max(2, int((c["max_speed_rpm"] - lo_rpm) / 50) + 1)
     eff_t = Table2D.resample(speed_rpm * w, torque_nm, eff, (lo_rpm * w, c["max_speed_rpm"] * w),
-                             (0.0, c["max_torque_nm"]), (int((c["max_speed_rpm"] - lo_rpm) / 50) + 1, 121))
+                             (0.0, c["max_torque_nm"]), (n_speed, 121))
     gs, gt = np.meshgrid(eff_t.x, eff_t.y, indexing="ij")
     e = np.asarray(eff_t.values, float)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -319,18 +275,40 @@ def _build_engine(c: dict, read_csv) -> Engine:
     fuel_g_s[:, 0] = fuel_g_s[:, 1]
     fuel_t = Table2D(eff_t.x0, eff_t.dx, eff_t.y0, eff_t.dy, jnp.asarray(fuel_g_s, jnp.float32))
 
-    wot_speed = np.concatenate([[0.0], wot["speed_rpm"] * speed_scale]) * w
-    wot_torque = np.concatenate([[wot["max_torque_nm"][0]], wot["max_torque_nm"]]) * torque_scale
+    wot_speed = np.concatenate([[0.0], wot_rpm * speed_scale]) * w
+    wot_torque = np.concatenate([[wot_nm[0]], wot_nm]) * torque_scale
     wot_t = Table1D.resample(wot_speed, wot_torque, 0.0, c["max_speed_rpm"] * w, 241)
+    line = _optimal_line(c, eff_t, wot_t, float(speed_rpm.min() * w), source)
+    return Engine(
+        max_speed_rad_per_s=c["max_speed_rpm"] * w,
+        max_torque_nm=c["max_torque_nm"],
+        min_engage_speed_rad_per_s=c["min_engage_speed_rpm"] * w,
+        min_map_speed_rad_per_s=float(speed_rpm.min() * w),
+        fuel_lhv_j_per_kg=c["fuel_lhv_j_per_kg"],
+        fuel_density_kg_per_l=c["fuel_density_kg_per_l"],
+        fuel_rate_g_per_s=fuel_t,
+        max_torque_curve_nm=wot_t,
+        series_torque_by_power_nm=None,
+        **line,
+    )
 
-    # Optimal operating line (series operation): for each power, the (speed, torque) point of best
-    # efficiency inside the scaled map (not the held extension below it) and under WOT. The line is
-    # then made monotone in torque and speed so that the action "engine torque" gives one speed.
-    gs2 = np.linspace(speed_rpm.min() * w, c["max_speed_rpm"] * w, 301)
+
+def _optimal_line(c: dict, eff_t: Table2D, wot_t: Table1D, min_speed_rad_per_s: float,
+                  source: str) -> dict:
+    """Optimal operating line (series operation): for each power, the (speed, torque) point of best
+    efficiency inside the scaled map (not the held extension below it) and under WOT. The line is
+    then made monotone in torque and speed so that the action "engine torque" gives one speed.
+
+    Returns the Engine fields of the line and of the peak-efficiency point.
+    """
+    w = RAD_PER_S_PER_RPM
+    gs2 = np.linspace(min_speed_rad_per_s, c["max_speed_rpm"] * w, 301)
     gt2 = np.linspace(0.0, c["max_torque_nm"], 481)
     S, T = np.meshgrid(gs2, gt2, indexing="ij")
     eta = _bilinear_np(eff_t, S, T)
     eta[T > _bilinear_np1(wot_t, S) + 1e-6] = -1.0
+    if not np.any(eta > 0):
+        raise InputError(f"{source}: the engine map has no operating point under its WOT curve")
     power = S * T
     p_max = float(power[eta > 0].max())
     edges = np.linspace(0.0, p_max, 241)
@@ -347,27 +325,16 @@ def _build_engine(c: dict, read_csv) -> Engine:
     ool_torque = np.asarray(ool_speed.x)
     ool_power = np.maximum.accumulate(ool_torque * np.asarray(ool_speed.values, float))
     ool_power += np.arange(ool_power.size) * 1e-6
-    ool_tp = Table1D.resample(ool_power, ool_torque, 0.0, float(ool_power[-1]), 401)
-
     k_best = np.argmax(np.where(eta > 0, eta, -1.0))
-    return Engine(
-        series_torque_by_power_nm=None,
+    return dict(
+        ool_speed_rad_per_s=ool_speed,
+        ool_torque_by_power_nm=Table1D.resample(ool_power, ool_torque, 0.0, float(ool_power[-1]), 401),
         best_efficiency_torque_nm=float(T.flat[k_best]),
         best_efficiency_speed_rad_per_s=float(S.flat[k_best]),
-        max_speed_rad_per_s=c["max_speed_rpm"] * w,
-        max_torque_nm=c["max_torque_nm"],
-        min_engage_speed_rad_per_s=c["min_engage_speed_rpm"] * w,
-        min_map_speed_rad_per_s=float(speed_rpm.min() * w),
-        fuel_lhv_j_per_kg=c["fuel_lhv_j_per_kg"],
-        fuel_density_kg_per_l=c["fuel_density_kg_per_l"],
-        fuel_rate_g_per_s=fuel_t,
-        max_torque_curve_nm=wot_t,
-        ool_speed_rad_per_s=ool_speed,
-        ool_torque_by_power_nm=ool_tp,
     )
 
 
-def _series_table(e: Engine, g: ElectricMachine, tr: Transmission) -> Table1D:
+def _series_table(e: Engine, g: ElectricMachine, tr: Transmission, label: str) -> Table1D:
     """Engine torque on the optimal line by generator electric power, up to the largest torque the
     generator envelope admits along the line."""
     t = np.linspace(0.0, float(e.max_torque_nm), 481)
@@ -378,6 +345,11 @@ def _series_table(e: Engine, g: ElectricMachine, tr: Transmission) -> Table1D:
     ok = np.logical_and.accumulate(ok)
     p = t_g * w_g * _bilinear_np(g.efficiency, w_g, t_g)
     t, p = t[ok], np.maximum.accumulate(p[ok]) + np.arange(ok.sum()) * 1e-6
+    if t.size < 2 or not p[-1] > 0:
+        raise InputError(
+            f"{label}: no series operation possible: on the engine's optimal line the generator "
+            f"would turn at {w_g[0] / RAD_PER_S_PER_RPM:.0f} rpm and more, beyond its envelope "
+            f"(check [generator] max_speed_rpm, max_torque_nm and engine_to_generator_ratio)")
     return Table1D.resample(p, t, 0.0, float(p[-1]), 401)
 
 
@@ -389,53 +361,94 @@ def _bilinear_np1(table: Table1D, x):
     return np.asarray(table(np.asarray(x, np.float32)), float)
 
 
-def _machine(c: dict, speed_scale: float, torque_scale: float, eff_rows, eff_cols,
-             eff_vals, env_speed, env_torque, signed: bool) -> ElectricMachine:
+# --------------------------------------------------------------------------- machine maps
+
+
+def _read_machine_maps(c: dict, read, generating_only: bool):
+    """The validated efficiency grid (speed [rpm] x torque [N m]) and torque envelope of a
+    machine; ``generating_only`` keeps speed >= 0 and torque > 0 (the generator's quadrant)."""
+    m = read(c["efficiency_map_csv"])
+    speed, torque, eff = m.columns("speed_rpm", "torque_nm", "eff_with_inverter")
+    m.check("eff_with_inverter", eff, (eff > 0) & (eff <= 1), "in (0, 1]")
+    keep = (speed >= 0) & (torque > 0) if generating_only else np.ones(speed.size, bool)
+    grid = rectilinear_grid(m, "speed_rpm", "torque_nm", speed[keep], torque[keep], eff[keep],
+                            rows=np.flatnonzero(keep))
+    env = read(c["max_torque_csv"])
+    env_speed, env_torque = env.columns("speed_rpm", "max_torque_nm")
+    ekeep = env_speed >= 0 if generating_only else np.ones(env_speed.size, bool)
+    env.at_least(2, "rows with speed_rpm >= 0" if generating_only else "data rows", int(ekeep.sum()))
+    env.increasing("speed_rpm", env_speed[ekeep], rows=np.flatnonzero(ekeep))
+    env.check("max_torque_nm", env_torque, env_torque >= 0, ">= 0")
+    if not np.any(env_torque[ekeep] * env_speed[ekeep] > 0):
+        raise InputError(f"{env.source}: the torque envelope has no point with speed_rpm > 0 and "
+                         "max_torque_nm > 0")
+    return grid, env_speed, env_torque, ekeep
+
+
+def _machine(c: dict, speed_scale: float, torque_scale: float, grid, env_speed, env_torque,
+             signed: bool) -> ElectricMachine:
     w = RAD_PER_S_PER_RPM
-    xs, ys, z = _grid(eff_rows, eff_cols, eff_vals)
+    xs, ys, z = grid
     t_lo = -c["max_torque_nm"] if signed else 0.0
     n_t = 131 if signed else 56
     eff = Table2D.resample(xs * speed_scale * w, ys * torque_scale, z,
                            (0.0, c["max_speed_rpm"] * w), (t_lo, c["max_torque_nm"]), (161, n_t))
+    # The source values are validated in (0, 1]; the clip bounds the edge values held outside the
+    # source grid.
     eff = Table2D(eff.x0, eff.dx, eff.y0, eff.dy, jnp.clip(eff.values, 0.5, 0.99))
     env = Table1D.resample(env_speed * speed_scale * w, np.minimum(env_torque * torque_scale,
                            c["max_torque_nm"]), 0.0, c["max_speed_rpm"] * w, 321)
     return ElectricMachine(c["max_speed_rpm"] * w, c["max_torque_nm"], eff, env)
 
 
-def _build_motor(c: dict, read_csv) -> ElectricMachine:
-    m = read_csv(c["efficiency_map_csv"])
-    env = read_csv(c["max_torque_csv"])
-    torque_scale = c["max_torque_nm"] / env["max_torque_nm"].max()
-    src_power = np.max(env["max_torque_nm"] * env["speed_rpm"] * RAD_PER_S_PER_RPM)
+def _build_motor(c: dict, read) -> ElectricMachine:
+    grid, env_speed, env_torque, _ = _read_machine_maps(c, read, generating_only=False)
+    torque_scale = c["max_torque_nm"] / env_torque.max()
+    src_power = np.max(env_torque * env_speed * RAD_PER_S_PER_RPM)
     # Scale speed so that the scaled constant-power region gives the rated power.
     speed_scale = c["max_power_w"] / (src_power * torque_scale)
-    return _machine(c, speed_scale, torque_scale, m["speed_rpm"], m["torque_nm"],
-                    m["eff_with_inverter"], env["speed_rpm"], env["max_torque_nm"], signed=True)
+    return _machine(c, speed_scale, torque_scale, grid, env_speed, env_torque, signed=True)
 
 
-def _build_generator(c: dict, read_csv) -> ElectricMachine:
-    m = read_csv(c["efficiency_map_csv"])
-    env = read_csv(c["max_torque_csv"])
-    keep = (m["speed_rpm"] >= 0) & (m["torque_nm"] > 0)  # positive torque = generating
-    ekeep = env["speed_rpm"] >= 0
-    speed_scale = c["max_speed_rpm"] / env["speed_rpm"].max()
-    torque_scale = c["max_torque_nm"] / env["max_torque_nm"].max()
-    return _machine(c, speed_scale, torque_scale, m["speed_rpm"][keep],
-                    m["torque_nm"][keep], m["eff_with_inverter"][keep], env["speed_rpm"][ekeep],
-                    env["max_torque_nm"][ekeep], signed=False)
+def _build_generator(c: dict, read) -> ElectricMachine:
+    grid, env_speed, env_torque, ekeep = _read_machine_maps(c, read, generating_only=True)
+    speed_scale = c["max_speed_rpm"] / env_speed.max()
+    torque_scale = c["max_torque_nm"] / env_torque.max()
+    return _machine(c, speed_scale, torque_scale, grid, env_speed[ekeep], env_torque[ekeep],
+                    signed=False)
 
 
-def _build_battery(c: dict, read_csv) -> Battery:
-    ocv = read_csv(c["ocv_csv"])
-    r = read_csv(c["resistance_csv"])
-    n = int(round(c["cells_in_series"]))
-    temps = np.unique(r["temp_k"])
-    t = temps[np.argmin(np.abs(temps - c["resistance_temperature_k"]))]
-    sel = r["temp_k"] == t
-    soc_r = r["soc"][sel]
-    r_dis = r["r_discharge_ohm"][sel]
-    r_chg = r["r_charge_ohm"][sel]
+# --------------------------------------------------------------------------- battery
+
+
+def _read_battery_curves(c: dict, read):
+    """Validated cell OCV [V] by SOC and the cell resistances [ohm] by SOC at the temperature of
+    the table nearest to ``resistance_temperature_k``."""
+    ocv = read(c["ocv_csv"])
+    soc, ocv_v = ocv.columns("soc", "ocv_v")
+    ocv.at_least(2)
+    ocv.check("soc", soc, (soc >= 0) & (soc <= 1), "in [0, 1]")
+    ocv.increasing("soc", soc)
+    ocv.check("ocv_v", ocv_v, ocv_v > 0, "> 0")
+    ocv.increasing("ocv_v", ocv_v)
+    r = read(c["resistance_csv"])
+    r_soc, temp, r_chg, r_dis = r.columns("soc", "temp_k", "r_charge_ohm", "r_discharge_ohm")
+    r.at_least(2)
+    r.check("soc", r_soc, (r_soc >= 0) & (r_soc <= 1), "in [0, 1]")
+    r.check("temp_k", temp, temp > 0, "> 0")
+    r.check("r_charge_ohm", r_chg, r_chg > 0, "> 0")
+    r.check("r_discharge_ohm", r_dis, r_dis > 0, "> 0")
+    temps = np.unique(temp)
+    sel = temp == temps[np.argmin(np.abs(temps - c["resistance_temperature_k"]))]
+    rows = np.flatnonzero(sel)
+    r.at_least(2, f"points at temp_k = {temp[rows[0]]:g}", rows.size)
+    r.increasing("soc", r_soc[sel], rows=rows)
+    return soc, ocv_v, r_soc[sel], r_dis[sel], r_chg[sel]
+
+
+def _build_battery(c: dict, read) -> Battery:
+    soc, ocv_v, soc_r, r_dis, r_chg = _read_battery_curves(c, read)
+    n = c["cells_in_series"]
     scale = c["resistance_at_half_soc_ohm"] / np.interp(0.5, soc_r, r_dis)
     return Battery(
         capacity_c=c["capacity_ah"] * 3600.0,
@@ -445,7 +458,7 @@ def _build_battery(c: dict, read_csv) -> Battery:
         soc_min=c["soc_min"],
         soc_max=c["soc_max"],
         aux_power_w=c["aux_power_w"],
-        ocv_v=Table1D.resample(ocv["soc"], ocv["ocv_v"] * n, 0.0, 1.0, 201),
+        ocv_v=Table1D.resample(soc, ocv_v * n, 0.0, 1.0, 201),
         r_discharge_ohm=Table1D.resample(soc_r, r_dis * scale, 0.0, 1.0, 101),
         r_charge_ohm=Table1D.resample(soc_r, r_chg * scale, 0.0, 1.0, 101),
     )
