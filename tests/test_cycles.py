@@ -111,12 +111,12 @@ def test_downhill_grade_is_negative(tmp_path, veh):
 
 @pytest.mark.parametrize("header, rows, message", [
     ("time,speed", [(0, 0), (1, 1)], "missing column 'time_s'"),
-    ("time_s,speed", [(0, 0), (1, 1)], "missing column 'speed_kmh'"),
+    ("time_s,speed", [(0, 0), (1, 1)], "needs exactly one speed column of speed_kmh, speed_mph, speed_mps; found none"),
     ("time_s,speed_kmh", [(0, 0), (1, "fast")], "line 3: speed_kmh is not a number"),
     ("time_s,speed_kmh", [(0, 0), (1,)], "line 3: speed_kmh is not a number"),
     ("time_s,speed_kmh", [(0, 0), (1, "nan")], "NaN or infinite"),
     ("time_s,speed_kmh", [(0, 0), (1, "inf")], "NaN or infinite"),
-    ("time_s,speed_kmh,grade_pct", [(0, 0, 0), (1, 1, "nan")], "grade_pct has NaN"),
+    ("time_s,speed_kmh,grade_pct", [(0, 0, 0), (1, 1, "nan")], "line 3: grade_pct is NaN or infinite"),
     ("time_s,speed_kmh", [(0, 0), (1, -3)], "negative speed -3 km/h at t = 1"),
     ("time_s,speed_kmh", [(0, 0), (1, 1), (3, 1)], "uniform step"),
     ("time_s,speed_kmh", [(0, 0), (1, 1), (1, 2)], "strictly increasing"),

@@ -1,9 +1,21 @@
-"""Drive cycles: built-in speed traces and user CSV files, validated."""
+"""Drive cycles: built-in speed traces and user files (CSV, FASTSim CSV, MATLAB/ADVISOR .mat),
+validated.
+
+Accepted files (a uniform time step, speeds at most :data:`MAX_SPEED_KMH`):
+
+* CSV ``time_s`` and exactly one of ``speed_kmh`` / ``speed_mph`` / ``speed_mps``, optionally
+  ``grade_pct`` [%];
+* FASTSim cycle CSV ``cycSecs,cycMps[,cycGrade]`` (grade as a fraction, rise over run; other
+  FASTSim columns such as ``cycRoadType`` are ignored);
+* MATLAB ``.mat`` (read with :func:`scipy.io.loadmat`): ADVISOR's ``cyc_mph`` (or ``cyc_kph``)
+  two-column matrix [time s, speed], or vectors named like the CSV columns (``time_s`` with
+  ``speed_kmh`` ...), or ``t`` [s] with ``v`` [m/s].
+"""
 
 from __future__ import annotations
 
-import csv
 import io
+import os
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -11,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .maps import CsvTable, did_you_mean, read_bytes, read_text
 from .units import KMH_PER_MPS
 
 _BUILTIN = {
@@ -22,13 +35,29 @@ _BUILTIN = {
 }
 BUILTIN_CYCLES = tuple(_BUILTIN)
 
+MAX_SPEED_KMH = 250.0
+"""Highest plausible cycle speed [km/h]; a faster sample is an input error (a unit mix-up)."""
+MPS_PER_MPH = 0.44704
+"""m/s in one mile per hour (exact)."""
+
+_SPEED_UNITS = {  # speed column or variable -> (unit, speed in that unit per m/s)
+    "speed_kmh": ("km/h", KMH_PER_MPS), "speed_mph": ("mph", 1.0 / MPS_PER_MPH),
+    "speed_mps": ("m/s", 1.0), "cycMps": ("m/s", 1.0), "v": ("m/s", 1.0),
+    "cyc_kph": ("km/h", KMH_PER_MPS), "cyc_mph": ("mph", 1.0 / MPS_PER_MPH),
+}
+_CSV_SPEEDS = ("speed_kmh", "speed_mph", "speed_mps")
+_GRADE_PER_FRACTION = {"grade_pct": 100.0, "cycGrade": 1.0}  # grade column -> unit per rise/run
+_KNOWN_CSV_COLUMNS = ("time_s", *_CSV_SPEEDS, "grade_pct", "cycSecs", "cycMps", "cycGrade",
+                      "cycRoadType")
+
 
 @dataclass(frozen=True)
 class DriveCycle:
     """A speed trace at a uniform time step.
 
     Attributes: ``name``; ``time_s``, ``speed_mps`` [m/s], ``grade_rad`` [rad] (arrays of equal
-    length); ``repeat`` (how many copies of the base trace); ``description``.
+    length); ``repeat`` (how many copies of the base trace); ``description``; ``source`` (where
+    the trace came from: ``"builtin:wltc"``, or the file path as given).
     """
 
     name: str
@@ -37,6 +66,7 @@ class DriveCycle:
     grade_rad: np.ndarray
     repeat: int = 1
     description: str = ""
+    source: str = ""
 
     @property
     def dt_s(self) -> float:
@@ -66,53 +96,52 @@ class DriveCycle:
         return self.name if self.repeat == 1 else f"{self.repeat}x{self.name}"
 
 
-def _parse_csv(text: str, source: str):
-    rows = list(csv.reader(io.StringIO(text)))
-    rows = [r for r in rows if r and any(c.strip() for c in r)]
-    if not rows:
-        raise InputError(f"{source}: empty file")
-    header = [h.strip() for h in rows[0]]
-    for col in ("time_s", "speed_kmh"):
-        if col not in header:
-            raise InputError(
-                f"{source}: missing column '{col}' (header must be time_s,speed_kmh[,grade_pct])")
-    idx = {h: i for i, h in enumerate(header)}
-    cols = ["time_s", "speed_kmh"] + (["grade_pct"] if "grade_pct" in idx else [])
-    data = np.empty((len(rows) - 1, len(cols)))
-    for r, row in enumerate(rows[1:], start=2):
-        for c, name in enumerate(cols):
-            try:
-                data[r - 2, c] = float(row[idx[name]])
-            except (ValueError, IndexError):
-                raise InputError(f"{source}: line {r}: {name} is not a number") from None
-    return data, cols
-
-
 def cycle_from_arrays(name: str, time_s, speed_kmh, grade_pct=None, source: str | None = None,
                       description: str = "") -> DriveCycle:
     """Validate a speed trace given in km/h (and grade in %) and build a :class:`DriveCycle`."""
-    source = source or name
+    return _validated(name, time_s, speed_kmh, grade_pct, ("time_s", "speed_kmh", "grade_pct"),
+                      source or name, description)
+
+
+def _validated(name: str, time_s, speed, grade, columns: tuple[str, str, str], source: str,
+               description: str) -> DriveCycle:
+    """Check a trace and convert it to SI. ``columns`` names the time [s], speed and grade inputs
+    (their units follow from the names: see ``_SPEED_UNITS``, ``_GRADE_PER_FRACTION``);
+    ``source`` names the trace in messages and is recorded on the cycle."""
+    t_name, v_name, g_name = columns
+    unit, per_mps = _SPEED_UNITS[v_name]
     t = np.asarray(time_s, float)
-    v = np.asarray(speed_kmh, float)
-    g = np.zeros_like(v) if grade_pct is None else np.asarray(grade_pct, float)
+    v = np.asarray(speed, float)
+    g = np.zeros_like(v) if grade is None else np.asarray(grade, float)
     if t.ndim != 1 or t.shape != v.shape or g.shape != v.shape:
         raise InputError(f"{source}: time, speed and grade must be 1-D of equal length")
     if t.size < 2:
         raise InputError(f"{source}: needs at least 2 samples, got {t.size}")
-    for label, arr in (("time_s", t), ("speed_kmh", v), ("grade_pct", g)):
+    for label, arr in ((t_name, t), (v_name, v), (g_name, g)):
         if not np.all(np.isfinite(arr)):
             raise InputError(f"{source}: {label} has NaN or infinite values")
     dt = np.diff(t)
     if np.any(dt <= 0):
-        raise InputError(f"{source}: time_s must be strictly increasing")
-    if not np.allclose(dt, dt[0], rtol=1e-6, atol=1e-9):
-        raise InputError(f"{source}: time_s must have a uniform step")
+        k = int(np.argmax(dt <= 0)) + 1
+        raise InputError(f"{source}: {t_name} must be strictly increasing "
+                         f"({t[k]:g} s follows {t[k - 1]:g} s)")
+    if not np.allclose(dt, dt[0], rtol=1e-6, atol=1e-9) or not np.all(np.isfinite(t - t[0])):
+        k = int(np.argmax(~np.isclose(dt, dt[0], rtol=1e-6, atol=1e-9)))
+        raise InputError(f"{source}: {t_name} must have a uniform step ({dt[0]:g} s first, "
+                         f"{dt[k]:g} s at t = {t[k]:g} s)")
     if np.any(v < 0):
         k = int(np.argmax(v < 0))
-        raise InputError(f"{source}: negative speed {v[k]:g} km/h at t = {t[k]:g} s")
-    if np.any(np.abs(g) >= 100):
-        raise InputError(f"{source}: grade_pct must be within (-100, 100)")
-    return DriveCycle(name, t - t[0], v / KMH_PER_MPS, np.arctan(g / 100.0), 1, description)
+        raise InputError(f"{source}: negative speed {v[k]:g} {unit} at t = {t[k]:g} s")
+    v_max = MAX_SPEED_KMH / KMH_PER_MPS * per_mps
+    if np.any(v > v_max):
+        k = int(np.argmax(v > v_max))
+        raise InputError(f"{source}: speed {v[k]:g} {unit} at t = {t[k]:g} s is above the plausible "
+                         f"limit of {v_max:g} {unit} ({MAX_SPEED_KMH:g} km/h; check the unit)")
+    per_fraction = _GRADE_PER_FRACTION.get(g_name, 1.0)
+    if np.any(np.abs(g) >= per_fraction):
+        raise InputError(f"{source}: {g_name} must be within (-{per_fraction:g}, {per_fraction:g})")
+    return DriveCycle(name, t - t[0], v / per_mps, np.arctan(g / per_fraction), 1, description,
+                      source)
 
 
 def repeat_cycle(cycle: DriveCycle, repeat: int) -> DriveCycle:
@@ -129,34 +158,109 @@ def repeat_cycle(cycle: DriveCycle, repeat: int) -> DriveCycle:
     vs = np.concatenate([v] + [v[1:]] * (repeat - 1))
     gs = np.concatenate([g] + [g[1:]] * (repeat - 1))
     t = np.arange(vs.size) * cycle.dt_s
-    return DriveCycle(cycle.name, t, vs, gs, cycle.repeat * int(repeat), cycle.description)
+    return DriveCycle(cycle.name, t, vs, gs, cycle.repeat * int(repeat), cycle.description,
+                      cycle.source)
 
 
 def load_cycle(name_or_path: str | Path, repeat: int = 1) -> DriveCycle:
-    """A built-in cycle by name (``wltc``, ``nedc``, ``cltc``, ``udds``, ``hwfet``) or a CSV file.
+    """A built-in cycle by name (``wltc``, ``nedc``, ``cltc``, ``udds``, ``hwfet``) or a file.
 
-    A CSV needs the header ``time_s,speed_kmh[,grade_pct]`` and a uniform time step. Raises
-    :class:`~phev_ems.errors.InputError` naming the problem for any bad input.
+    Files: see the module docstring (CSV, FASTSim CSV, MATLAB/ADVISOR ``.mat``; a uniform time
+    step). Raises :class:`~phev_ems.errors.InputError` naming the problem for any bad input.
     """
+    if isinstance(name_or_path, bool) or not isinstance(name_or_path, (str, os.PathLike)):
+        raise InputError(f"cycle must be a built-in name ({', '.join(BUILTIN_CYCLES)}) or a file "
+                         f"path, got {type(name_or_path).__name__}")
     key = str(name_or_path).strip().lower()
     if key in _BUILTIN:
         fname, desc = _BUILTIN[key]
-        text = (resources.files("phev_ems") / "data" / "cycles" / fname).read_text()
-        source = key
-        name = key
+        text = read_text(resources.files("phev_ems") / "data" / "cycles" / fname, "cycle file")
+        cyc = _from_csv(text, key, desc, f"builtin:{key}")
+        return repeat_cycle(cyc, repeat)
+    p = Path(name_or_path)
+    if not key or (p.suffix.lower() not in (".csv", ".mat") and not p.exists()):
+        raise InputError(
+            f"unknown cycle '{name_or_path}' (built-in: {', '.join(BUILTIN_CYCLES)}; "
+            "or a path to a CSV or .mat file)")
+    source = str(name_or_path)
+    if p.suffix.lower() == ".mat":
+        t, v, g, columns = _read_mat(read_bytes(p, "cycle file"), source)
+        cyc = _validated(p.stem, t, v, g, columns, source, f"MATLAB cycle {p}")
     else:
-        p = Path(name_or_path)
-        if p.suffix.lower() != ".csv" and not p.exists():
-            raise InputError(
-                f"unknown cycle '{name_or_path}' (built-in: {', '.join(BUILTIN_CYCLES)}; "
-                "or a path to a CSV file)")
-        if not p.is_file():
-            raise InputError(f"cycle file not found: {name_or_path}")
-        text = p.read_text(encoding="utf-8-sig")
-        source = str(p)
-        name = p.stem
-        desc = f"user cycle {p}"
-    data, cols = _parse_csv(text, source)
-    grade = data[:, 2] if "grade_pct" in cols else None
-    cyc = cycle_from_arrays(name, data[:, 0], data[:, 1], grade, source=source, description=desc)
+        cyc = _from_csv(read_text(p, "cycle file"), p.stem, f"user cycle {p}", source)
     return repeat_cycle(cyc, repeat)
+
+
+def _from_csv(text: str, name: str, description: str, source: str) -> DriveCycle:
+    table = CsvTable.parse(text, source)
+    columns = _csv_columns(table)
+    _no_misspelt_grade(table)
+    t, v = table.columns(*columns[:2])
+    g = None if columns[2] is None else table.column(columns[2])
+    return _validated(name, t, v, g, columns, source, description)
+
+
+def _csv_columns(table: CsvTable) -> tuple[str, str, str | None]:
+    """(time, speed, grade or None) column names of a cycle CSV, by its header."""
+    header = table.header
+    if "cycSecs" in header or "cycMps" in header:  # FASTSim
+        table.require("cycSecs", "cycMps")
+        return "cycSecs", "cycMps", "cycGrade" if "cycGrade" in header else None
+    table.require("time_s", hint=" (header must be time_s,speed_kmh[,grade_pct]; or speed_mph or "
+                  "speed_mps for the speed; or FASTSim cycSecs,cycMps[,cycGrade])")
+    speeds = [c for c in _CSV_SPEEDS if c in header]
+    if len(speeds) != 1:
+        raise InputError(f"{table.source}: needs exactly one speed column of "
+                         f"{', '.join(_CSV_SPEEDS)}; found {', '.join(speeds) or 'none'} "
+                         f"(header: {', '.join(header)})")
+    return "time_s", speeds[0], "grade_pct" if "grade_pct" in header else None
+
+
+def _no_misspelt_grade(table: CsvTable) -> None:
+    """A column close to a grade column name would otherwise be ignored silently (grade 0)."""
+    for col in table.header:
+        if col not in _KNOWN_CSV_COLUMNS and did_you_mean(col, _GRADE_PER_FRACTION):
+            raise InputError(f"{table.source}: unknown column '{col}'"
+                             f"{did_you_mean(col, _GRADE_PER_FRACTION)}")
+
+
+def _read_mat(data: bytes, source: str):
+    """(time, speed, grade or None, their names) from the bytes of a MATLAB .mat file."""
+    from scipy.io import loadmat
+
+    try:
+        found = {k: v for k, v in loadmat(io.BytesIO(data)).items() if not k.startswith("__")}
+    except Exception as exc:  # loadmat fails in many ways on a file that is not a .mat file
+        raise InputError(f"{source}: not a readable MATLAB .mat file "
+                         f"({type(exc).__name__}: {str(exc)[:100]})") from None
+    for key in ("cyc_mph", "cyc_kph"):  # ADVISOR
+        if key in found:
+            m = _numeric(found, key, source)
+            if m.ndim != 2 or m.shape[1] != 2:
+                raise InputError(f"{source}: {key} must be a two-column matrix [time s, speed], "
+                                 f"got shape {m.shape}")
+            if "cyc_grade" in found and np.any(_numeric(found, "cyc_grade", source)[..., 1:] != 0):
+                raise InputError(f"{source}: cyc_grade (grade by distance) is not supported; "
+                                 "give the grade by time as grade_pct")
+            return m[:, 0], m[:, 1], None, ("time_s", key, None)
+    for t_name, v_names, g_name in (("time_s", _CSV_SPEEDS, "grade_pct"), ("t", ("v",), None)):
+        speeds = [n for n in v_names if n in found]
+        if t_name in found and len(speeds) == 1:
+            names = [t_name, speeds[0]] + ([g_name] if g_name in found else [])
+            vecs = [_numeric(found, n, source) for n in names]
+            for n, a in zip(names, vecs):
+                if a.ndim > 2 or (a.ndim == 2 and min(a.shape) > 1):
+                    raise InputError(f"{source}: {n} must be a vector, got shape {a.shape}")
+            vecs = [a.ravel() for a in vecs] + [None]
+            return vecs[0], vecs[1], vecs[2], (t_name, speeds[0], g_name)
+    raise InputError(
+        f"{source}: no drive cycle found (expected cyc_mph [time s, speed mph], time_s with one of "
+        f"{', '.join(_CSV_SPEEDS)}, or t [s] with v [m/s]); variables found: "
+        f"{', '.join(sorted(found)) or 'none'}")
+
+
+def _numeric(found: dict, name: str, source: str) -> np.ndarray:
+    try:
+        return np.asarray(found[name], float)
+    except (TypeError, ValueError):
+        raise InputError(f"{source}: variable {name} is not a numeric array") from None

@@ -109,16 +109,15 @@ class Table2D:
 # --------------------------------------------------------------------------- text and CSV files
 
 
-def read_text(path, what: str = "file") -> str:
-    """The text of the UTF-8 file ``path`` (a leading byte-order mark is dropped).
+def read_bytes(path, what: str = "file") -> bytes:
+    """The bytes of the file ``path`` (a path or an ``importlib.resources`` traversable).
 
-    ``path`` is a path or an ``importlib.resources`` traversable; ``what`` names it in messages
-    ("cycle file", ...). Any OS error (missing, a directory, no permission), binary data or a
-    non-UTF-8 byte raises one :class:`~phev_ems.errors.InputError` line.
+    ``what`` names it in messages ("cycle file", ...). Any OS error (missing, a directory, no
+    permission, a name the OS rejects) raises one :class:`~phev_ems.errors.InputError` line.
     """
     label = str(path)
     try:
-        data = (path if hasattr(path, "read_bytes") else Path(path)).read_bytes()
+        return (path if hasattr(path, "read_bytes") else Path(path)).read_bytes()
     except FileNotFoundError:
         raise InputError(f"{what} not found: {label}") from None
     except IsADirectoryError:
@@ -126,15 +125,25 @@ def read_text(path, what: str = "file") -> str:
     except PermissionError:
         raise InputError(f"{label}: cannot read the {what}: permission denied") from None
     except (OSError, ValueError) as exc:
-        raise InputError(f"{label}: cannot read the {what}: {getattr(exc, 'strerror', None) or exc}") from None
+        reason = getattr(exc, "strerror", None) or exc
+        raise InputError(f"{label}: cannot read the {what}: {reason}") from None
+
+
+def read_text(path, what: str = "file") -> str:
+    """The text of the UTF-8 file ``path`` (a leading byte-order mark is dropped).
+
+    Raises one :class:`~phev_ems.errors.InputError` line for any OS error (:func:`read_bytes`),
+    binary data (a NUL byte) or bytes that are not UTF-8 (e.g. a Latin-1 export).
+    """
+    data = read_bytes(path, what)
     if b"\0" in data:
         line = data[:data.index(b"\0")].count(b"\n") + 1
-        raise InputError(f"{label}: line {line}: binary data (NUL byte), expected a text file")
+        raise InputError(f"{path}: line {line}: binary data (NUL byte), expected a text file")
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         line = data[:exc.start].count(b"\n") + 1
-        raise InputError(f"{label}: line {line}: byte 0x{data[exc.start]:02x} is not UTF-8 text "
+        raise InputError(f"{path}: line {line}: byte 0x{data[exc.start]:02x} is not UTF-8 text "
                          "(save the file as UTF-8)") from None
 
 
@@ -185,9 +194,10 @@ class CsvTable:
         """Raise naming the first of ``names`` that is not a column (with a did-you-mean)."""
         for name in names:
             if name not in self.header:
-                raise InputError(
-                    f"{self.source}: missing column '{name}'{did_you_mean(name, self.header)}"
-                    f" (found: {', '.join(self.header)}){hint}")
+                close = difflib.get_close_matches(name, self.header, n=1)
+                rename = f"; rename '{close[0]}' to '{name}'?" if close else ""
+                raise InputError(f"{self.source}: missing column '{name}' (the header has "
+                                 f"{', '.join(self.header)}{rename}){hint}")
 
     def column(self, name: str) -> np.ndarray:
         """The column ``name`` as finite floats; a bad cell raises naming its line."""
