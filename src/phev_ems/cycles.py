@@ -212,7 +212,7 @@ def _csv_columns(table: CsvTable) -> tuple[str, str, str | None]:
     if len(speeds) != 1:
         raise InputError(f"{table.source}: needs exactly one speed column of "
                          f"{', '.join(_CSV_SPEEDS)}; found {', '.join(speeds) or 'none'} "
-                         f"(header: {', '.join(header)})")
+                         f"(header: {table.header_text})")
     return "time_s", speeds[0], "grade_pct" if "grade_pct" in header else None
 
 

@@ -170,14 +170,18 @@ class CsvTable:
         """Split ``text`` into header and rows; ``source`` names the file in messages."""
         rows, lines = [], []
         reader = csv.reader(io.StringIO(text))
+        start = 1
         try:
             for row in reader:
                 cells = tuple(c.strip() for c in row)
+                if any("\n" in c or "\r" in c for c in cells):
+                    raise csv.Error("a quoted cell runs over several lines (unbalanced quote?)")
                 if any(cells):
                     rows.append(cells)
-                    lines.append(reader.line_num)
+                    lines.append(start)
+                start = reader.line_num + 1
         except csv.Error as exc:
-            raise InputError(f"{source}: line {reader.line_num + 1}: not a CSV row ({exc})") from None
+            raise InputError(f"{source}: line {start}: not a CSV row ({exc})") from None
         if not rows:
             raise InputError(f"{source}: empty file (expected a header row and data rows)")
         header = list(rows[0])
@@ -197,7 +201,13 @@ class CsvTable:
                 close = difflib.get_close_matches(name, self.header, n=1)
                 rename = f"; rename '{close[0]}' to '{name}'?" if close else ""
                 raise InputError(f"{self.source}: missing column '{name}' (the header has "
-                                 f"{', '.join(self.header)}{rename}){hint}")
+                                 f"{self.header_text}{rename}){hint}")
+
+    @property
+    def header_text(self) -> str:
+        """The header's column names, for messages (cut after 200 characters)."""
+        text = ", ".join(self.header)
+        return text if len(text) <= 200 else text[:200] + "..."
 
     def column(self, name: str) -> np.ndarray:
         """The column ``name`` as finite floats; a bad cell raises naming its line."""
@@ -209,12 +219,12 @@ class CsvTable:
             try:
                 out[i] = float(cell)
             except ValueError:
-                what = repr(cell) if cell else "empty cell"
+                what = _short(cell) if cell else "empty cell"
                 raise InputError(f"{self.source}: line {self.lines[i]}: {name} is not a number "
                                  f"({what}, column {k + 1})") from None
             if not np.isfinite(out[i]):
                 raise InputError(f"{self.source}: line {self.lines[i]}: {name} is NaN or infinite "
-                                 f"({cell!r}, column {k + 1})")
+                                 f"({_short(cell)}, column {k + 1})")
         return out
 
     def columns(self, *names: str) -> tuple[np.ndarray, ...]:
@@ -248,6 +258,10 @@ class CsvTable:
         got = len(self.rows) if got is None else got
         if got < n:
             raise InputError(f"{self.source}: too few points: needs at least {n} {what}, got {got}")
+
+
+def _short(cell: str) -> str:
+    return repr(cell if len(cell) <= 30 else cell[:30] + "...")
 
 
 def rectilinear_grid(table: CsvTable, x_name: str, y_name: str, x, y, *zs, rows=None):
