@@ -1,8 +1,10 @@
 """Map data: CSV files read with line-numbered validation, and tables on uniform grids.
 
-Every component map is read from a CSV file (:func:`read_text`, :class:`CsvTable`; any bad byte,
-cell or grid is one :class:`~phev_ems.errors.InputError` naming the file and line), then resampled
-once, at load time, onto a uniform grid so that interpolation inside the jitted step is index
+Every component map is read from a CSV file (:func:`read_text`, :class:`CsvTable`) and checked
+(:func:`engine_source_maps`, :func:`machine_source_maps`, :func:`battery_source_curves`): any bad
+byte, cell, value or grid is one :class:`~phev_ems.errors.InputError` naming the file and line.
+The vehicle loader then scales the maps and resamples them once, at load time, onto uniform grids
+(:class:`Table1D`, :class:`Table2D`) so that interpolation inside the jitted step is index
 arithmetic (no search). Lookups outside the grid are clamped to its edge; the callers check
 operating limits themselves and flag what is outside them.
 """
@@ -241,7 +243,8 @@ class CsvTable:
         bad = np.flatnonzero(~np.asarray(ok, bool))
         if bad.size:
             line = (self.lines if rows is None else self.lines[rows])[bad[0]]
-            raise InputError(f"{self.source}: line {line}: {name} = {values[bad[0]]:g} must be {rule}")
+            raise InputError(
+                f"{self.source}: line {line}: {name} = {values[bad[0]]:g} must be {rule}")
 
     def increasing(self, name: str, values, rows=None) -> None:
         """Raise unless ``values`` (column ``name`` at ``rows``) strictly increase row by row."""
@@ -294,3 +297,89 @@ def rectilinear_grid(table: CsvTable, x_name: str, y_name: str, x, y, *zs, rows=
         grids.append(np.full((xs.size, ys.size), np.nan))
         grids[-1][i, j] = z
     return (xs, ys, *grids)
+
+
+# --------------------------------------------------------------------------- component source maps
+
+
+def engine_source_maps(fuel: CsvTable, wot: CsvTable):
+    """The validated engine source maps, in the source's units.
+
+    ``fuel``: columns ``speed_rpm, torque_nm, efficiency, within_wot`` on a full grid; ``wot``:
+    ``speed_rpm, max_torque_nm``. Returns the speed [rpm] and torque [N m] axes, the efficiency
+    grid with the part above wide-open throttle held at the last value within it, the within-WOT
+    grid (0/1), and the WOT curve's speeds [rpm] and torques [N m].
+    """
+    speed, torque, eff, within = fuel.columns("speed_rpm", "torque_nm", "efficiency", "within_wot")
+    fuel.check("speed_rpm", speed, speed > 0, "> 0")
+    fuel.check("torque_nm", torque, torque > 0, "> 0 (0 N m is added as engine off)")
+    fuel.check("efficiency", eff, (eff > 0) & (eff <= 1), "in (0, 1]")
+    fuel.check("within_wot", within, (within == 0) | (within == 1), "0 or 1")
+    src_speed, src_torque, eff, within = rectilinear_grid(fuel, "speed_rpm", "torque_nm", speed,
+                                                          torque, eff, within)
+    # The source fills the grid above wide-open throttle by repeating values: hold instead the last
+    # efficiency within WOT along each speed row.
+    for i in range(eff.shape[0]):
+        ok = np.flatnonzero(within[i] > 0.5)
+        if ok.size == 0:
+            raise InputError(f"{fuel.source}: no point within WOT (within_wot = 1) at speed_rpm = "
+                             f"{src_speed[i]:g}")
+        eff[i, ok[-1] + 1:] = eff[i, ok[-1]]
+    wot_speed, wot_torque = wot.columns("speed_rpm", "max_torque_nm")
+    wot.at_least(2)
+    wot.check("speed_rpm", wot_speed, wot_speed > 0, "> 0")
+    wot.increasing("speed_rpm", wot_speed)
+    wot.check("max_torque_nm", wot_torque, wot_torque > 0, "> 0")
+    return src_speed, src_torque, eff, within, wot_speed, wot_torque
+
+
+def machine_source_maps(m: CsvTable, env: CsvTable, generating_only: bool):
+    """The validated efficiency map and torque envelope of an electric machine, source units.
+
+    ``m``: columns ``speed_rpm, torque_nm, eff_with_inverter`` on a full grid; ``env``:
+    ``speed_rpm, max_torque_nm``. ``generating_only`` keeps speed >= 0 and torque > 0 (the
+    generator's quadrant). Returns the grid (speed [rpm] axis, torque [N m] axis, efficiency
+    [-]), the envelope speeds [rpm] and torques [N m], and the mask of envelope rows kept.
+    """
+    speed, torque, eff = m.columns("speed_rpm", "torque_nm", "eff_with_inverter")
+    m.check("eff_with_inverter", eff, (eff > 0) & (eff <= 1), "in (0, 1]")
+    keep = (speed >= 0) & (torque > 0) if generating_only else np.ones(speed.size, bool)
+    grid = rectilinear_grid(m, "speed_rpm", "torque_nm", speed[keep], torque[keep], eff[keep],
+                            rows=np.flatnonzero(keep))
+    env_speed, env_torque = env.columns("speed_rpm", "max_torque_nm")
+    ekeep = env_speed >= 0 if generating_only else np.ones(env_speed.size, bool)
+    env.at_least(2, "rows with speed_rpm >= 0" if generating_only else "data rows",
+                 int(ekeep.sum()))
+    env.increasing("speed_rpm", env_speed[ekeep], rows=np.flatnonzero(ekeep))
+    env.check("max_torque_nm", env_torque, env_torque >= 0, ">= 0")
+    if not np.any(env_torque[ekeep] * env_speed[ekeep] > 0):
+        raise InputError(f"{env.source}: the torque envelope has no point with speed_rpm > 0 and "
+                         "max_torque_nm > 0")
+    return grid, env_speed, env_torque, ekeep
+
+
+def battery_source_curves(ocv: CsvTable, r: CsvTable, temperature_k: float):
+    """The validated cell curves: ``ocv`` (columns ``soc, ocv_v``) and, from ``r`` (``soc,
+    temp_k, r_charge_ohm, r_discharge_ohm``), the rows at the table temperature nearest to
+    ``temperature_k`` [K].
+
+    Returns SOC [-], OCV [V], and SOC [-], discharge and charge resistance [ohm].
+    """
+    soc, ocv_v = ocv.columns("soc", "ocv_v")
+    ocv.at_least(2)
+    ocv.check("soc", soc, (soc >= 0) & (soc <= 1), "in [0, 1]")
+    ocv.increasing("soc", soc)
+    ocv.check("ocv_v", ocv_v, ocv_v > 0, "> 0")
+    ocv.increasing("ocv_v", ocv_v)
+    r_soc, temp, r_chg, r_dis = r.columns("soc", "temp_k", "r_charge_ohm", "r_discharge_ohm")
+    r.at_least(2)
+    r.check("soc", r_soc, (r_soc >= 0) & (r_soc <= 1), "in [0, 1]")
+    r.check("temp_k", temp, temp > 0, "> 0")
+    r.check("r_charge_ohm", r_chg, r_chg > 0, "> 0")
+    r.check("r_discharge_ohm", r_dis, r_dis > 0, "> 0")
+    temps = np.unique(temp)
+    sel = temp == temps[np.argmin(np.abs(temps - temperature_k))]
+    rows = np.flatnonzero(sel)
+    r.at_least(2, f"points at temp_k = {temp[rows[0]]:g}", rows.size)
+    r.increasing("soc", r_soc[sel], rows=rows)
+    return soc, ocv_v, r_soc[sel], r_dis[sel], r_chg[sel]

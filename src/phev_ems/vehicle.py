@@ -8,6 +8,7 @@ jitted functions as an ordinary argument.
 
 from __future__ import annotations
 
+import os
 import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -18,16 +19,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import InputError
-from .maps import CsvTable, Table1D, Table2D, read_text, rectilinear_grid
+from .maps import (CsvTable, Table1D, Table2D, battery_source_curves, engine_source_maps,
+                   machine_source_maps, read_text)
 from .units import RAD_PER_S_PER_RPM, STANDARD_GRAVITY_M_PER_S2
 from .vehicle_schema import validate
 
 _DATA = resources.files("phev_ems") / "data"
 BUILTIN_VEHICLE = "byd_dmi"
-
-
-def _static():
-    return field(metadata=dict(static=True))
 
 
 @jax.tree_util.register_dataclass
@@ -165,7 +163,7 @@ def load_vehicle(path: str | Path | None = None) -> Vehicle:
     """
     if path is None:
         source, base, label = _DATA / "vehicles" / f"{BUILTIN_VEHICLE}.toml", None, BUILTIN_VEHICLE
-    elif isinstance(path, (str, Path)):
+    elif isinstance(path, (str, os.PathLike)):
         source, base, label = Path(path), Path(path).parent, str(path)
     else:
         raise InputError(f"vehicle must be a TOML file path, got {type(path).__name__}")
@@ -200,18 +198,21 @@ def _map_reader(base: Path | None, label: str):
 
     def read(name: str) -> CsvTable:
         local = None if base is None else base / name
-        try:
-            if local is not None and local.exists():
-                return CsvTable.parse(read_text(local, "map file"), str(local))
-            packaged = _DATA / name
-            if packaged.is_file():
-                return CsvTable.parse(read_text(packaged, "map file"), name)
-        except (OSError, ValueError) as exc:  # a name the OS cannot stat (too long, ...)
-            if isinstance(exc, InputError):
-                raise
+        if local is not None and _exists(local):
+            return CsvTable.parse(read_text(local, "map file"), str(local))
+        packaged = _DATA / name
+        if _exists(packaged) and packaged.is_file():
+            return CsvTable.parse(read_text(packaged, "map file"), name)
         raise InputError(f"{label}: map file not found: {name}")
 
     return read
+
+
+def _exists(path) -> bool:
+    try:
+        return path.exists()
+    except (OSError, ValueError):  # a name the OS cannot even look up (too long, ...)
+        return False
 
 
 def _check_finite(vehicle: Vehicle, label: str) -> None:
@@ -224,36 +225,9 @@ def _check_finite(vehicle: Vehicle, label: str) -> None:
 # --------------------------------------------------------------------------- engine maps
 
 
-def _read_engine_maps(c: dict, read):
-    """The validated source maps: efficiency grid (speed [rpm] x torque [N m]) with the part
-    above wide-open throttle held, and the WOT curve (speed [rpm], torque [N m])."""
-    fuel = read(c["fuel_map_csv"])
-    speed, torque, eff, within = fuel.columns("speed_rpm", "torque_nm", "efficiency", "within_wot")
-    fuel.check("speed_rpm", speed, speed > 0, "> 0")
-    fuel.check("torque_nm", torque, torque > 0, "> 0 (0 N m is added as engine off)")
-    fuel.check("efficiency", eff, (eff > 0) & (eff <= 1), "in (0, 1]")
-    fuel.check("within_wot", within, (within == 0) | (within == 1), "0 or 1")
-    src_speed, src_torque, eff, within = rectilinear_grid(fuel, "speed_rpm", "torque_nm", speed,
-                                                          torque, eff, within)
-    # The source fills the grid above wide-open throttle by repeating values: hold instead the last
-    # efficiency within WOT along each speed row.
-    for i in range(eff.shape[0]):
-        ok = np.flatnonzero(within[i] > 0.5)
-        if ok.size == 0:
-            raise InputError(f"{fuel.source}: no point within WOT (within_wot = 1) at speed_rpm = "
-                             f"{src_speed[i]:g}")
-        eff[i, ok[-1] + 1:] = eff[i, ok[-1]]
-    wot = read(c["wot_csv"])
-    wot_speed, wot_torque = wot.columns("speed_rpm", "max_torque_nm")
-    wot.at_least(2)
-    wot.check("speed_rpm", wot_speed, wot_speed > 0, "> 0")
-    wot.increasing("speed_rpm", wot_speed)
-    wot.check("max_torque_nm", wot_torque, wot_torque > 0, "> 0")
-    return src_speed, src_torque, eff, within, wot_speed, wot_torque, fuel.source
-
-
 def _build_engine(c: dict, read) -> Engine:
-    src_speed, src_torque, eff, within, wot_rpm, wot_nm, source = _read_engine_maps(c, read)
+    fuel, wot = read(c["fuel_map_csv"]), read(c["wot_csv"])
+    src_speed, src_torque, eff, within, wot_rpm, wot_nm = engine_source_maps(fuel, wot)
     speed_scale = c["max_speed_rpm"] / src_speed.max()
     torque_scale = c["max_torque_nm"] / wot_nm.max()
     eff_scale = c["target_peak_efficiency"] / eff[within > 0.5].max()
@@ -278,7 +252,7 @@ def _build_engine(c: dict, read) -> Engine:
     wot_speed = np.concatenate([[0.0], wot_rpm * speed_scale]) * w
     wot_torque = np.concatenate([[wot_nm[0]], wot_nm]) * torque_scale
     wot_t = Table1D.resample(wot_speed, wot_torque, 0.0, c["max_speed_rpm"] * w, 241)
-    line = _optimal_line(c, eff_t, wot_t, float(speed_rpm.min() * w), source)
+    line = _optimal_line(c, eff_t, wot_t, float(speed_rpm.min() * w), fuel.source)
     return Engine(
         max_speed_rad_per_s=c["max_speed_rpm"] * w,
         max_torque_nm=c["max_torque_nm"],
@@ -328,7 +302,8 @@ def _optimal_line(c: dict, eff_t: Table2D, wot_t: Table1D, min_speed_rad_per_s: 
     k_best = np.argmax(np.where(eta > 0, eta, -1.0))
     return dict(
         ool_speed_rad_per_s=ool_speed,
-        ool_torque_by_power_nm=Table1D.resample(ool_power, ool_torque, 0.0, float(ool_power[-1]), 401),
+        ool_torque_by_power_nm=Table1D.resample(ool_power, ool_torque, 0.0, float(ool_power[-1]),
+                                                401),
         best_efficiency_torque_nm=float(T.flat[k_best]),
         best_efficiency_speed_rad_per_s=float(S.flat[k_best]),
     )
@@ -364,27 +339,6 @@ def _bilinear_np1(table: Table1D, x):
 # --------------------------------------------------------------------------- machine maps
 
 
-def _read_machine_maps(c: dict, read, generating_only: bool):
-    """The validated efficiency grid (speed [rpm] x torque [N m]) and torque envelope of a
-    machine; ``generating_only`` keeps speed >= 0 and torque > 0 (the generator's quadrant)."""
-    m = read(c["efficiency_map_csv"])
-    speed, torque, eff = m.columns("speed_rpm", "torque_nm", "eff_with_inverter")
-    m.check("eff_with_inverter", eff, (eff > 0) & (eff <= 1), "in (0, 1]")
-    keep = (speed >= 0) & (torque > 0) if generating_only else np.ones(speed.size, bool)
-    grid = rectilinear_grid(m, "speed_rpm", "torque_nm", speed[keep], torque[keep], eff[keep],
-                            rows=np.flatnonzero(keep))
-    env = read(c["max_torque_csv"])
-    env_speed, env_torque = env.columns("speed_rpm", "max_torque_nm")
-    ekeep = env_speed >= 0 if generating_only else np.ones(env_speed.size, bool)
-    env.at_least(2, "rows with speed_rpm >= 0" if generating_only else "data rows", int(ekeep.sum()))
-    env.increasing("speed_rpm", env_speed[ekeep], rows=np.flatnonzero(ekeep))
-    env.check("max_torque_nm", env_torque, env_torque >= 0, ">= 0")
-    if not np.any(env_torque[ekeep] * env_speed[ekeep] > 0):
-        raise InputError(f"{env.source}: the torque envelope has no point with speed_rpm > 0 and "
-                         "max_torque_nm > 0")
-    return grid, env_speed, env_torque, ekeep
-
-
 def _machine(c: dict, speed_scale: float, torque_scale: float, grid, env_speed, env_torque,
              signed: bool) -> ElectricMachine:
     w = RAD_PER_S_PER_RPM
@@ -402,7 +356,8 @@ def _machine(c: dict, speed_scale: float, torque_scale: float, grid, env_speed, 
 
 
 def _build_motor(c: dict, read) -> ElectricMachine:
-    grid, env_speed, env_torque, _ = _read_machine_maps(c, read, generating_only=False)
+    grid, env_speed, env_torque, _ = machine_source_maps(
+        read(c["efficiency_map_csv"]), read(c["max_torque_csv"]), generating_only=False)
     torque_scale = c["max_torque_nm"] / env_torque.max()
     src_power = np.max(env_torque * env_speed * RAD_PER_S_PER_RPM)
     # Scale speed so that the scaled constant-power region gives the rated power.
@@ -411,7 +366,8 @@ def _build_motor(c: dict, read) -> ElectricMachine:
 
 
 def _build_generator(c: dict, read) -> ElectricMachine:
-    grid, env_speed, env_torque, ekeep = _read_machine_maps(c, read, generating_only=True)
+    grid, env_speed, env_torque, ekeep = machine_source_maps(
+        read(c["efficiency_map_csv"]), read(c["max_torque_csv"]), generating_only=True)
     speed_scale = c["max_speed_rpm"] / env_speed.max()
     torque_scale = c["max_torque_nm"] / env_torque.max()
     return _machine(c, speed_scale, torque_scale, grid, env_speed[ekeep], env_torque[ekeep],
@@ -421,33 +377,9 @@ def _build_generator(c: dict, read) -> ElectricMachine:
 # --------------------------------------------------------------------------- battery
 
 
-def _read_battery_curves(c: dict, read):
-    """Validated cell OCV [V] by SOC and the cell resistances [ohm] by SOC at the temperature of
-    the table nearest to ``resistance_temperature_k``."""
-    ocv = read(c["ocv_csv"])
-    soc, ocv_v = ocv.columns("soc", "ocv_v")
-    ocv.at_least(2)
-    ocv.check("soc", soc, (soc >= 0) & (soc <= 1), "in [0, 1]")
-    ocv.increasing("soc", soc)
-    ocv.check("ocv_v", ocv_v, ocv_v > 0, "> 0")
-    ocv.increasing("ocv_v", ocv_v)
-    r = read(c["resistance_csv"])
-    r_soc, temp, r_chg, r_dis = r.columns("soc", "temp_k", "r_charge_ohm", "r_discharge_ohm")
-    r.at_least(2)
-    r.check("soc", r_soc, (r_soc >= 0) & (r_soc <= 1), "in [0, 1]")
-    r.check("temp_k", temp, temp > 0, "> 0")
-    r.check("r_charge_ohm", r_chg, r_chg > 0, "> 0")
-    r.check("r_discharge_ohm", r_dis, r_dis > 0, "> 0")
-    temps = np.unique(temp)
-    sel = temp == temps[np.argmin(np.abs(temps - c["resistance_temperature_k"]))]
-    rows = np.flatnonzero(sel)
-    r.at_least(2, f"points at temp_k = {temp[rows[0]]:g}", rows.size)
-    r.increasing("soc", r_soc[sel], rows=rows)
-    return soc, ocv_v, r_soc[sel], r_dis[sel], r_chg[sel]
-
-
 def _build_battery(c: dict, read) -> Battery:
-    soc, ocv_v, soc_r, r_dis, r_chg = _read_battery_curves(c, read)
+    soc, ocv_v, soc_r, r_dis, r_chg = battery_source_curves(
+        read(c["ocv_csv"]), read(c["resistance_csv"]), c["resistance_temperature_k"])
     n = c["cells_in_series"]
     scale = c["resistance_at_half_soc_ohm"] / np.interp(0.5, soc_r, r_dis)
     return Battery(

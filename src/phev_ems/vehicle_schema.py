@@ -42,13 +42,13 @@ class Num:
 
     def parse(self, value, where: str):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise InputError(f"{where} must be a finite number, got {value!r}"[:300])
+            raise InputError(f"{where} must be a finite number, got {_show(value)}")
         try:
             x = float(value)
         except OverflowError:
             x = math.inf
         if not math.isfinite(x):
-            raise InputError(f"{where} must be a finite number, got {value!r}"[:300])
+            raise InputError(f"{where} must be a finite number, got {_show(value)}")
         ok = ((self.gt is None or x > self.gt) and (self.ge is None or x >= self.ge)
               and (self.lt is None or x < self.lt) and (self.le is None or x <= self.le)
               and (not self.integer or x.is_integer()))
@@ -65,8 +65,14 @@ class File:
 
     def parse(self, value, where: str) -> str:
         if not isinstance(value, str) or not value.strip():
-            raise InputError(f"{where} must be a file name (a non-empty string), got {value!r}"[:300])
+            raise InputError(f"{where} must be a file name (a non-empty string), "
+                             f"got {_show(value)}")
         return value
+
+
+def _show(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:40] + "..."
 
 
 EFFICIENCY = Num(gt=0, le=1)
@@ -132,7 +138,7 @@ def validate(raw: dict, label: str) -> tuple[dict[str, dict], str | None]:
         raise InputError(f"{label}: unknown key '{key}'{did_you_mean(key, TOP_LEVEL_KEYS)}")
     name = raw.get("name")
     if name is not None and (not isinstance(name, str) or not name.strip()):
-        raise InputError(f"{label}: name must be a non-empty string, got {name!r}"[:300])
+        raise InputError(f"{label}: name must be a non-empty string, got {_show(name)}")
     cfg = {sec: _section(raw, sec, keys, label) for sec, keys in SCHEMA.items()}
     _cross_checks(cfg, label)
     return cfg, name
@@ -143,7 +149,7 @@ def _section(raw: dict, sec: str, keys: dict, label: str) -> dict:
     if section is None:
         raise InputError(f"{label}: missing section [{sec}]")
     if not isinstance(section, dict):
-        raise InputError(f"{label}: [{sec}] must be a section (a TOML table), got {section!r}"[:300])
+        raise InputError(f"{label}: [{sec}] must be a section (a TOML table), got {_show(section)}")
     for key in section:
         if key not in keys:
             raise InputError(f"{label}: [{sec}] unknown key '{key}'{did_you_mean(key, keys)}")
