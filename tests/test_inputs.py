@@ -195,6 +195,8 @@ def _swap_ocv(lines):
     (OCV, lambda lines: "\n".join(lines).encode("latin-1") + "é".encode("latin-1"),
      ["line 202: byte 0xe9 is not UTF-8 text"]),
     (OCV, lambda lines: b"\x00\x01\x02binary", ["binary data (NUL byte)"]),
+    (FUEL, lambda lines: [lines[0]] + [ln.replace(",0.1388,", ",1e-300,") for ln in lines[1:]],
+     ["give non-finite values in engine.fuel_rate_g_per_s.values"]),
     (OCV, lambda lines: lines[:5] + ['0.1,"2.9'] + lines[6:], ["line 6: not a CSV row", "unbalanced quote"]),
 ])
 def test_bad_map_csv(tmp_path, rel, edit, fragments):
@@ -263,6 +265,10 @@ def test_bad_cycle_arguments_and_files(tmp_path):
     p.write_bytes(b"")
     one_line_error(lambda: load_cycle(p), "empty file")
     one_line_error(lambda: load_cycle(tmp_path / "gone.mat"), "cycle file not found")
+    one_line_error(lambda: load_cycle("x" * 5000), "unknown cycle")
+    one_line_error(lambda: load_cycle("x" * 5000 + ".csv"), "File name too long")
+    one_line_error(lambda: load_cycle(write_csv(p, "time_s,speed_kmh", [(-1e308, 0), (1e308, 0)])),
+                   "time_s spans more than a float can hold")
 
 
 def test_bad_mat_files(tmp_path):

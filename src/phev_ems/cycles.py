@@ -120,12 +120,15 @@ def _validated(name: str, time_s, speed, grade, columns: tuple[str, str, str], s
     for label, arr in ((t_name, t), (v_name, v), (g_name, g)):
         if not np.all(np.isfinite(arr)):
             raise InputError(f"{source}: {label} has NaN or infinite values")
-    dt = np.diff(t)
+    with np.errstate(over="ignore", invalid="ignore"):
+        dt, span = np.diff(t), t - t[0]
     if np.any(dt <= 0):
         k = int(np.argmax(dt <= 0)) + 1
         raise InputError(f"{source}: {t_name} must be strictly increasing "
                          f"({t[k]:g} s follows {t[k - 1]:g} s)")
-    if not np.allclose(dt, dt[0], rtol=1e-6, atol=1e-9) or not np.all(np.isfinite(t - t[0])):
+    if not np.all(np.isfinite(span)):
+        raise InputError(f"{source}: {t_name} spans more than a float can hold")
+    if not np.allclose(dt, dt[0], rtol=1e-6, atol=1e-9):
         k = int(np.argmax(~np.isclose(dt, dt[0], rtol=1e-6, atol=1e-9)))
         raise InputError(f"{source}: {t_name} must have a uniform step ({dt[0]:g} s first, "
                          f"{dt[k]:g} s at t = {t[k]:g} s)")
@@ -141,8 +144,7 @@ def _validated(name: str, time_s, speed, grade, columns: tuple[str, str, str], s
     per_fraction = _GRADE_PER_FRACTION.get(g_name, 1.0)
     if np.any(np.abs(g) >= per_fraction):
         raise InputError(f"{source}: {g_name} must be within (-{per_fraction:g}, {per_fraction:g})")
-    return DriveCycle(name, t - t[0], v / per_mps, np.arctan(g / per_fraction), 1, description,
-                      source)
+    return DriveCycle(name, span, v / per_mps, np.arctan(g / per_fraction), 1, description, source)
 
 
 def repeat_cycle(cycle: DriveCycle, repeat: int) -> DriveCycle:
@@ -179,7 +181,7 @@ def load_cycle(name_or_path: str | Path, repeat: int = 1) -> DriveCycle:
         cyc = _from_csv(text, key, desc, f"builtin:{key}")
         return repeat_cycle(cyc, repeat)
     p = Path(name_or_path)
-    if not key or (p.suffix.lower() not in (".csv", ".mat") and not p.exists()):
+    if not key or (p.suffix.lower() not in (".csv", ".mat") and not _exists(p)):
         raise InputError(
             f"unknown cycle '{name_or_path}' (built-in: {', '.join(BUILTIN_CYCLES)}; "
             "or a path to a CSV or .mat file)")
@@ -190,6 +192,13 @@ def load_cycle(name_or_path: str | Path, repeat: int = 1) -> DriveCycle:
     else:
         cyc = _from_csv(read_text(p, "cycle file"), p.stem, f"user cycle {p}", source)
     return repeat_cycle(cyc, repeat)
+
+
+def _exists(path: Path) -> bool:
+    try:
+        return path.exists()
+    except (OSError, ValueError):  # a name the OS cannot even look up (too long, ...)
+        return False
 
 
 def _from_csv(text: str, name: str, description: str, source: str) -> DriveCycle:
