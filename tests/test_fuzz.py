@@ -2,6 +2,7 @@
 the built-in files either load (to finite values only) or raise one InputError line, never
 anything else."""
 
+import io
 import json
 import math
 import tomllib
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+from scipy.io import savemat
 
 from phev_ems import InputError, load_cycle, load_vehicle
 from phev_ems.cycles import MAX_SPEED_KMH
@@ -149,6 +151,25 @@ def test_fuzz_cycle_generated_csv(workdir, text):
 def test_fuzz_cycle_mutated_builtin(workdir, name, edits):
     p = workdir / "mutated.csv"
     p.write_bytes(_mutate(CYCLES[name], edits))
+    _check_cycle(_loads_or_input_error(lambda: load_cycle(p)))
+
+
+def _mat_bytes(variables: dict, compress: bool) -> bytes:
+    buf = io.BytesIO()
+    savemat(buf, variables, do_compression=compress)
+    return buf.getvalue()
+
+
+_T = np.arange(40.0)
+MATS = [_mat_bytes({"cyc_mph": np.c_[_T, 20 * np.abs(np.sin(_T / 7))]}, False),
+        _mat_bytes({"t": _T, "v": np.abs(np.cos(_T / 5)), "note": "x"}, True)]
+
+
+@FAST
+@given(st.sampled_from([0, 1]), st.lists(_EDIT, min_size=1, max_size=3))
+def test_fuzz_cycle_mutated_mat(workdir, which, edits):
+    p = workdir / "mutated.mat"
+    p.write_bytes(_mutate(MATS[which], edits))
     _check_cycle(_loads_or_input_error(lambda: load_cycle(p)))
 
 

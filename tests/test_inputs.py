@@ -4,6 +4,7 @@ InputError line naming the problem; plus the new cycle formats and the strict sc
 import hashlib
 import json
 import pathlib
+import struct
 from importlib import resources
 from pathlib import Path
 
@@ -109,6 +110,8 @@ def _toml(tmp_path, old=None, new=None, text=None):
     ("max_speed_rpm = 13000.0", "max_speed_rpm = 3000.0",
      ["no series operation possible", "[generator] max_speed_rpm"]),
     ("mass_kg = 1500.0", "mass_kg = = 1", ["not valid TOML"]),
+    ("mass_kg = 1500.0", "mass_kg = " + "9" * 5000, ["not valid TOML", "4300 digits"]),
+    ("mass_kg = 1500.0", "mass_kg = " + "[" * 3000 + "]" * 3000, ["not valid TOML"]),
 ])
 def test_bad_vehicle_toml(tmp_path, old, new, fragments):
     one_line_error(lambda: load_vehicle(_toml(tmp_path, old, new)), *fragments)
@@ -283,6 +286,12 @@ def test_bad_mat_files(tmp_path):
     one_line_error(lambda: load_cycle(p), "cyc_grade (grade by distance) is not supported")
     savemat(p, {"t": np.arange(3.0), "v": ["a", "b", "c"]})
     one_line_error(lambda: load_cycle(p), "variable v is not a numeric array")
+    # An unknown data type code in a tag crashes SciPy's reader (segfault): rejected before.
+    savemat(p, {"t": np.arange(30.0), "v": np.ones(30)})
+    data = bytearray(p.read_bytes())
+    data[data.rfind(struct.pack("<II", 9, 240))] = 83
+    p.write_bytes(bytes(data))
+    one_line_error(lambda: load_cycle(p), "corrupt MATLAB .mat file (data type code 83 at byte")
 
 
 def test_cycle_speed_units_and_fastsim(tmp_path):

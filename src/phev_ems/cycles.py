@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import io
 import os
+import struct
+import zlib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -238,6 +240,7 @@ def _read_mat(data: bytes, source: str):
     """(time, speed, grade or None, their names) from the bytes of a MATLAB .mat file."""
     from scipy.io import loadmat
 
+    _check_mat5_tags(data, source)
     try:
         found = {k: v for k, v in loadmat(io.BytesIO(data)).items() if not k.startswith("__")}
     except Exception as exc:  # loadmat fails in many ways on a file that is not a .mat file
@@ -267,6 +270,47 @@ def _read_mat(data: bytes, source: str):
         f"{source}: no drive cycle found (expected cyc_mph [time s, speed mph], time_s with one of "
         f"{', '.join(_CSV_SPEEDS)}, or t [s] with v [m/s]); variables found: "
         f"{', '.join(sorted(found)) or 'none'}")
+
+
+_MAT5_TYPES = {1, 2, 3, 4, 5, 6, 7, 9, 12, 13, 14, 15, 16, 17, 18}  # miINT8 ... miUTF32
+_MAT5_MAX_BYTES = 64 * 2**20
+
+
+def _check_mat5_tags(data: bytes, source: str) -> None:
+    """Reject a MATLAB v5 file with an unknown data type code in any element tag: SciPy's reader
+    indexes a table with it unchecked and can crash the interpreter (scipy PR #25349)."""
+    if len(data) < 128 or data[126:128] not in (b"IM", b"MI"):
+        return  # not a v5 file (v4 or no MAT-file at all: loadmat itself says so)
+    order = "<" if data[126:128] == b"IM" else ">"
+
+    def walk(buf: bytes, off: int, end: int, depth: int) -> None:
+        while off + 8 <= end:
+            mdtype, nbytes = struct.unpack_from(order + "II", buf, off)
+            if mdtype >> 16:  # small data element: type and size in the first 4 bytes
+                mdtype, nbytes = mdtype & 0xFFFF, 0
+            if mdtype not in _MAT5_TYPES or depth > 20:
+                raise InputError(f"{source}: corrupt MATLAB .mat file (data type code {mdtype} "
+                                 f"at byte {off})")
+            if mdtype == 14:
+                walk(buf, off + 8, min(end, off + 8 + nbytes), depth + 1)
+            elif mdtype == 15:
+                inflated = _inflate(buf[off + 8:off + 8 + nbytes], source)
+                walk(inflated, 0, len(inflated), depth + 1)
+            off += 8 + nbytes + (0 if mdtype == 15 else -nbytes % 8)
+
+    walk(data, 128, len(data), 0)
+
+
+def _inflate(chunk: bytes, source: str) -> bytes:
+    z = zlib.decompressobj()
+    try:
+        out = z.decompress(chunk, _MAT5_MAX_BYTES)
+    except zlib.error:
+        return b""  # loadmat reports the broken stream
+    if z.unconsumed_tail:
+        raise InputError(f"{source}: compressed MATLAB variable larger than "
+                         f"{_MAT5_MAX_BYTES // 2**20} MB")
+    return out
 
 
 def _numeric(found: dict, name: str, source: str) -> np.ndarray:

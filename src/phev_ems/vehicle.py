@@ -170,8 +170,8 @@ def load_vehicle(path: str | Path | None = None) -> Vehicle:
     text = read_text(source, "vehicle file")
     try:
         raw = tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, RecursionError) as exc:
-        raise InputError(f"{label}: not valid TOML ({exc})") from None
+    except (ValueError, RecursionError) as exc:  # TOMLDecodeError, an int of > 4300 digits, ...
+        raise InputError(f"{label}: not valid TOML ({str(exc)[:200]})") from None
     cfg, name = validate(raw, label)
     read = _map_reader(base, label)
     transmission = Transmission(**cfg["transmission"])
