@@ -185,7 +185,8 @@ def _swap_ocv(lines):
     (MOTOR, _cell(4, 4, "0"), ["line 4: eff_with_inverter = 0 must be in (0, 1]"]),
     (MOTOR, lambda lines: lines[:3], ["too few points", "got 1 x 2"]),
     (GEN, lambda lines: [ln for ln in lines if not ln.split(",")[1].lstrip("-").isdigit()
-                         or int(ln.split(",")[1]) <= 0], ["too few points"]),
+                         or int(ln.split(",")[1]) <= 0],
+     ["too few points with speed_rpm >= 0 and torque_nm > 0", "got 0 x 0"]),
     (MOTOR_ENV, _cell(3, 1, "0"), ["line 3: speed_rpm = 0 must be above the previous row's 0"]),
     (WOT, _cell(4, 2, "-5"), ["line 4: max_torque_nm = -5 must be > 0"]),
     (OCV, _swap_ocv, [OCV, "line 12: ocv_v", "(strictly increasing)"]),
@@ -241,14 +242,15 @@ def test_vehicle_os_errors(tmp_path, monkeypatch):
     ("time_s,speed_kmh", [(0, 0), (1, 1000), (2, 0)],
      ["speed 1000 km/h at t = 1 s is above the plausible limit of 250 km/h"]),
     ("time_s,speed_mph", [(0, 0), (1, 100), (2, 200)],
-     ["speed 200 mph at t = 2 s is above the plausible limit of 155.343 mph"]),
+     ["speed 200 mph at t = 2 s is above the plausible limit of 155.343 mph = 250 km/h"]),
     ("time_s,speed_mps", [(0, 0), (1, 80)], ["speed 80 m/s at t = 1 s"]),
     ("time_s,speed_kmh,speed_mph", [(0, 0, 0), (1, 1, 1)],
      ["exactly one speed column", "found speed_kmh, speed_mph"]),
     ("time_s,speed_kmh", [(0, 0), (1, 1), (3, 1)], ["uniform step", "2 s at t = 1 s"]),
     ("time_s,speed_kmh,grade_pc", [(0, 0, 5), (1, 1, 5)],
      ["unknown column 'grade_pc' (did you mean 'grade_pct'?)"]),
-    ("cycSecs,cycGrade", [(0, 0), (1, 0)], ["missing column 'cycMps'"]),
+    ("cycSecs,cycGrade", [(0, 0), (1, 0)], ["missing column 'cycMps' (the header has cycSecs, "
+                                            "cycGrade)"]),
     ("cycSecs,cycMps,cycGrade", [(0, 0, 0), (1, 1, 1.5)], ["cycGrade must be within (-1, 1)"]),
     ("time_s,speed_kmh,time_s", [(0, 0, 0), (1, 1, 1)], ["column 'time_s' appears twice"]),
 ])

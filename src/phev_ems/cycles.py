@@ -140,9 +140,9 @@ def _validated(name: str, time_s, speed, grade, columns: tuple[str, str, str], s
     v_max = MAX_SPEED_KMH / KMH_PER_MPS * per_mps
     if np.any(v > v_max):
         k = int(np.argmax(v > v_max))
+        in_kmh = "" if unit == "km/h" else f" = {MAX_SPEED_KMH:g} km/h"
         raise InputError(f"{source}: speed {v[k]:g} {unit} at t = {t[k]:g} s is above the "
-                         f"plausible limit of {v_max:g} {unit} ({MAX_SPEED_KMH:g} km/h; check the "
-                         "unit)")
+                         f"plausible limit of {v_max:g} {unit}{in_kmh} (check the unit)")
     per_fraction = _GRADE_PER_FRACTION.get(g_name, 1.0)
     if np.any(np.abs(g) >= per_fraction):
         raise InputError(f"{source}: {g_name} must be within (-{per_fraction:g}, {per_fraction:g})")

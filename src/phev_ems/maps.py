@@ -200,7 +200,8 @@ class CsvTable:
         """Raise naming the first of ``names`` that is not a column (with a did-you-mean)."""
         for name in names:
             if name not in self.header:
-                close = difflib.get_close_matches(name, self.header, n=1)
+                others = [h for h in self.header if h not in names]
+                close = difflib.get_close_matches(name, others, n=1)
                 rename = f"; rename '{close[0]}' to '{name}'?" if close else ""
                 raise InputError(f"{self.source}: missing column '{name}' (the header has "
                                  f"{self.header_text}{rename}){hint}")
@@ -267,17 +268,20 @@ def _short(cell: str) -> str:
     return repr(cell if len(cell) <= 30 else cell[:30] + "...")
 
 
-def rectilinear_grid(table: CsvTable, x_name: str, y_name: str, x, y, *zs, rows=None):
+def rectilinear_grid(table: CsvTable, x_name: str, y_name: str, x, y, *zs, rows=None,
+                     used: str = ""):
     """The grid axes and values (xs, ys, Z1[i, j], ...) of scattered points (x, y, z1, ...) that
     must fill a full rectilinear grid: every (x, y) pair of the axes exactly once, at least 2 x 2.
 
-    ``rows`` (default all) are the data rows of ``table`` the points come from, for messages.
+    ``rows`` (default all) are the data rows of ``table`` the points come from, and ``used``
+    says which ones they are ("with torque_nm > 0", ...), for messages.
     """
     rows = np.arange(len(table.rows)) if rows is None else np.asarray(rows)
     xs, ys = np.unique(x), np.unique(y)
     if xs.size < 2 or ys.size < 2:
-        raise InputError(f"{table.source}: too few points: the map needs at least 2 {x_name} x 2 "
-                         f"{y_name} values, got {xs.size} x {ys.size}")
+        raise InputError(f"{table.source}: too few points{' ' + used if used else ''}: the map "
+                         f"needs at least 2 {x_name} x 2 {y_name} values, "
+                         f"got {xs.size} x {ys.size}")
     i, j = np.searchsorted(xs, x), np.searchsorted(ys, y)
     count = np.zeros((xs.size, ys.size), int)
     np.add.at(count, (i, j), 1)
@@ -345,7 +349,8 @@ def machine_source_maps(m: CsvTable, env: CsvTable, generating_only: bool):
     m.check("eff_with_inverter", eff, (eff > 0) & (eff <= 1), "in (0, 1]")
     keep = (speed >= 0) & (torque > 0) if generating_only else np.ones(speed.size, bool)
     grid = rectilinear_grid(m, "speed_rpm", "torque_nm", speed[keep], torque[keep], eff[keep],
-                            rows=np.flatnonzero(keep))
+                            rows=np.flatnonzero(keep),
+                            used="with speed_rpm >= 0 and torque_nm > 0" if generating_only else "")
     env_speed, env_torque = env.columns("speed_rpm", "max_torque_nm")
     ekeep = env_speed >= 0 if generating_only else np.ones(env_speed.size, bool)
     env.at_least(2, "rows with speed_rpm >= 0" if generating_only else "data rows",
