@@ -288,9 +288,11 @@ def _check_mat5_tags(data: bytes, source: str) -> None:
             mdtype, nbytes = struct.unpack_from(order + "II", buf, off)
             if mdtype >> 16:  # small data element: type and size in the first 4 bytes
                 mdtype, nbytes = mdtype & 0xFFFF, 0
-            if mdtype not in _MAT5_TYPES or depth > 20:
+            if mdtype not in _MAT5_TYPES:
                 raise InputError(f"{source}: corrupt MATLAB .mat file (data type code {mdtype} "
                                  f"at byte {off})")
+            if depth > 20:
+                raise InputError(f"{source}: MATLAB variables nested more than 20 deep")
             if mdtype == 14:
                 walk(buf, off + 8, min(end, off + 8 + nbytes), depth + 1)
             elif mdtype == 15:
@@ -305,8 +307,8 @@ def _inflate(chunk: bytes, source: str) -> bytes:
     z = zlib.decompressobj()
     try:
         out = z.decompress(chunk, _MAT5_MAX_BYTES)
-    except zlib.error:
-        return b""  # loadmat reports the broken stream
+    except zlib.error as exc:
+        raise InputError(f"{source}: corrupt MATLAB .mat file (compressed data: {exc})") from None
     if z.unconsumed_tail:
         raise InputError(f"{source}: compressed MATLAB variable larger than "
                          f"{_MAT5_MAX_BYTES // 2**20} MB")
