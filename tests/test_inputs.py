@@ -240,10 +240,11 @@ def test_vehicle_os_errors(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("header, rows, fragments", [
     ("time_s,speed_kmh", [(0, 0), (1, 1000), (2, 0)],
-     ["speed 1000 km/h at t = 1 s is above the plausible limit of 250 km/h"]),
+     ["speed 1000 km/h at t = 1 s is above the plausible limit of 300 km/h (check the unit)"]),
+    ("time_s,speed_kmh", [(0, 0), (1, 300), (2, 300.1)], ["speed 300.1 km/h at t = 2 s"]),
     ("time_s,speed_mph", [(0, 0), (1, 100), (2, 200)],
-     ["speed 200 mph at t = 2 s is above the plausible limit of 155.343 mph = 250 km/h"]),
-    ("time_s,speed_mps", [(0, 0), (1, 80)], ["speed 80 m/s at t = 1 s"]),
+     ["speed 200 mph at t = 2 s is above the plausible limit of 186.411 mph = 300 km/h"]),
+    ("time_s,speed_mps", [(0, 0), (1, 90)], ["speed 90 m/s at t = 1 s", "83.3333 m/s"]),
     ("time_s,speed_kmh,speed_mph", [(0, 0, 0), (1, 1, 1)],
      ["exactly one speed column", "found speed_kmh, speed_mph"]),
     ("time_s,speed_kmh", [(0, 0), (1, 1), (3, 1)], ["uniform step", "2 s at t = 1 s"]),

@@ -37,8 +37,9 @@ _BUILTIN = {
 }
 BUILTIN_CYCLES = tuple(_BUILTIN)
 
-MAX_SPEED_KMH = 250.0
-"""Highest plausible cycle speed [km/h]; a faster sample is an input error (a unit mix-up)."""
+MAX_SPEED_KMH = 300.0
+"""Highest plausible cycle speed [km/h] (about the fastest road cars); a faster sample is an input
+error, most likely a unit mix-up (m/s read as km/h, ...)."""
 MPS_PER_MPH = 0.44704
 """m/s in one mile per hour (exact)."""
 
