@@ -23,7 +23,8 @@ SUMMARY_KEYS = (
     "strategy", "cycle", "repeat", "soc0", "soc_end", "soc_min", "soc_max", "distance_km",
     "fuel_l", "fuel_l_per_100km", "electricity_kwh", "cost_cny", "cost_corrected_cny",
     "end_soc_credit_cny", "clutch_engaged_pct",
-    "engine_on_pct", "engine_starts", "shortfall_s", "projected_s", "wall_s",
+    "engine_on_pct", "engine_starts", "engine_starts_per_100km", "engine_on_run_median_s",
+    "shortfall_s", "projected_s", "wall_s",
 )
 
 TRAJECTORY_COLUMNS = (
@@ -32,7 +33,7 @@ TRAJECTORY_COLUMNS = (
     "generator_speed_rad_per_s", "generator_torque_nm", "generator_power_w",
     "motor_speed_rad_per_s", "motor_torque_nm", "motor_power_w", "brake_torque_nm",
     "shortfall_nm", "battery_shortfall_w", "mode", "battery_power_w", "current_a", "ocv_v", "soc", "soc_next",
-    "fuel_rate_g_per_s", "cost_cny", "feasible", "projected",
+    "fuel_rate_g_per_s", "cost_cny", "feasible", "projected", "engine_start",
 )
 
 
@@ -63,19 +64,21 @@ def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0,
     """
 
     def body(carry, x):
-        soc, state = carry
+        soc, on, state = carry
         t, v, a, w, td, prep = x
-        state, act = strategy.act(veh, state, Observation(t, v, a, w, td, soc, prep, dt_s))
-        out = step(veh, soc, w, td, act.engine_torque_nm, act.clutch, dt_s)
-        return (out.batt.soc_next, state), (soc, act.engine_torque_nm, act.clutch)
+        state, act = strategy.act(veh, state, Observation(t, v, a, w, td, soc, prep, dt_s, on))
+        out = step(veh, soc, w, td, act.engine_torque_nm, act.clutch, dt_s, on)
+        return (out.batt.soc_next, out.mech.engine_on, state), (soc, on, act.engine_torque_nm,
+                                                                 act.clutch)
 
     n = speed.shape[0]
     ts = jnp.arange(n)
     prep = strategy.prepare(veh, Observation(ts, speed, accel, wheel, demand, None, None, dt_s))
     xs = (ts, speed, accel, wheel, demand, prep)
-    carry0 = (jnp.asarray(soc0, jnp.float32), strategy.init_state())
-    _, (soc, torque_req, clutch) = jax.lax.scan(body, carry0, xs, unroll=UNROLL)
-    out = step(veh, soc, wheel, demand, torque_req, clutch, dt_s)
+    # The engine is off at the start of a trip: a first start is charged like any other.
+    carry0 = (jnp.asarray(soc0, jnp.float32), jnp.asarray(False), strategy.init_state())
+    _, (soc, was_on, torque_req, clutch) = jax.lax.scan(body, carry0, xs, unroll=UNROLL)
+    out = step(veh, soc, wheel, demand, torque_req, clutch, dt_s, was_on)
     m, b = out.mech, out.batt
     return dict(
         engine_speed_rad_per_s=m.engine_speed_rad_per_s, engine_torque_nm=m.engine_torque_nm,
@@ -88,7 +91,7 @@ def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0,
         battery_power_w=b.power_w,
         current_a=b.current_a, ocv_v=b.ocv_v, soc=soc, soc_next=b.soc_next,
         fuel_rate_g_per_s=m.fuel_rate_g_per_s, cost_cny=out.cost_cny, feasible=out.feasible,
-        projected=out.projected,
+        projected=out.projected, engine_start=out.started,
     )
 
 
@@ -198,11 +201,12 @@ def summarize(veh: Vehicle, cycle: DriveCycle, traj: dict, strategy: str, soc0: 
               wall_s: float) -> dict:
     """The summary of a trajectory (keys :data:`SUMMARY_KEYS`), accumulated in float64."""
     dt = cycle.dt_s
-    fuel_l = float(np.sum(traj["fuel_rate_g_per_s"], dtype=float) * dt / G_PER_KG
-                   / veh.engine.fuel_density_kg_per_l)
-    dist_km = cycle.distance_m / 1000.0
     on = np.asarray(traj["engine_torque_nm"]) > 0
-    starts = int(np.sum(on[1:] & ~on[:-1]) + (1 if on.size and on[0] else 0))
+    starts = int(np.sum(traj["engine_start"]))
+    fuel_g = (float(np.sum(traj["fuel_rate_g_per_s"], dtype=float)) * dt
+              + starts * float(veh.engine.start_fuel_g))
+    fuel_l = fuel_g / G_PER_KG / veh.engine.fuel_density_kg_per_l
+    dist_km = cycle.distance_m / 1000.0
     socs = np.concatenate([np.asarray(traj["soc"], float), np.asarray(traj["soc_next"][-1:], float)])
     cost = float(np.sum(traj["cost_cny"], dtype=float))
     credit = float(end_soc_credit_cny(veh, socs[-1]))
@@ -218,12 +222,21 @@ def summarize(veh: Vehicle, cycle: DriveCycle, traj: dict, strategy: str, soc0: 
         clutch_engaged_pct=float(np.mean(np.asarray(traj["clutch"]) > 0.5) * 100.0),
         engine_on_pct=float(np.mean(on) * 100.0),
         engine_starts=starts,
+        engine_starts_per_100km=starts / dist_km * 100.0 if dist_km > 0 else 0.0,
+        engine_on_run_median_s=_median_run_s(on, dt),
         shortfall_s=float(np.sum((np.asarray(traj["shortfall_nm"]) > TORQUE_TOL_NM)
                                  | (np.asarray(traj["battery_shortfall_w"]) > POWER_TOL_W)) * dt),
         projected_s=float(np.sum(np.asarray(traj["projected"]))) * dt,
         wall_s=float(wall_s),
     )
     return {k: s[k] for k in SUMMARY_KEYS}
+
+
+def _median_run_s(on: np.ndarray, dt_s: float) -> float:
+    """Median length of the engine-on runs [s] (0 when the engine never runs)."""
+    edges = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
+    runs = np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+    return float(np.median(runs) * dt_s) if runs.size else 0.0
 
 
 def mode_shares(traj: dict) -> dict[str, float]:

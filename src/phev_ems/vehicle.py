@@ -88,6 +88,9 @@ class Engine:
     """Torque of the map's peak-efficiency point [N m] (the "optimal torque" of the CD-CS rules)."""
     best_efficiency_speed_rad_per_s: float
     """Speed of the map's peak-efficiency point [rad/s]."""
+    start_fuel_g: float = 0.0
+    """Fuel charged on every engine start (off -> on) [g]: spinning the engine up and the start
+    enrichment (docs/model.md, "Engine starts"); 0 charges nothing."""
 
 
 @jax.tree_util.register_dataclass
@@ -285,6 +288,7 @@ def _build_engine(c: dict, read) -> Engine:
         min_map_speed_rad_per_s=float(speed_rpm.min() * w),
         fuel_lhv_j_per_kg=c["fuel_lhv_j_per_kg"],
         fuel_density_kg_per_l=c["fuel_density_kg_per_l"],
+        start_fuel_g=c["start_fuel_g"],
         fuel_rate_g_per_s=fuel_t,
         max_torque_curve_nm=wot_t,
         series_torque_by_power_nm=None,

@@ -95,6 +95,7 @@ SCHEMA: dict[str, dict[str, Num | File]] = {
         min_engage_speed_rpm=Num(gt=0, le=20000), fuel_lhv_j_per_kg=Num(ge=1e6, le=1.5e8),
         fuel_density_kg_per_l=Num(gt=0, le=2), target_peak_efficiency=EFFICIENCY,
         fuel_map_csv=File(), wot_csv=File(),
+        start_fuel_g=Num(ge=0, le=100, default=0.0),
     ),
     "motor": dict(
         max_speed_rpm=Num(ge=1000, le=50000), max_torque_nm=Num(ge=1, le=5000),

@@ -47,6 +47,7 @@ from ..powertrain.controls import (
     control_grid,
     cycle_table,
 )
+from ..powertrain.step import start_cost_cny
 from ..simulation import SimResult, check_inputs, check_soc0, cycle_arrays, simulate
 from ..strategies import ActionSequence
 from ..vehicle import Vehicle
@@ -65,8 +66,8 @@ class DPSolution:
     soc_grid: np.ndarray
     """SOC grid [-] (soc_points,)."""
     value_cny: np.ndarray
-    """Cost-to-go [CNY] at the start of every step and the end (n_steps + 1, soc_points);
-    ``>= BIG`` marks infeasible states."""
+    """Cost-to-go [CNY] at the start of every step and the end, by engine state before the step
+    (0 off, 1 on) and SOC (n_steps + 1, 2, soc_points); ``>= BIG`` marks infeasible states."""
     engine_torque_nm: np.ndarray
     """Optimal engine torque sequence [N m] (n_steps,)."""
     clutch: np.ndarray
@@ -84,16 +85,21 @@ class DPSolution:
     """Upper end of the feasible SOC interval (n_steps + 1,) [-]."""
 
 
-def _q_values(veh, soc, table: ControlTable, dt_s, window, future):
-    """Total cost of each control at each SOC: stage cost + cost-to-go of the next SOC.
-
-    ``soc`` has shape (S,) and the table fields (U,); ``future(soc_next)`` gives the cost-to-go.
-    """
+def _q_values(veh, soc, table: ControlTable, dt_s, window, futures, off_idx, start_cny):
+    """Total cost of each control at each SOC, from engine off and from engine on:
+    stage cost + start cost (from off, for a control that runs the engine) + cost-to-go of the
+    next (SOC, engine state). ``soc`` (S,), table fields (U,); ``futures = (off, on)`` give the
+    cost-to-go of each next engine state; ``off_idx`` are the engine-off controls (torque 0).
+    Returns two arrays (S, U): from off, from on."""
     a = at_soc(veh, table, soc[:, None], dt_s)
     nxt = a.batt.soc_next
     ok = a.feasible & (nxt >= window[0] - SOC_TOL) & (nxt <= window[1] + SOC_TOL)
-    q = a.cost_cny + future(nxt)
-    return jnp.where(ok, jnp.minimum(q, BIG), BIG)
+    fut_off, fut_on = futures
+    off = jnp.asarray(off_idx)
+    v_next = fut_on(nxt).at[:, off].set(fut_off(nxt[:, off]))
+    q = jnp.where(ok, jnp.minimum(a.cost_cny + v_next, BIG), BIG)
+    start = jnp.full(q.shape[-1], start_cny, q.dtype).at[off].set(0.0)
+    return jnp.where(ok, jnp.minimum(q + start, BIG), BIG), q
 
 
 def _terminal_fn(veh, lo, hi, corrected: bool):
@@ -105,89 +111,112 @@ def _terminal_fn(veh, lo, hi, corrected: bool):
     return term
 
 
-def _step_values(veh, grid, table, dt_s, window, nxt_bounds, future, bounded=True):
-    """One Bellman step: cost-to-go on the grid, and the exact feasible SOC interval of the step
-    with the cost-to-go at its ends (boundary-line method). ``bounded=False``: the interval is
-    known to be the window (see :func:`phev_ems.dp.boundary.window_binds`)."""
+def _futures(values, bnd, grid, quadratic, bounded):
+    """Cost-to-go functions (engine off, engine on) of the next step from its grid values (2, S)
+    and its feasible interval (lo, v_lo (2,), hi, v_hi (2,))."""
+    soc0, dsoc = grid[0], (grid[-1] - grid[0]) / (grid.shape[0] - 1)
+
+    def f(e):
+        b = (bnd[0], bnd[1][e], bnd[2], bnd[3][e]) if bounded else None
+        return lambda s: interp_value(values[e], s, soc0, dsoc, quadratic, b)
+    return f(0), f(1)
+
+
+def _step_values(veh, grid, table, dt_s, window, nxt_bounds, futures, off_idx, start_cny,
+                 bounded=True):
+    """One Bellman step: cost-to-go (2, S) on the grid (engine off, on), and the exact feasible
+    SOC interval of the step with the cost-to-go at its ends (boundary-line method).
+    ``bounded=False``: the interval is known to be the window (see
+    :func:`phev_ems.dp.boundary.window_binds`)."""
     lo1, hi1 = nxt_bounds[0], nxt_bounds[2]
-    v = jnp.min(_q_values(veh, grid, table, dt_s, window, future), axis=1)
+
+    def values(socs):
+        q_off, q_on = _q_values(veh, socs, table, dt_s, window, futures, off_idx, start_cny)
+        return jnp.stack([jnp.min(q_off, axis=1), jnp.min(q_on, axis=1)])
+
+    v = values(grid)
     if not bounded:
-        return v, (lo1, v[0], hi1, v[-1])
+        return v, (lo1, v[:, 0], hi1, v[:, -1])
     lo, hi = bounds_newton(veh, lo1, hi1, lo1, hi1, table, dt_s, window)
 
     # The bounds need refining, and their values computing, only where one is inside the window.
     def refine():
         lo2, hi2 = bounds_newton(veh, lo1, hi1, lo, hi, table, dt_s, window)
-        vb = jnp.min(_q_values(veh, jnp.stack([lo2, hi2]), table, dt_s, window, future), axis=1)
-        return lo2, vb[0], hi2, vb[1]
+        vb = values(jnp.stack([lo2, hi2]))
+        return lo2, vb[:, 0], hi2, vb[:, 1]
 
     active = (lo > grid[0] + EDGE_TOL) | (hi < grid[-1] - EDGE_TOL)
-    bnd = jax.lax.cond(active, refine, lambda: (lo, v[0], hi, v[-1]))
+    bnd = jax.lax.cond(active, refine, lambda: (lo, v[:, 0], hi, v[:, -1]))
     return v, bnd
 
 
-def _backward_chunk(veh, quadratic, bounded, grid, table, v_next, bounds_next, dt_s, window):
+def _backward_chunk(veh, quadratic, bounded, off_idx, grid, table, v_next, bounds_next, dt_s,
+                    window, start_cny):
     """Backward recursion over a chunk of steps (table fields of shape (C, U)), from its last
     step."""
-    soc0, dsoc = grid[0], (grid[-1] - grid[0]) / (grid.shape[0] - 1)
 
     def body(carry, tbl):
         v, bnd = carry
-        v_new, bnd_new = _step_values(veh, grid, tbl, dt_s, window, bnd,
-                                      lambda s: interp_value(v, s, soc0, dsoc, quadratic,
-                                                             bnd if bounded else None), bounded)
+        fut = _futures(v, bnd, grid, quadratic, bounded)
+        v_new, bnd_new = _step_values(veh, grid, tbl, dt_s, window, bnd, fut, off_idx, start_cny,
+                                      bounded)
         return (v_new, bnd_new), (v_new, bnd_new)
 
     first, (vs, bs) = jax.lax.scan(body, (v_next, bounds_next), table, reverse=True)
     return first, vs, bs
 
 
-_backward_chunk_jit = jax.jit(_backward_chunk, static_argnums=(0, 1, 2))
+_backward_chunk_jit = jax.jit(_backward_chunk, static_argnums=(0, 1, 2, 3))
 _cycle_table_jit = jax.jit(cycle_table, static_argnums=0)
 
 
-def _forward(veh, quadratic, bounded, corrected, grid, values, bounds, table, soc_start, dt_s,
-             window, term_lo_hi):
-    """Forward pass from the actual SOC0: index of the best control on every step."""
-    soc0, dsoc = grid[0], (grid[-1] - grid[0]) / (grid.shape[0] - 1)
+def _forward(veh, quadratic, bounded, corrected, off_idx, grid, values, bounds, table, soc_start,
+             dt_s, window, term_lo_hi, start_cny):
+    """Forward pass from the actual SOC0, engine off: index of the best control on every
+    step."""
     n = table.fuel_cny.shape[0]
     term = _terminal_fn(veh, *term_lo_hi, corrected)
 
-    def body(soc, x):
+    def body(carry, x):
+        soc, on = carry
         k, tbl, v_next, bnd = x
-        q = _q_values(veh, soc[None], tbl, dt_s, window,
-                      lambda s: jnp.where(k == n - 1, term(s),
-                                          interp_value(v_next, s, soc0, dsoc, quadratic,
-                                                       bnd if bounded else None)))[0]
+        fut = _futures(v_next, bnd, grid, quadratic, bounded)
+        fut = tuple((lambda s, f=f: jnp.where(k == n - 1, term(s), f(s))) for f in fut)
+        q_off, q_on = _q_values(veh, soc[None], tbl, dt_s, window, fut, off_idx, start_cny)
+        q = jnp.where(on, q_on[0], q_off[0])
         u = jnp.argmin(q)
-        p = battery_request_w(veh, jax.tree_util.tree_map(lambda a: a[u], tbl), soc)
-        soc_next = battery(veh, soc, p, dt_s).soc_next
-        return soc_next, (u, q[u])
+        row = jax.tree_util.tree_map(lambda a: a[u], tbl)
+        soc_next = battery(veh, soc, battery_request_w(veh, row, soc), dt_s).soc_next
+        return (soc_next, row.engine_on), (u, q[u])
 
     xs = (jnp.arange(n), table, values[1:], tuple(x[1:] for x in bounds))
-    _, (u, q) = jax.lax.scan(body, jnp.asarray(soc_start, jnp.float32), xs)
+    carry0 = (jnp.asarray(soc_start, jnp.float32), jnp.asarray(False))
+    _, (u, q) = jax.lax.scan(body, carry0, xs)
     return u, q
 
 
-_forward_jit = jax.jit(_forward, static_argnums=(0, 1, 2, 3))
+_forward_jit = jax.jit(_forward, static_argnums=(0, 1, 2, 3, 4))
 
 
-def _last_step_values(veh, corrected, grid, table, dt, window, lo, hi):
+def _last_step_values(veh, corrected, off_idx, grid, table, dt, window, lo, hi, start_cny):
     """Cost-to-go at the last step: the exact terminal cost on the continuous next SOC.
 
     Also returns the feasible interval of the last step and the values at its ends."""
     lo = jnp.clip(jnp.float32(lo), window[0], window[1])
     hi = jnp.clip(jnp.float32(hi), window[0], window[1])
     term = _terminal_fn(veh, lo, hi, corrected)
-    return _step_values(veh, grid, table, dt, window, (lo, term(lo), hi, term(hi)), term)
+    ends = (lo, jnp.stack([term(lo)] * 2), hi, jnp.stack([term(hi)] * 2))
+    return _step_values(veh, grid, table, dt, window, ends, (term, term), off_idx, start_cny)
 
 
-_last_step_values_jit = jax.jit(_last_step_values, static_argnums=(0, 1))
+_last_step_values_jit = jax.jit(_last_step_values, static_argnums=(0, 1, 2))
 
 
-def _backward(veh, cfg: DPConfig, table: ControlTable, grid, dt, window, term, progress):
-    """The whole backward pass: cost-to-go (n + 1, S) and the feasible intervals (4 arrays of
-    n + 1: lower bound, its value, upper bound, its value); also whether bounds were tracked."""
+def _backward(veh, cfg: DPConfig, table: ControlTable, grid, dt, window, term, off_idx,
+              start_cny, progress):
+    """The whole backward pass: cost-to-go (n + 1, 2, S) by (step, engine off/on, SOC) and the
+    feasible intervals (lower bound (n + 1,), its values (n + 1, 2), upper bound, its values);
+    also whether bounds were tracked."""
     term_lo, term_hi = term
     n = table.fuel_cny.shape[0]
     quad = cfg.interpolation == "quadratic"
@@ -195,16 +224,16 @@ def _backward(veh, cfg: DPConfig, table: ControlTable, grid, dt, window, term, p
     # Last step: exact terminal cost at the continuous next SOC. Every step also carries its
     # exact feasible SOC interval and the cost-to-go at its ends (boundary-line method).
     last = jax.tree_util.tree_map(lambda t: t[n - 1], table)
-    v_last, b_last = _last_step_values_jit(veh, corrected, grid, last, dt, window, term_lo,
-                                           term_hi)
+    v_last, b_last = _last_step_values_jit(veh, corrected, off_idx, grid, last, dt, window,
+                                           term_lo, term_hi, start_cny)
     terminal = _terminal_fn(veh, term_lo, term_hi, corrected)
-    v_terminal = terminal(grid)
+    v_terminal = jnp.stack([terminal(grid)] * 2)
     t_lo, t_hi = max(term_lo, cfg.soc_low), min(term_hi, cfg.soc_high)
-    b_terminal = (t_lo, float(terminal(jnp.float32(t_lo))), t_hi,
-                  float(terminal(jnp.float32(t_hi))))
+    b_terminal = (t_lo, jnp.stack([terminal(jnp.float32(t_lo))] * 2), t_hi,
+                  jnp.stack([terminal(jnp.float32(t_hi))] * 2))
     # Track the feasible interval only if it can differ from the window (the default problem
     # never needs it: its terminal bound is the window edge, which every step can hold).
-    bounded = (b_terminal[0] > cfg.soc_low + EDGE_TOL or b_terminal[2] < cfg.soc_high - EDGE_TOL
+    bounded = (t_lo > cfg.soc_low + EDGE_TOL or t_hi < cfg.soc_high - EDGE_TOL
                or bool(window_binds(veh, table, dt, window)))
 
     # Steps n-2 .. 0 in chunks of CHUNK steps; the first chunk is padded at its start with
@@ -220,8 +249,8 @@ def _backward(veh, cfg: DPConfig, table: ControlTable, grid, dt, window, term, p
     bar = _progress(n_chunks, progress, cfg)
     for j in reversed(range(n_chunks)):
         chunk = jax.tree_util.tree_map(lambda t: t[j * CHUNK:(j + 1) * CHUNK], padded)
-        (v, bnd), vs, bs = _backward_chunk_jit(veh, quad, bounded, grid, chunk, v, bnd, dt,
-                                               window)
+        (v, bnd), vs, bs = _backward_chunk_jit(veh, quad, bounded, off_idx, grid, chunk, v, bnd,
+                                               dt, window, start_cny)
         values[j], bounds[j] = vs, bs
         if bar is not None:
             bar.update(1)
@@ -262,19 +291,23 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     window = (cfg.soc_low, cfg.soc_high)
     table = _cycle_table_jit(vehicle, ca.wheel_speed_rad_per_s, ca.demand_torque_nm, torque,
                              clutch, dt)
-    value, bound, bounded = _backward(vehicle, cfg, table, grid, dt, window, term, progress)
+    off_idx = tuple(int(i) for i in np.flatnonzero(torque == 0.0))
+    start_cny = float(start_cost_cny(vehicle))
+    value, bound, bounded = _backward(vehicle, cfg, table, grid, dt, window, term, off_idx,
+                                      start_cny, progress)
     t_back = time.perf_counter() - t_start
 
     t1 = time.perf_counter()
     u, _ = _forward_jit(vehicle, cfg.interpolation == "quadratic", bounded,
-                        cfg.objective == "corrected", grid, value, bound, table, soc0, dt, window,
-                        term)
+                        cfg.objective == "corrected", off_idx, grid, value, bound, table, soc0, dt,
+                        window, term, start_cny)
     u = np.asarray(u)
     t_fwd = time.perf_counter() - t1
-    value_np = np.asarray(value, float)
+    value_np = np.asarray(value, float)                    # (n + 1, 2, S): engine off, on
     grid_np = np.asarray(grid, float)
     bound_np = [np.asarray(x, float) for x in bound]
-    dp_cost = value_at(grid_np, value_np[0], *(x[0] for x in bound_np), soc0)
+    lo, v_lo, hi, v_hi = (x[0] for x in bound_np)
+    dp_cost = value_at(grid_np, value_np[0, 0], lo, v_lo[0], hi, v_hi[0], soc0)  # engine off
     if dp_cost >= BIG / 2:
         raise InputError(f"DP found no feasible solution from SOC0 {soc0:g} with terminal "
                          f"constraint '{cfg.terminal}' on this cycle")

@@ -54,6 +54,8 @@ class ControlTable(NamedTuple):
     shortfall_nm: jnp.ndarray
     """Positive wheel demand the motor envelope leaves undelivered [N m] (independent of the
     regeneration rule, which only acts while braking)."""
+    engine_on: jnp.ndarray
+    """The engine runs (applied torque > 0): a step from engine off with it is a start."""
 
     @property
     def drive_ok(self):
@@ -72,7 +74,7 @@ def tabulate(veh: Vehicle, wheel_speed_rad_per_s, demand_torque_nm, engine_torqu
         cost_regen_cny=step_cost_cny(veh, on.fuel_rate_g_per_s, on.battery_power_w, dt_s),
         cost_no_regen_cny=step_cost_cny(veh, off.fuel_rate_g_per_s, off.battery_power_w, dt_s),
         power_regen_w=on.battery_power_w, power_no_regen_w=off.battery_power_w,
-        engine_ok=on.engine_ok, shortfall_nm=on.shortfall_nm)
+        engine_ok=on.engine_ok, shortfall_nm=on.shortfall_nm, engine_on=on.engine_on)
 
 
 def cycle_table(veh: Vehicle, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,

@@ -195,6 +195,8 @@ class StepOut(NamedTuple):
     and the battery inside its limits (then it was applied unchanged)."""
     projected: jnp.ndarray
     """The requested action could not meet the demand and was replaced (see :func:`step`)."""
+    started: jnp.ndarray = None
+    """The engine started on this step (off before, on now); its start fuel is in the cost."""
 
 
 def _evaluate(veh: Vehicle, soc, wheel, demand, engine_torque_nm, clutch, dt_s):
@@ -238,8 +240,14 @@ def _pick(use, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(use, x, y), a, b)
 
 
+def start_cost_cny(veh: Vehicle):
+    """Cost of one engine start: ``start_fuel_g`` at the fuel price [CNY]."""
+    e = veh.engine
+    return veh.cost.fuel_price_cny_per_l * e.start_fuel_g / G_PER_KG / e.fuel_density_kg_per_l
+
+
 def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,
-         dt_s) -> StepOut:
+         dt_s, engine_was_on=True) -> StepOut:
     """The full powertrain step at a given SOC. Regeneration stops at SOC >= ``soc_max``.
 
     The car follows the trace whenever it physically can: an action that leaves demand
@@ -249,6 +257,9 @@ def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
     was feasible as given) is then False. An action that meets the demand is applied unchanged.
     (One correction, not a search: a second candidate evaluated on every step makes XLA split
     the simulation loop and run it ten times slower.)
+
+    ``engine_was_on``: the engine's state before the step; a start (off -> on) adds
+    :func:`start_cost_cny` to the cost (True, the default, charges no start).
     """
     w = jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
     d = jnp.asarray(demand_torque_nm, jnp.float32)
@@ -257,4 +268,7 @@ def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
     alt, _, lack_f = _evaluate(veh, soc, w, d, t_f, k_f, dt_s)
     use = ~met & (lack_f < lack)
     out = _pick(use, alt, req)
-    return out._replace(feasible=req.feasible & ~use, projected=use)
+    started = out.mech.engine_on & ~jnp.asarray(engine_was_on, bool)
+    cost = out.cost_cny + jnp.where(started, start_cost_cny(veh), 0.0)
+    return out._replace(cost_cny=cost, feasible=req.feasible & ~use, projected=use,
+                        started=started)

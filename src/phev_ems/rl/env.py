@@ -76,6 +76,7 @@ class EnvState(NamedTuple):
     soc: jax.Array        # state of charge [-]
     ep_cost: jax.Array    # cost so far in this episode [CNY]
     ep_return: jax.Array  # reward so far in this episode
+    engine_on: jax.Array = False  # the engine ran on the previous step (a start costs fuel)
 
 
 @dataclass(frozen=True)
@@ -181,7 +182,8 @@ def reset(p: EnvParams, key, soc0=None):
     if soc0 is None:
         soc0 = jax.random.uniform(key, (), jnp.float32, p.soc0_low, p.soc0_high)
     soc0 = jnp.asarray(soc0, jnp.float32)
-    s = EnvState(jnp.asarray(0, jnp.int32), soc0, jnp.float32(0.0), jnp.float32(0.0))
+    s = EnvState(jnp.asarray(0, jnp.int32), soc0, jnp.float32(0.0), jnp.float32(0.0),
+                 jnp.asarray(False))
     return s, _obs_at(p, s.t, soc0)
 
 
@@ -202,7 +204,7 @@ def step(p: EnvParams, s: EnvState, k, x):
     w = p.wheel_speed_rad_per_s[t]
     td = p.demand_torque_nm[t]
     torque, clutch, projected = decode_action(veh, w, k, x)
-    out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s)
+    out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s, s.engine_on)
     soc_next = out.batt.soc_next
     infeasible = projected | ~out.feasible
     unmet = (out.mech.shortfall_nm > TORQUE_TOL_NM) | (out.batt.shortfall_w > POWER_TOL_W)
@@ -213,7 +215,8 @@ def step(p: EnvParams, s: EnvState, k, x):
     reward = -(priced - p.baseline_cost_cny[t] + penalty) * p.reward_scale
     t_next = t + 1
     done = t_next >= p.n_steps
-    ns = EnvState(t_next, soc_next, s.ep_cost + out.cost_cny, s.ep_return + reward)
+    ns = EnvState(t_next, soc_next, s.ep_cost + out.cost_cny, s.ep_return + reward,
+                  out.mech.engine_on)
     info = dict(cost_cny=out.cost_cny, infeasible=infeasible, soc=soc_next,
                 engine_torque_nm=out.mech.engine_torque_nm, clutch=out.mech.clutch)
     return ns, _obs_at(p, t_next, soc_next), reward, done, info

@@ -40,6 +40,7 @@ class Observation(NamedTuple):
     soc: jnp.ndarray                    # battery state of charge at the start of the step [-]
     prep: Any = None                    # this step's slice of Strategy.prepare(...), if any
     dt_s: Any = None                    # the cycle's time step [s]
+    engine_on: Any = None               # the engine ran on the previous step (off at t = 0)
 
 
 class Action(NamedTuple):

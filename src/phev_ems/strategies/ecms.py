@@ -3,10 +3,11 @@
 On every step the strategy evaluates all controls of DP's grid (clutch open/engaged x engine
 torque) at the current SOC and takes the one with the smallest equivalent cost
 
-    J(u) = C_fuel(u) + lambda(SOC) C_el(u),    lambda(SOC) = lambda0 + k_soc (SOC_target - SOC),
+    J(u) = C_fuel(u) + lambda(SOC) C_el(u) + C_start(u),
+    lambda(SOC) = lambda0 + k_soc (SOC_target - SOC),
 
 where ``C_fuel`` and ``C_el`` are the fuel and electricity parts of the simulator's step cost
-(paper eq. 26) [CNY] and ``lambda`` [-] weighs the electricity (negative when charging) against
+(paper eq. 26) [CNY], ``C_start`` the model's start cost for a control that starts the engine [CNY] and ``lambda`` [-] weighs the electricity (negative when charging) against
 the fuel. Controls that are mechanically infeasible, or that the battery cannot serve at this SOC,
 are excluded.
 """
@@ -21,6 +22,7 @@ from ..defaults import INFEASIBLE_COST_CNY as BIG
 from ..defaults import POWER_TOL_W, TORQUE_POINTS
 from ..errors import InputError
 from ..powertrain.controls import at_soc, control_grid, tabulate
+from ..powertrain.step import start_cost_cny
 from .base import Action, Observation, Strategy, static
 from .registry import register_strategy
 
@@ -100,6 +102,9 @@ class ECMS(Strategy):
         torque, clutch = control_grid(veh, self.torque_points)
         a = at_soc(veh, table, obs.soc, obs.dt_s)
         j = table.fuel_cny + self.equivalence_factor(obs.soc) * a.electricity_cny
+        # A control that starts the engine pays the start (the model's own start cost).
+        was_on = jnp.asarray(False if obs.engine_on is None else obs.engine_on, bool)
+        j = j + jnp.where(table.engine_on & ~was_on, start_cost_cny(veh), 0.0)
         score = jnp.where(a.feasible, jnp.minimum(j, BIG / 2), BIG)
         u = jnp.argmin(score)
         # Nothing admissible. (a) SOC started below soc_min: the least J among the controls the
