@@ -44,20 +44,23 @@ def test_summary_json_has_every_key(quick_run):
     for label, by_soc in runs.items():
         assert set(by_soc) == {"0.8", "0.3"}
         for soc0, row in by_soc.items():
-            assert set(row) == {"dp", "cdcs", "ecms", "pdqn-td3"}
+            assert set(row) == {"dp", "dp_paper", "cdcs", "ecms", "pdqn-td3"}
             assert set(row["pdqn-td3"]) == {"0", "1"}
             for s in [row["dp"], row["cdcs"], row["ecms"], *row["pdqn-td3"].values()]:
                 assert set(SUMMARY_KEYS) <= set(s)
             assert {"dp_cost_cny", "dp_replay_error_pct"} <= set(row["dp"])
-            # DP is the cheapest of every run that solved its problem (same SOC window,
-            # demand met); runs that left the window are flagged, never silently compared.
+            # One problem for every strategy: all comparable, and DP is the cheapest on the
+            # corrected cost it minimizes and on the raw cost (the paper's DP on its own).
             for s in [row["cdcs"], row["ecms"], *row["pdqn-td3"].values()]:
-                assert isinstance(s["comparable_with_dp"], bool)
-                if s["comparable_with_dp"]:
-                    assert row["dp"]["cost_cny"] <= s["cost_cny"] + 1e-6, (label, soc0, s)
-            # CD-CS dips a little below 0.3 (its hysteresis), and DP still beats it.
-            assert row["dp"]["cost_cny"] <= row["cdcs"]["cost_cny"]
+                assert s["comparable_with_dp"] is True, (label, soc0, s)
+                assert row["dp"]["cost_corrected_cny"] <= s["cost_corrected_cny"] + 1e-6
+                assert row["dp_paper"]["cost_cny"] <= s["cost_cny"] + 1e-6
+            # The no-start-cost and calibration runs are there too.
+            assert doc["no_starts"][label][soc0]["dp"]["engine_starts"] >= row["dp"]["engine_starts"]
+            assert doc["calibration"][label][soc0]["cost_cny"] > row["dp"]["cost_cny"]
     assert doc["meta"]["quick"] is True
+    assert doc["meta"]["training"] == {"steps": 2360, "cycle": "nedc", "repeat": 1,
+                                       "soc0_low": 0.3, "soc0_high": 0.8}
     assert doc["dp_study"] and "cost_cny" in doc["dp_study"][0]
 
 
@@ -82,9 +85,8 @@ def test_tables_parse(quick_run):
 
 
 def test_ecms_rows(quick_run):
-    """ECMS runs on every cycle and SOC0, flagged like CD-CS, and never beats DP on DP's problem."""
+    """ECMS runs on every cycle and SOC0 and never beats DP on DP's problem."""
     doc = json.loads((quick_run / "summary.json").read_text())
-    n_comparable = 0
     for label, by_soc in doc["runs"].items():
         for soc0, row in by_soc.items():
             ec = row["ecms"]
@@ -92,40 +94,32 @@ def test_ecms_rows(quick_run):
             assert ec["soc0"] == pytest.approx(float(soc0))
             assert ec["cycle"] == row["cdcs"]["cycle"] == row["dp"]["cycle"]
             assert ec["comparable_with_dp"] is comparable(ec, doc["meta"]["dp"]["soc_low"])
-            if ec["comparable_with_dp"]:
-                n_comparable += 1
-                # Physics: DP optimises the same cost over the same controls with the whole
-                # cycle known, so a causal strategy kept in DP's window cannot be cheaper.
-                assert row["dp"]["cost_cny"] <= ec["cost_cny"] + 1e-6, (label, soc0, ec)
-    # From SOC0 0.8 ECMS stays far above DP's floor on both quick cycles: not a vacuous check.
-    assert n_comparable >= 2
+            assert row["dp"]["cost_corrected_cny"] <= ec["cost_corrected_cny"] + 1e-6
     assert doc["meta"]["ecms"] == {"lambda0": 2.0, "k_soc": 2.0, "soc_target": 0.31,
                                    "torque_points": 121}
 
 
-def test_tables_and_report_mention_ecms(quick_run):
+def test_tables_and_report(quick_run):
     text = (quick_run / "tables.md").read_text()
     rows = text.splitlines()
-    for soc0 in ("0.8", "0.3"):   # Table 3: ECMS right after CD-CS
+    for soc0 in ("0.8", "0.3"):   # Table 3: ECMS right after CD-CS, then the two DP rows
         i = rows.index(next(r for r in rows if r.startswith(f"| {soc0} | CD-CS |")))
         assert rows[i + 1].startswith(f"| {soc0} | ECMS |"), rows[i + 1]
-        assert rows[i + 1].endswith("| n/a | n/a | n/a |")   # no ECMS in the paper
+        assert rows[i + 2].startswith(f"| {soc0} | DP |"), rows[i + 2]
+        assert rows[i + 3].startswith(f"| {soc0} | DP, paper's problem |"), rows[i + 3]
+    assert "Runs not comparable with DP: 0." in text
     assert "| SOC0 | PDQN-TD3 | CD-CS | ECMS | DP |" in text                       # Table 4
     assert "| cycle | SOC0 | PDQN-TD3 | CD-CS | ECMS | DP |" in text               # Table 5
-    assert "CD-CS gap % | ECMS gap % |" in text
-    assert "Improvement of PDQN-TD3 over ECMS (cost)" in text
-    assert "ECMS simulation of a whole cycle" in text
-    t5 = [r for r in rows if r.startswith("| nedc |")]
-    assert len(t5) == 2 and all(r.count("|") == 11 for r in t5)
-
+    assert "Improvement of PDQN-TD3 over ECMS (corrected cost)" in text
+    for title in ("Engine starts: start cost 0 and 1 g per start",
+                  "The absolute difference to the paper", "ECMS simulation of a whole cycle"):
+        assert title in text
     report = (quick_run / "report.md").read_text()
     assert text in report
-    line = next(r for r in report.splitlines() if r.startswith("* ECMS"))
-    for part in ("equivalence factor 2.0", "SOC 0.31", "feedback of 2 per unit SOC",
-                 "charge-sustaining", "3xWLTC", "ECMS baseline"):
-        assert part in line, (part, line)
+    assert "2360 training steps each on 1xnedc" in report
+    assert "/tmp" not in report and str(quick_run) not in report
     discussion = report.split("## Discussion", 1)[1]
-    assert discussion.count("ECMS") >= 4   # cost, gap and clutch share per SOC0
+    assert discussion.count("ECMS") >= 2 and "per hour of driving" in discussion
 
 
 def test_soc_figure_draws_ecms_dashed(tmp_path, monkeypatch):
@@ -138,11 +132,12 @@ def test_soc_figure_draws_ecms_dashed(tmp_path, monkeypatch):
 
     monkeypatch.setattr(figures, "_save", keep)
     soc = np.linspace(0.8, 0.3, 50)
-    trajs = {k: {"soc": soc, "soc_next": soc - 1e-3} for k in ("dp", "pdqn-td3", "cdcs", "ecms")}
+    trajs = {k: {"soc": soc, "soc_next": soc - 1e-3, "time_s": np.arange(50.0)}
+             for k in ("dp", "pdqn-td3", "cdcs", "ecms")}
     figures.soc_figure(trajs, "t", tmp_path / "soc.png")
     lines = {ln.get_label(): ln for ln in seen["fig"].axes[0].get_lines()}
     assert set(lines) == {"DP", "PDQN-TD3", "CD-CS", "ECMS"}
     styles = {k: (ln.get_linestyle(), ln.get_color()) for k, ln in lines.items()}
     assert sum(v == styles["ECMS"] for v in styles.values()) == 1
     assert lines["ECMS"].get_linestyle() != lines["DP"].get_linestyle()
-    figures.plt.close(seen["fig"])
+

@@ -21,6 +21,7 @@ from .vehicle import Vehicle
 
 SUMMARY_KEYS = (
     "strategy", "cycle", "repeat", "soc0", "soc_end", "soc_min", "soc_max", "distance_km",
+    "duration_s",
     "fuel_l", "fuel_l_per_100km", "electricity_kwh", "cost_cny", "cost_corrected_cny",
     "end_soc_credit_cny", "clutch_engaged_pct",
     "engine_on_pct", "engine_starts", "engine_starts_per_100km", "engine_on_run_median_s",
@@ -213,7 +214,7 @@ def summarize(veh: Vehicle, cycle: DriveCycle, traj: dict, strategy: str, soc0: 
     s = dict(
         strategy=strategy, cycle=cycle.name, repeat=int(cycle.repeat), soc0=soc0,
         soc_end=float(socs[-1]), soc_min=float(socs.min()), soc_max=float(socs.max()),
-        distance_km=dist_km, fuel_l=fuel_l,
+        distance_km=dist_km, duration_s=float(cycle.duration_s), fuel_l=fuel_l,
         fuel_l_per_100km=fuel_l / dist_km * 100.0 if dist_km > 0 else 0.0,
         electricity_kwh=float(np.sum(traj["battery_power_w"], dtype=float) * dt / J_PER_KWH),
         cost_cny=cost,

@@ -177,14 +177,18 @@ class Vehicle:
 
 
 def load_vehicle(path: str | Path | None = None) -> Vehicle:
-    """Load a vehicle from a TOML file, or the built-in BYD DM-i when ``path`` is None.
+    """Load a vehicle from a TOML file, or the built-in BYD DM-i when ``path`` is None (a
+    packaged vehicle by name: ``byd_dmi``, ``byd_dmi_paper_calibrated``).
 
     The file must follow :data:`phev_ems.vehicle_schema.SCHEMA` exactly. Raises
     :class:`~phev_ems.errors.InputError` naming the problem (one line) for an unreadable file, a
     missing, unknown or non-physical key, or a map CSV that is missing or invalid.
     """
+    packaged = (_DATA / "vehicles" / f"{path}.toml") if isinstance(path, str) and path.isidentifier() else None
     if path is None:
         source, base, label = _DATA / "vehicles" / f"{BUILTIN_VEHICLE}.toml", None, BUILTIN_VEHICLE
+    elif packaged is not None and packaged.is_file() and not Path(path).exists():
+        source, base, label = packaged, None, path
     elif isinstance(path, (str, os.PathLike)):
         source, base, label = Path(path), Path(path).parent, str(path)
     else:
