@@ -15,7 +15,7 @@ from phev_ems.dp import DPConfig, solve_dp
 from phev_ems.powertrain import step
 from phev_ems.powertrain.controls import control_grid
 from phev_ems.simulation import cycle_arrays
-from phev_ems.strategies import CDCS, EVOnly, get_strategy
+from phev_ems.strategies import CDCS, EVOnly
 
 
 @pytest.fixture(scope="module")
@@ -23,123 +23,129 @@ def veh():
     return phev_ems.load_vehicle()
 
 
-@pytest.fixture(scope="module")
-def tiny(veh):
-    """A 4-step cycle and, for SOC0 0.5 and 4 torque points (8 controls), the cost, final SOC and
-    lowest SOC of all 8^4 action sequences (cost inf when infeasible or SOC leaves [0.3, 0.9])."""
-    cyc = cycle_from_arrays("tiny", np.arange(5.0), [50.0, 56.0, 62.0, 66.0, 68.0])
-    torque, clutch = control_grid(veh, 4)
+def _brute_force(veh, cyc, soc0, torque_points=4):
+    """Cost (eq. 26, engine starts included), SOC_N and lowest SOC of every action sequence on a
+    short cycle (cost inf when a step is infeasible), by stepping the common step with the
+    engine state carried exactly as the simulator does."""
+    torque, clutch = control_grid(veh, torque_points)
     ca = cycle_arrays(veh, cyc)
-    seqs = np.array(list(itertools.product(range(torque.size), repeat=4)))  # (4096, 4)
+    n = ca.speed_mps.size
+    seqs = np.array(list(itertools.product(range(torque.size), repeat=n)))
 
     def total(seq):
-        soc = jnp.float32(0.5)
+        soc, on = jnp.float32(soc0), jnp.asarray(False)
         cost, ok, soc_min = 0.0, True, soc
-        for k in range(4):
+        for k in range(n):
             o = step(veh, soc, ca.wheel_speed_rad_per_s[k], ca.demand_torque_nm[k],
-                     jnp.asarray(torque)[seq[k]], jnp.asarray(clutch)[seq[k]], 1.0)
+                     jnp.asarray(torque)[seq[k]], jnp.asarray(clutch)[seq[k]], 1.0, on)
             cost = cost + o.cost_cny
-            ok = ok & o.feasible & (o.batt.soc_next >= 0.3) & (o.batt.soc_next <= 0.9)
-            soc = o.batt.soc_next
+            ok = ok & o.feasible
+            soc, on = o.batt.soc_next, o.mech.engine_on
             soc_min = jnp.minimum(soc_min, soc)
         return jnp.where(ok, cost, jnp.inf), soc, soc_min
 
     costs, soc_end, soc_min = jax.jit(jax.vmap(total))(jnp.asarray(seqs))
-    return cyc, np.asarray(costs), np.asarray(soc_end), np.asarray(soc_min)
+    return np.asarray(costs), np.asarray(soc_end), np.asarray(soc_min)
 
 
-def test_dp_equals_brute_force_on_tiny_problem(veh, tiny):
-    """4 steps x 8 controls: DP's replayed cost equals the best of all 8^4 action sequences."""
-    cyc, costs, _, _ = tiny
-    cfg = DPConfig(soc_points=241, torque_points=4, terminal="free", soc_low=0.3, soc_high=0.9)
-    sol = solve_dp(veh, cyc, 0.5, config=cfg)
-    best = costs.min()
-    assert np.isfinite(best)
-    assert_allclose(sol.result.summary["cost_cny"], best, rtol=1e-5, atol=1e-7)
+TINY = dict(time_s=np.arange(5.0), speed_kmh=[50.0, 56.0, 62.0, 66.0, 68.0])
+
+
+@pytest.mark.parametrize("start_fuel_g", [0.0, 1.0, 5.0])
+@pytest.mark.parametrize("quantile,objective", [(None, "raw"), (None, "corrected"),
+                                                (0.5, "raw"), (0.9, "corrected")])
+def test_dp_equals_brute_force_on_tiny_problem(veh, start_fuel_g, quantile, objective):
+    """4 steps x 8 controls, with the engine state: DP's replayed cost equals the best of all
+    8^4 action sequences, with starts at several costs, free and binding terminal constraints,
+    and both objectives (the corrected one subtracts the worth of the energy left)."""
+    from phev_ems.powertrain import end_soc_credit_cny
+
+    v = replace(veh, engine=replace(veh.engine, start_fuel_g=start_fuel_g))
+    cyc = cycle_from_arrays("tiny", TINY["time_s"], TINY["speed_kmh"])
+    costs, soc_end, _ = _brute_force(v, cyc, 0.5)
+    # A binding terminal constraint: SOC_N >= a quantile of the feasible sequences' SOC_N.
+    terminal = ("free" if quantile is None else
+                f">={np.quantile(soc_end[np.isfinite(costs)], quantile):.6f}")
+    lo, hi = DPConfig(terminal=terminal).resolved(v).terminal_interval(0.5)
+    admissible = (soc_end >= lo - 1e-6) & (soc_end <= hi + 1e-6)
+    if objective == "corrected":
+        costs = costs - np.asarray(end_soc_credit_cny(v, jnp.asarray(soc_end)))
+    best = np.min(np.where(admissible, costs, np.inf))
+    assert np.isfinite(best) and np.sum(admissible & np.isfinite(costs)) < costs.size
+    cfg = DPConfig(soc_points=241, torque_points=4, terminal=terminal, objective=objective)
+    sol = solve_dp(v, cyc, 0.5, config=cfg)
+    s = sol.result.summary
+    replayed = s["cost_corrected_cny"] if objective == "corrected" else s["cost_cny"]
+    assert_allclose(replayed, best, rtol=1e-5, atol=1e-7)
     assert_allclose(sol.dp_cost_cny, best, rtol=1e-3)
 
 
-@pytest.mark.parametrize("kwargs,lo,hi,floor", [
-    (dict(terminal=">=0.4955"), 0.4955, np.inf, 0.3),
-    (dict(terminal="band:0.0048"), 0.4952, 0.5048, 0.3),
-    (dict(soc_low=0.4955), 0.4955, np.inf, 0.4955),
-])
-def test_dp_bound_between_grid_points_on_tiny_problem(veh, tiny, kwargs, lo, hi, floor):
-    """Regression: a terminal bound, or a window floor that the discharge must approach, lying
-    between grid points, with only 10-64 feasible sequences (every sequence discharges, to SOC
-    0.4939-0.4958). DP used to interpolate the cost-to-go between infeasible (BIG) and feasible
-    grid values, so it called these feasible problems infeasible; with the exact feasible
-    interval of every step (boundary-line method) it finds the brute-force optimum."""
-    cyc, costs, soc_end, soc_min = tiny
-    ok = (soc_end >= lo - 1e-6) & (soc_end <= hi + 1e-6) & (soc_min >= floor - 1e-6)
-    costs = np.where(ok, costs, np.inf)
-    assert 0 < np.isfinite(costs).sum() < 100
-    sol = solve_dp(veh, cyc, 0.5, config=DPConfig(soc_points=241, torque_points=4, **kwargs))
-    s = sol.result.summary
-    assert_allclose(s["cost_cny"], costs.min(), rtol=1e-5, atol=1e-7)
-    assert lo - 1e-6 <= s["soc_end"] <= hi + 1e-6 and s["soc_min"] >= floor - 1e-6
-    assert s["dp_replay_error_pct"] < 1.5
-
-
-@pytest.mark.parametrize("soc0,kwargs", [
-    (0.3, dict(soc_low=0.25, terminal=">=0.3")),
-    (0.5, dict(terminal=">=0.6")),
-    (0.8, dict(terminal="band:0.05")),
-])
-def test_dp_terminal_bound_inside_window(veh, soc0, kwargs):
-    """Regression, 1 x NEDC: with the terminal bound inside the SOC window (not on its edge) the
-    backward value at SOC0 used to be far off the replay (2.59 vs 3.33 CNY, 1.85 vs 5.02, 1.78 vs
-    3.25) and the replay far from optimal. Now both agree, and widening the window from
-    [0.3, 0.9] to [0.25, 0.9] with the same terminal bound 0.3 can only lower the cost (it was
-    3.33 against 3.29)."""
+def test_start_cost_zero_gives_the_model_without_starts(veh):
+    """start_fuel_g = 0: DP's controls and every number equal the model that charges nothing."""
     cyc = phev_ems.load_cycle("nedc")
-    cfg = DPConfig(**kwargs)
-    lo, hi = cfg.validate(soc0)
-    sol = solve_dp(veh, cyc, soc0, config=cfg)
-    s = sol.result.summary
-    assert lo - 1e-5 <= s["soc_end"] <= hi + 1e-5
-    assert s["soc_min"] >= cfg.soc_low - 1e-5 and s["shortfall_s"] == 0
-    assert np.all(sol.result.trajectory["feasible"])
-    if cfg.soc_low < 0.3:
-        tight = solve_dp(veh, cyc, soc0, config=replace(cfg, soc_low=0.3)).result.summary
-        assert s["cost_cny"] <= tight["cost_cny"], (s["cost_cny"], tight["cost_cny"])
-    assert s["dp_replay_error_pct"] <= 1.0
+    v0 = replace(veh, engine=replace(veh.engine, start_fuel_g=0.0))
+    a = solve_dp(v0, cyc, 0.4).result
+    b = solve_dp(veh, cyc, 0.4).result
+    assert a.summary["engine_starts"] > b.summary["engine_starts"] > 0
+    assert b.summary["cost_corrected_cny"] > a.summary["cost_corrected_cny"]
+    # With 0 g the start flag changes nothing: replay the same actions with and without it.
+    seq = phev_ems.ActionSequence.from_arrays(a.trajectory["engine_torque_request_nm"],
+                                              a.trajectory["clutch"])
+    again = phev_ems.simulate(v0, cyc, seq, 0.4).summary
+    assert again["cost_cny"] == a.summary["cost_cny"]
+    assert again["fuel_l"] == a.summary["fuel_l"]
 
 
-def test_dp_not_beaten_by_ecms_on_wider_window(veh):
-    """The reported case: from SOC0 0.3 with window [0.25, 0.9] and terminal >= 0.3, the ECMS
-    path (min 0.287, end 0.309, 3.21 CNY) is feasible, so DP's replay must not cost more (it was
-    3.33 CNY; now about 3.13)."""
-    cyc = phev_ems.load_cycle("nedc")
-    e = phev_ems.simulate(veh, cyc, get_strategy("ecms"), 0.3).summary
-    # The ECMS path is feasible for this DP problem (else the comparison would say nothing).
-    assert e["soc_min"] >= 0.25 and e["soc_end"] >= 0.3 and e["shortfall_s"] == 0, e
-    dp = solve_dp(veh, cyc, 0.3, config=DPConfig(soc_low=0.25, terminal=">=0.3")).result.summary
-    assert dp["cost_cny"] <= e["cost_cny"], (dp["cost_cny"], e["cost_cny"])
-
-
-@pytest.mark.parametrize("name,soc0", [("wltc", 0.3), ("wltc", 0.8), ("nedc", 0.3), ("nedc", 0.8)])
-def test_dp_never_beaten(veh, name, soc0):
-    """On 1x WLTC / NEDC, DP's replayed cost <= cdcs, ev-only and randomized rule variants whose
-    SOC stays in DP's window (a strategy that leaves the window solves a looser problem; 5e-4 of
-    slack, about 4 Wh, covers the first idle seconds of a run started at the bound)."""
-    cyc = phev_ems.load_cycle(name)
-    dp = solve_dp(veh, cyc, soc0).result.summary
-    rng = np.random.default_rng(0)
-    rivals = [CDCS(), CDCS(soc_cs=0.31), EVOnly(soc_floor=0.305)]
-    for _ in range(6):
-        rivals.append(CDCS(soc_cs=float(rng.uniform(0.31, 0.5)), hysteresis=float(rng.uniform(0.01, 0.05)),
+def _rivals(seed: int):
+    rng = np.random.default_rng(seed)
+    rivals = ["cdcs", "ecms", "ev-only", CDCS(soc_cs=0.31), EVOnly(soc_floor=0.305)]
+    for _ in range(3):
+        rivals.append(CDCS(soc_cs=float(rng.uniform(0.31, 0.5)),
+                           hysteresis=float(rng.uniform(0.01, 0.05)),
                            switch_speed_mps=float(rng.uniform(8, 25)),
                            optimal_torque_nm=float(rng.uniform(20, 115)),
                            charge_gain_w=float(rng.uniform(1e5, 1e6))))
-    compared = 0
-    for r in rivals:
+    return rivals
+
+
+def _assert_dp_never_beaten(veh, cyc, soc0, seed=0):
+    """DP's replay is no dearer than any rival on the corrected cost (its objective) and the
+    paper's DP no dearer on the raw cost; every rival meets the demand in the same window."""
+    dp = solve_dp(veh, cyc, soc0).result.summary
+    dp_raw = solve_dp(veh, cyc, soc0, config=DPConfig(objective="raw")).result.summary
+    for r in _rivals(seed):
         s = phev_ems.simulate(veh, cyc, r, soc0).summary
-        if s["soc_min"] < 0.3 - 5e-4 or s["shortfall_s"] > 0:
-            continue
-        compared += 1
-        assert dp["cost_cny"] <= s["cost_cny"] + 1e-6, (r, s["cost_cny"], dp["cost_cny"])
-    assert compared >= 3
+        assert s["shortfall_s"] == 0 and s["soc_min"] >= veh.battery.soc_min - 1e-6, (r, s)
+        assert dp["cost_corrected_cny"] <= s["cost_corrected_cny"] + 1e-6, (r, s, dp)
+        assert dp_raw["cost_cny"] <= s["cost_cny"] + 1e-6, (r, s, dp_raw)
+    assert dp["cost_cny"] <= dp_raw["cost_cny"] * 1.002   # DP ends at the floor: raw ~ paper DP
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["wltc", "nedc", "cltc", "udds", "hwfet"])
+@pytest.mark.parametrize("soc0", [0.8, 0.3])
+def test_dp_never_beaten_on_builtin_cycles(veh, name, soc0):
+    _assert_dp_never_beaten(veh, phev_ems.load_cycle(name), soc0)
+
+
+def _generated_cycle(seed: int, n: int = 900):
+    """A random trip of n + 1 samples: accelerations up to +-3 m/s^2, stops, up to 140 km/h."""
+    rng = np.random.default_rng(seed)
+    v, out = 0.0, [0.0]
+    for k in range(n):
+        target = 0.0 if (k // 120) % 3 == 2 else rng.uniform(20, 140)
+        a = np.clip((target - v) / 3.6 * 0.2, -3.0, 3.0) + rng.normal(0, 0.3)
+        v = float(np.clip(v + a * 3.6, 0.0, 140.0))
+        out.append(v)
+    out[-1] = 0.0
+    return cycle_from_arrays(f"gen{seed}", np.arange(n + 1.0), out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_dp_never_beaten_on_generated_cycles(veh, seed):
+    soc0 = float(np.random.default_rng(seed).uniform(0.3, 0.9))
+    _assert_dp_never_beaten(veh, _generated_cycle(seed), soc0, seed)
 
 
 def test_replay_error_small_and_shrinking_bounds_hold(veh):

@@ -126,13 +126,13 @@ def test_vehicle_toml_missing_and_non_table_sections(tmp_path):
 def test_optional_schema_key_takes_its_default(monkeypatch):
     # Adding an optional key is one schema line; absent -> its default, present -> validated.
     raw = json.loads(json.dumps(__import__("tomllib").loads(TOML)))
-    monkeypatch.setitem(vehicle_schema.SCHEMA["engine"], "start_fuel_g", Num(ge=0, default=0.25))
+    monkeypatch.setitem(vehicle_schema.SCHEMA["engine"], "idle_fuel_g", Num(ge=0, default=0.25))
     cfg, _ = validate(raw, "car.toml")
-    assert cfg["engine"]["start_fuel_g"] == 0.25
-    raw["engine"]["start_fuel_g"] = 1.5
-    assert validate(raw, "car.toml")[0]["engine"]["start_fuel_g"] == 1.5
-    raw["engine"]["start_fuel_g"] = -1
-    one_line_error(lambda: validate(raw, "car.toml"), "[engine] start_fuel_g = -1 is not physical")
+    assert cfg["engine"]["idle_fuel_g"] == 0.25
+    raw["engine"]["idle_fuel_g"] = 1.5
+    assert validate(raw, "car.toml")[0]["engine"]["idle_fuel_g"] == 1.5
+    raw["engine"]["idle_fuel_g"] = -1
+    one_line_error(lambda: validate(raw, "car.toml"), "[engine] idle_fuel_g = -1 is not physical")
 
 
 # --------------------------------------------------------------------------- map CSVs

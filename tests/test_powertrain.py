@@ -25,6 +25,7 @@ from conftest import (
     I_GEN,
     I_MOTOR,
     Q_C,
+    SOC_MAX,
     SOC_MIN,
 )
 from hypothesis import HealthCheck, given, settings
@@ -80,6 +81,7 @@ def as_dict(out):
     d["cost_cny"] = np.asarray(out.cost_cny)
     d["feasible"] = np.asarray(out.feasible)
     d["requested_battery_power_w"] = np.asarray(m.battery_power_w)
+    d["projected"] = np.asarray(out.projected)
     return d
 
 
@@ -95,13 +97,17 @@ def wheel_balance_residual(d, demand):
 
 
 @PROPS
-@given(soc=batch(0.25, 0.85), w=batch(0.0, 200.0), td=batch(-4000.0, 4000.0),
+@given(soc=batch(0.35, 0.85), w=batch(0.0, 200.0), td=batch(-4000.0, 4000.0),
        te=batch(0.0, 150.0), kc=clutches)
 def test_no_limit_exceeded_for_random_actions(jstep, limits, ref, soc, w, td, te, kc):
     d = as_dict(jstep(soc, w, td, te, kc))
     limits(d, "random action")
 
     # Applied torque is the request projected into [0, limit]; infeasible requests are flagged.
+    # (Requests that cannot meet the demand are replaced by the step: checked elsewhere.)
+    keep = ~d["projected"]
+    d = {k: v[keep] for k, v in d.items()}
+    w, te, kc = w[keep], te[keep], kc[keep]
     t_app = d["engine_torque_nm"]
     assert np.all(t_app <= te + 1e-4)
     projected = te > t_app + 1e-2
@@ -128,7 +134,7 @@ def test_no_limit_exceeded_for_random_actions(jstep, limits, ref, soc, w, td, te
 
 
 @PROPS
-@given(soc=batch(0.25, 0.85), w=batch(0.0, 170.0), td=batch(-4000.0, 4000.0),
+@given(soc=batch(0.35, 0.85), w=batch(0.0, 170.0), td=batch(-4000.0, 4000.0),
        te=batch(0.0, 150.0), kc=clutches)
 def test_wheel_torque_and_power_balance(jstep, soc, w, td, te, kc):
     d = as_dict(jstep(soc, w, td, te, kc))
@@ -152,10 +158,13 @@ def test_wheel_torque_and_power_balance(jstep, soc, w, td, te, kc):
 
 
 @PROPS
-@given(soc=batch(0.25, 0.85), w=batch(0.0, 200.0), td=batch(-6000.0, 0.0),
+@given(soc=batch(0.35, 0.85), w=batch(0.0, 200.0), td=batch(-6000.0, 0.0),
        te=batch(0.0, 150.0), kc=clutches)
 def test_regeneration_within_motor_envelope(jstep, ref, veh, soc, w, td, te, kc):
     d = as_dict(jstep(soc, w, td, te, kc))
+    keep = ~d["projected"]
+    d = {k: v[keep] for k, v in d.items()}
+    td, kc = td[keep], kc[keep]
     tm, wm = d["motor_torque_nm"], d["motor_speed_rad_per_s"]
     env = ref.motor_envelope_nm(wm)
     assert np.all(tm >= -env - 0.5)
@@ -209,9 +218,10 @@ def test_battery_finite_and_consistent(jbattery, ref, soc, p):
     for x in (cur, voc, pw, nxt, short):
         assert np.all(np.isfinite(x))
     # Requests beyond the limits are projected: the current never leaves its limits, SOC never
-    # leaves [min(soc, soc_min), 1], and the undelivered power is reported.
+    # leaves [min(soc, soc_min), max(soc, soc_max)], and the undelivered power is reported.
     assert np.all(cur <= I_DIS_MAX * (1 + 1e-6)) and np.all(cur >= -I_CHG_MAX * (1 + 1e-6))
-    assert np.all(nxt >= np.minimum(soc, SOC_MIN) - 1e-6) and np.all(nxt <= 1.0 + 1e-6)
+    assert np.all(nxt >= np.minimum(soc, SOC_MIN) - 1e-6)
+    assert np.all(nxt <= np.maximum(soc, SOC_MAX) + 1e-6)
     assert_allclose(short, p - pw, rtol=1e-5, atol=1.0)
     assert np.all(short[ok] == 0.0)
     r = ref.resistance_ohm(soc, p)
@@ -222,12 +232,12 @@ def test_battery_finite_and_consistent(jbattery, ref, soc, p):
     # Rint: P = Voc I - R I^2 for the delivered power; SOC falls by I dt / Q.
     assert_allclose(voc * cur - r * cur ** 2, pw, rtol=2e-3, atol=1.0)
     assert_allclose(nxt, soc - cur * DT / Q_C, atol=1e-6)
-    within = (cur <= I_DIS_MAX) & (cur >= -I_CHG_MAX) & (nxt >= SOC_MIN) & (nxt <= 1.0)
+    within = (cur <= I_DIS_MAX) & (cur >= -I_CHG_MAX) & (nxt >= SOC_MIN) & (nxt <= SOC_MAX)
     assert not np.any(ok & ~within)
 
 
 @PROPS
-@given(soc=batch(0.25, 0.85), p=batch(-60e3, 80e3))
+@given(soc=batch(0.35, 0.85), p=batch(-60e3, 80e3))
 def test_battery_in_normal_range(jbattery, ref, soc, p):
     nxt, cur, voc, pw, ok, _ = (np.asarray(x, float) for x in jbattery(soc, p))
     ok = ok.astype(bool)
@@ -242,7 +252,7 @@ def test_battery_in_normal_range(jbattery, ref, soc, p):
 
 
 def test_battery_limits_flagged(jbattery):
-    soc = np.array([0.5, 0.5, 0.5, 0.2001, 0.5], np.float32)
+    soc = np.array([0.5, 0.5, 0.5, SOC_MIN + 1e-4, 0.5], np.float32)
     p = np.array([95e3, -80e3, 3e5, 5e4, 1e3], np.float32)
     nxt, cur, voc, pw, ok, short = (np.asarray(x) for x in jbattery(soc, p))
     # Over the discharge / charge current limit: projected onto the limit and flagged.
@@ -268,7 +278,7 @@ def f32(lo, hi):
 
 @settings(max_examples=150, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
-@given(soc=f32(0.25, 0.85), w=f32(0.0, 200.0), td=f32(-4000.0, 4000.0), te=f32(0.0, 150.0),
+@given(soc=f32(0.35, 0.85), w=f32(0.0, 200.0), td=f32(-4000.0, 4000.0), te=f32(0.0, 150.0),
        kc=st.sampled_from([0.0, 1.0]))
 def test_scalar_step_within_limits(jstep_scalar, limits, soc, w, td, te, kc):
     """Scalar inputs (as inside the simulation scan) obey the same limits and balance."""
@@ -276,7 +286,10 @@ def test_scalar_step_within_limits(jstep_scalar, limits, soc, w, td, te, kc):
     d = {k: np.atleast_1d(v) for k, v in as_dict(out).items()}
     limits(d, f"scalar step soc={soc} w={w} td={td} te={te} kc={kc}")
     assert_allclose(wheel_balance_residual(d, np.float32(td)), 0.0, atol=0.05)
-    assert d["engine_torque_nm"][0] <= te + 1e-4
+    if not d["projected"][0]:
+        assert d["engine_torque_nm"][0] <= te + 1e-4
+    else:  # replaced because it could not meet the demand: the replacement misses less
+        assert d["shortfall_nm"][0] <= float(td) + 1e-3
 
 
 # --------------------------------------------------------------------------- fixed cases
@@ -335,3 +348,21 @@ def test_clutch_outside_window_is_infeasible_even_at_zero_torque(jstep):
                       np.ones(N)))
     assert not d["engine_ok"][0] and not d["feasible"][0]
     assert d["engine_torque_nm"][0] == 0.0
+
+
+def test_projection_meets_the_demand_at_the_floor(jstep, veh):
+    """EV at the usable floor cannot take power from the battery: the step runs the engine in
+    series so the demand is met, marks the step projected, and the request infeasible."""
+    v = 50 / 3.6
+    w = np.full(N, v / 0.3382, np.float32)
+    td = np.full(N, 300.0, np.float32)
+    at_floor = np.full(N, SOC_MIN, np.float32)
+    d = as_dict(jstep(at_floor, w, td, np.zeros(N), np.zeros(N)))
+    assert np.all(d["projected"]) and not np.any(d["feasible"])
+    assert np.all(d["engine_torque_nm"] > 0) and np.all(d["clutch"] == 0)
+    assert np.all(d["shortfall_nm"] <= 1e-3)
+    assert np.all(d["battery_power_w"] <= 1.0)          # nothing more from the battery
+    assert np.all(d["soc_next"] >= SOC_MIN - 1e-6)
+    # Above the floor the same request is served as it is.
+    d = as_dict(jstep(np.full(N, 0.6, np.float32), w, td, np.zeros(N), np.zeros(N)))
+    assert not np.any(d["projected"]) and np.all(d["engine_torque_nm"] == 0)

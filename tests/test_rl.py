@@ -59,7 +59,7 @@ def test_env_episode_matches_simulator(veh):
 def test_soc_penalty_signs():
     assert float(E.soc_penalty(0.5)) == 0.0
     assert_allclose(float(E.soc_penalty(0.24)), 0.1 * 0.06 / 0.3, rtol=1e-5)   # positive below
-    assert_allclose(float(E.soc_penalty(0.95)), 0.1 * 0.05 / 0.9, rtol=1e-5)
+    assert_allclose(float(E.soc_penalty(0.95)), 0.1 * 0.05 / (1 - 0.9), rtol=1e-5)  # paper
 
 
 def test_decode_action_projection(veh):
@@ -123,7 +123,7 @@ def test_electricity_weight_and_shaped_reward(veh):
             torque, clutch, proj = X.decode_action(veh, p.wheel_speed_rad_per_s[t], k,
                                                    jnp.asarray(x))
             out = pt_step(veh, soc, p.wheel_speed_rad_per_s[t], p.demand_torque_nm[t], torque,
-                          clutch, 1.0)
+                          clutch, 1.0, False)   # the state's engine is off: a start is paid
             elec = float(step_cost_cny(veh, 0.0, out.batt.power_w, 1.0))
             pen = 0.05 * float(proj | ~out.feasible)
             expect = -(float(out.cost_cny) + (w(soc) - 1) * elec - float(p.baseline_cost_cny[t])

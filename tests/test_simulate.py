@@ -95,7 +95,7 @@ def test_component_efficiencies_match_packaged_maps(run, ref):
                         rtol=2e-3)
 
 
-@pytest.mark.parametrize("strategy, soc0", RUNS + [("ev-only", 0.95)])
+@pytest.mark.parametrize("strategy, soc0", RUNS + [("ev-only", 0.9)])
 def test_energy_balance(run, wltc3, ref, strategy, soc0):
     res = run(strategy, soc0)
     tr = res.trajectory
@@ -125,8 +125,14 @@ def test_energy_balance(run, wltc3, ref, strategy, soc0):
     assert terms["wheel"] > 0
 
 
-def test_energy_balance_sees_mechanical_braking_at_high_soc(run):
-    tr = run("ev-only", 0.95).trajectory
+def test_energy_balance_sees_mechanical_braking_at_high_soc(veh):
+    from phev_ems.cycles import cycle_from_arrays
+
+    # Braking from 80 km/h to rest and going again, started at the top of the window.
+    speed = np.concatenate([np.linspace(80, 0, 21), np.linspace(0, 60, 16)[1:],
+                            np.linspace(60, 0, 16)[1:]])
+    cyc = cycle_from_arrays("brake", np.arange(speed.size, dtype=float), speed)
+    tr = simulate(veh, cyc, "ev-only", 0.9).trajectory
     high = tr["soc"] >= 0.9
     braking = tr["demand_torque_nm"] < 0
     assert np.any(high & braking)
@@ -157,7 +163,9 @@ def test_trajectory_within_limits_and_feasible(run, limits, strategy, soc0):
     res = run(strategy, soc0)
     tr = res.trajectory
     limits(tr, f"{strategy} from {soc0}")
-    assert np.all(tr["feasible"]), np.flatnonzero(~tr["feasible"].astype(bool))[:10]
+    # Every request is feasible, or was projected onto an action that meets the demand.
+    ok = tr["feasible"].astype(bool) | tr["projected"].astype(bool)
+    assert np.all(ok), np.flatnonzero(~ok)[:10]
     assert np.all(tr["shortfall_nm"] == 0.0)
     assert res.summary["shortfall_s"] == 0.0
     assert np.all(tr["current_a"] <= 300.0) and np.all(tr["current_a"] >= -200.0)
@@ -182,15 +190,16 @@ def test_soc_bookkeeping(run, strategy, soc0):
 def test_cdcs_depletes_then_sustains(run):
     res = run("cdcs", 0.8)
     s, soc = res.summary, res.trajectory["soc"]
-    assert 0.28 <= s["soc_end"] <= 0.34
-    assert s["soc_min"] >= 0.27
+    # CS is entered at the floor + 0.02 = 0.32 and left above 0.34.
+    assert 0.30 <= s["soc_end"] <= 0.36
+    assert s["soc_min"] >= SOC_MIN - 1e-6
     n = soc.size
     last = soc[2 * n // 3:]
-    assert last.min() >= 0.28 and last.max() <= 0.35
-    # Charge depleting first: the SOC falls to 0.30 before the engine has to sustain it.
-    k_cs = int(np.argmax(soc <= 0.30))
+    assert last.min() >= SOC_MIN - 1e-6 and last.max() <= 0.40
+    # Charge depleting first: the SOC falls to 0.32 before the engine has to sustain it.
+    k_cs = int(np.argmax(soc <= 0.32))
     assert 0 < k_cs < n
-    assert soc[:k_cs].min() > 0.30
+    assert soc[:k_cs].min() > 0.32
     assert s["fuel_l"] > 0 and s["electricity_kwh"] > 0.4 * 8.32 * 0.9
 
 
@@ -205,12 +214,12 @@ def test_cdcs_rules(run, veh):
     # Never the engine when braking or at standstill.
     assert np.all(req[(tr["demand_torque_nm"] <= 0) | (v <= 0)] == 0.0)
     # Charge depleting well above the CS band: EV below the engine's optimal torque.
-    cd = tr["soc"] > 0.33
+    cd = tr["soc"] > 0.35
     t_shaft = tr["demand_torque_nm"] / (I_ENGINE * ETA_T)
     assert np.all(req[cd & (t_shaft < veh.engine.best_efficiency_torque_nm - 1e-3)] == 0.0)
-    # Charge sustaining from 0.3: the engine runs on every driving step.
+    # In CS below 0.32 the engine runs on every driving step.
     tr3 = run("cdcs", 0.3).trajectory
-    cs = tr3["soc"] <= 0.30
+    cs = tr3["soc"] <= 0.32
     driving = (tr3["demand_torque_nm"] > 0) & (tr3["speed_mps"] > 0)
     assert np.all(tr3["engine_torque_nm"][cs & driving] > 0)
 
@@ -226,7 +235,7 @@ def test_ev_only_uses_no_fuel_above_floor(run):
     # Below the floor it runs the engine in series and never crosses soc_min.
     assert np.any(tr["mode"] == SERIES)
     assert res.summary["soc_min"] >= SOC_MIN
-    assert res.summary["soc_end"] < 0.25
+    assert res.summary["soc_end"] < SOC_MIN + 0.05
 
 
 def test_replay_reproduces_cdcs(run, veh, wltc3):
@@ -255,7 +264,10 @@ def test_summary_keys_and_consistency(run, wltc3):
     assert all(np.asarray(v).shape == (5400,) for v in tr.values())
     assert s["strategy"] == "cdcs" and s["cycle"] == "wltc" and s["repeat"] == 3
     assert_allclose(s["distance_km"], 3 * 23.266, atol=0.01)
-    fuel_l = np.sum(tr["fuel_rate_g_per_s"].astype(float)) / 1000 / FUEL_DENSITY
+    starts = int(np.sum(tr["engine_start"]))
+    assert starts == s["engine_starts"] > 0
+    fuel_g = np.sum(tr["fuel_rate_g_per_s"].astype(float)) + starts * 1.0   # 1 g per start
+    fuel_l = fuel_g / 1000 / FUEL_DENSITY
     assert_allclose(s["fuel_l"], fuel_l, rtol=1e-9)
     assert_allclose(s["fuel_l_per_100km"], fuel_l / s["distance_km"] * 100, rtol=1e-9)
     e_kwh = np.sum(tr["battery_power_w"].astype(float)) / 3.6e6

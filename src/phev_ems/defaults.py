@@ -37,8 +37,9 @@ produces inf or NaN."""
 
 TORQUE_POINTS = 121
 """Engine torque grid points over [0, max torque] of DP and ECMS (paper: 121)."""
-SOC_POINTS = 61
-"""DP SOC grid points (paper: 61)."""
+SOC_POINTS = 241
+"""DP SOC grid points: 241 puts DP within 0.1 % of its 481-point solution on Tables 3 and 5
+(docs/results/dp_convergence.md); the paper uses 61."""
 
 # --------------------------------------------------------------------------- reinforcement learning
 

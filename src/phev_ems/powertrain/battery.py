@@ -61,8 +61,8 @@ def battery(veh: Vehicle, soc, power_w, dt_s) -> BatteryStep:
     leaving the usable window [soc_min, soc_max]) is projected: the current is clipped to what the
     limits allow, the power actually exchanged follows from it, ``ok`` is False and the difference
     is reported as ``shortfall_w``. SOC therefore never leaves [min(soc, soc_min),
-    max(soc, soc_max)] and no NaN can appear. ``ok`` is also False for a step that ends below
-    soc_min (a battery started below its floor).
+    max(soc, soc_max)] and no NaN can appear. ``ok`` is also False for a step that ends outside
+    the window (a battery started outside it).
     """
     b = veh.battery
     soc = jnp.asarray(soc, jnp.float32)
@@ -78,7 +78,7 @@ def battery(veh: Vehicle, soc, power_w, dt_s) -> BatteryStep:
     clipped = (current != i_req) | (p > p_peak)
     p_used = jnp.where(clipped, voc * current - r * current * current, p)
     soc_next = soc - current / q
-    ok = ~clipped & (soc_next >= b.soc_min)
+    ok = ~clipped & (soc_next >= b.soc_min) & (soc_next <= b.soc_max)
     return BatteryStep(soc_next, current, voc, p_used, ok, p - p_used)
 
 

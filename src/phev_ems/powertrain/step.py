@@ -268,6 +268,7 @@ def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
     alt, _, lack_f = _evaluate(veh, soc, w, d, t_f, k_f, dt_s)
     use = ~met & (lack_f < lack)
     out = _pick(use, alt, req)
+    out = out._replace(mech=out.mech._replace(engine_ok=req.mech.engine_ok))  # of the request
     started = out.mech.engine_on & ~jnp.asarray(engine_was_on, bool)
     cost = out.cost_cny + jnp.where(started, start_cost_cny(veh), 0.0)
     return out._replace(cost_cny=cost, feasible=req.feasible & ~use, projected=use,
