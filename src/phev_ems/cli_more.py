@@ -1,4 +1,4 @@
-"""Sub-commands beyond ``cycles`` and ``simulate``: the DP grid study (and later layers)."""
+"""Sub-commands beyond ``cycles`` and ``simulate``: compare, train, dp-study, sweep, sweep-report."""
 
 from __future__ import annotations
 
@@ -88,13 +88,66 @@ def _cmd_compare(args) -> int:
     from .report.compare import CompareConfig, run_compare
 
     cfg = CompareConfig(out=args.out, policy=args.policy, seeds=tuple(_seed_list(args.seeds)),
-                        steps=args.steps, quick=args.quick, progress=True)
+                        steps=args.steps, quick=args.quick, progress=True,
+                        max_concurrent=args.max_concurrent)
     run_compare(cfg)
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from .sweep import load_spec, parse_sets, run_sweep
+
+    spec = load_spec(args.spec, parse_sets(args.set))
+    doc = run_sweep(spec, args.out, backend=args.backend, address=args.address,
+                    max_concurrent=args.max_concurrent, resume=args.resume)
+    print(f"{doc['n_finished']} of {doc['n_trials']} trials finished; wrote {args.out}/"
+          "summary.json and summary.md")
+    return 0
+
+
+def _cmd_sweep_report(args) -> int:
+    from .sweep_report import write_reproduction
+
+    print(write_reproduction(args.sweep_dir, args.out, args.title))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _add_sweep_commands(sub):
+    from .cli import _positive_int
+
+    w = sub.add_parser("sweep", help="train config variants x seeds in parallel (local processes, "
+                       "local Ray or a Ray cluster), evaluate against DP and CD-CS, summarize")
+    w.add_argument("spec", help="sweep spec (TOML: a [sweep] table and [[variant]] tables; "
+                   "see sweeps/paper_reproduction.toml)")
+    w.add_argument("--out", required=True, help="sweep folder (trials/, dp.json, summary.json, "
+                   "summary.md)")
+    w.add_argument("--address", default=None, help="HOST:PORT of a running Ray cluster "
+                   "(default: none, run on this machine)")
+    w.add_argument("--max-concurrent", type=_positive_int, default=None,
+                   help="trials at once (default: the number of CPU cores, or the cluster's CPUs)")
+    w.add_argument("--backend", default="auto", choices=("auto", "ray", "process", "serial"),
+                   help="where trials run (default: auto = ray if installed, else processes)")
+    w.add_argument("--resume", action="store_true", help="continue a sweep folder: run only the "
+                   "unfinished trials, from their checkpoints (default: refuse an existing folder)")
+    w.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a [sweep] key or "
+                   "a training-config field of every variant, e.g. --set steps=5400 --set "
+                   "'seeds=[0]' (repeatable; default: none)")
+    w.set_defaults(func=_cmd_sweep)
+
+    r = sub.add_parser("sweep-report", help="a sweep folder as a markdown table: one row per "
+                       "variant, cost and gap to DP, seeds beating CD-CS, what each change bought")
+    r.add_argument("sweep_dir", help="folder written by phev-ems sweep")
+    r.add_argument("--out", default="docs/results/reproduction.md",
+                   help="markdown file (default: docs/results/reproduction.md)")
+    r.add_argument("--title", default=None, help="heading (default: Sweep NAME)")
+    r.set_defaults(func=_cmd_sweep_report)
+
+
 def add_commands(sub):
     from .cli import _float, _positive_int
+
+    _add_sweep_commands(sub)
 
     c = sub.add_parser("compare", help="the paper's experiment: DP, CD-CS, ECMS and PDQN-TD3 on "
                        "3xWLTC, 5xNEDC and 3xCLTC, tables, figures and a report")
@@ -103,6 +156,8 @@ def add_commands(sub):
     c.add_argument("--seeds", default="0,1,2,3,4")
     c.add_argument("--steps", type=_positive_int, default=518_400)
     c.add_argument("--quick", action="store_true", help="tiny budgets (pipeline test)")
+    c.add_argument("--max-concurrent", type=_positive_int, default=None, help="seeds trained at "
+                   "once in separate processes (default: the number of CPU cores)")
     c.set_defaults(func=_cmd_compare)
 
     t = sub.add_parser("train", help="train the PDQN-TD3 agent (or an ablation variant)")

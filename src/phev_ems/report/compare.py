@@ -9,6 +9,7 @@ the output folder.
 from __future__ import annotations
 
 import json
+import os
 import platform
 import time
 from dataclasses import asdict, dataclass, replace
@@ -44,6 +45,8 @@ class CompareConfig:
     quick: bool = False
     """Tiny budgets (short training, coarse DP): the same pipeline, for tests."""
     progress: bool = True
+    max_concurrent: int | None = None
+    """Seeds trained at once, in separate processes (None: the CPU count; 1: sequentially)."""
 
 
 def _say(msg: str, cfg: CompareConfig):
@@ -71,7 +74,8 @@ def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict):
     _say(f"training {tcfg.algo}: {len(cfg.seeds)} seeds x {tcfg.total_steps} steps on "
          f"{tcfg.repeat}x{tcfg.cycle}", cfg)
     t0 = time.perf_counter()
-    train(tcfg, cfg.seeds, run, veh=veh, progress=cfg.progress)
+    train(tcfg, cfg.seeds, run, veh=veh, progress=cfg.progress,
+          max_concurrent=cfg.max_concurrent or os.cpu_count() or 1)
     timings["training_s"] = time.perf_counter() - t0
     return {s: load_policy(run / f"seed_{s}" / POLICY_FILE) for s in cfg.seeds}, run
 

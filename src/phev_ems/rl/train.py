@@ -186,9 +186,10 @@ def _write_metrics(path: Path, rows: list[dict]):
 
 
 def train(cfg: Config, seeds, out_dir, veh: Vehicle | None = None, resume: bool = False,
-          progress: bool = True) -> dict:
-    """Train every seed (sequentially) into ``out_dir``; writes config.json, summary.json, the
-    learning curve and the best seed's policy as ``out_dir/policy.npz``."""
+          progress: bool = True, max_concurrent: int = 1) -> dict:
+    """Train every seed into ``out_dir``; writes config.json, summary.json, the learning curve
+    and the best seed's policy as ``out_dir/policy.npz``. ``max_concurrent`` > 1 trains that
+    many seeds at once in separate processes (phev_ems.runner; same results)."""
     from ..vehicle import load_vehicle
 
     veh = veh or load_vehicle()
@@ -196,10 +197,13 @@ def train(cfg: Config, seeds, out_dir, veh: Vehicle | None = None, resume: bool 
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(dict(asdict(cfg), seeds=list(seeds)), indent=2) + "\n")
     t0 = time.perf_counter()
-    results = []
-    for s in seeds:
-        results.append(train_seed(replace(cfg, seed=int(s)), veh, out / f"seed_{s}", resume,
-                                  progress))
+    if max_concurrent > 1 and len(seeds) > 1:
+        from ..runner import train_seeds
+
+        results = train_seeds(cfg, seeds, out, veh, resume, max_concurrent, progress=progress)
+    else:
+        results = [train_seed(replace(cfg, seed=int(s)), veh, out / f"seed_{s}", resume,
+                              progress) for s in seeds]
     summary = summarize_seeds(results)
     summary["wall_s"] = time.perf_counter() - t0
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -1,0 +1,142 @@
+"""Run independent jobs (trainings, sweep trials) in parallel: on Ray, in processes, or inline.
+
+Backends (``run_jobs``):
+
+* ``ray``: Ray tasks with one CPU each; on the cluster at ``address`` (``ray.init(address=...)``)
+  or, without one, on a Ray instance started on this machine for the run and stopped after it.
+  With a multi-node cluster every node needs phev-ems installed and the output folder at the same
+  path (a shared file system).
+* ``process``: a pool of ``spawn``-ed processes (JAX does not survive ``fork``).
+* ``serial``: one after another in this process.
+* ``auto``: ``ray`` when ray is importable or an address is given, else ``process``.
+
+Every job is deterministic given its arguments (all randomness is seeded inside it), so every
+backend returns the same numbers.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import replace
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Callable
+
+from .errors import InputError
+
+BACKENDS = ("auto", "ray", "process", "serial")
+
+
+def ray_available() -> bool:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def choose_backend(backend: str, address: str | None = None) -> str:
+    if backend not in BACKENDS:
+        raise InputError(f"unknown backend '{backend}' (available: {', '.join(BACKENDS)})")
+    if address and backend not in ("auto", "ray"):
+        raise InputError(f"--address needs the ray backend, not '{backend}'")
+    if backend == "auto":
+        backend = "ray" if address or ray_available() else "process"
+    if backend == "ray" and not ray_available():
+        raise InputError("the ray backend needs ray: pip install 'phev-ems[ray]'")
+    return backend
+
+
+def node_name() -> str:
+    """Where this job runs: the Ray node's IP and short id inside a Ray task, else the hostname."""
+    try:
+        import ray
+
+        if ray.is_initialized():
+            ctx = ray.get_runtime_context()
+            return f"{ray.util.get_node_ip_address()}/{ctx.get_node_id()[:8]}"
+    except ImportError:
+        pass
+    return socket.gethostname()
+
+
+def run_jobs(fn: Callable, jobs: list, backend: str = "auto", address: str | None = None,
+             max_concurrent: int | None = None, on_result: Callable | None = None) -> list:
+    """``[fn(job) for job in jobs]``, run in parallel on ``backend``; ``on_result(i, result)`` is
+    called in this process as each job finishes. ``fn`` must be a module-level function and the
+    jobs picklable. ``max_concurrent``: jobs in flight at once (default: the CPU count)."""
+    backend = choose_backend(backend, address)
+    n = max(1, min(max_concurrent or os.cpu_count() or 1, len(jobs) or 1))
+    results = [None] * len(jobs)
+
+    def done(i, r):
+        results[i] = r
+        if on_result is not None:
+            on_result(i, r)
+
+    if backend == "serial" or not jobs:
+        for i, job in enumerate(jobs):
+            done(i, fn(job))
+    elif backend == "process":
+        with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
+            for fut in as_completed(futures):
+                done(futures[fut], fut.result())
+    else:
+        _run_ray(fn, jobs, address, max_concurrent, done)
+    return results
+
+
+def _run_ray(fn, jobs, address, max_concurrent, done):
+    """Ray tasks, at most ``max_concurrent`` in flight (default: the cluster's CPUs)."""
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        kw = dict(address=address) if address else dict(
+            address="local", num_cpus=max_concurrent or os.cpu_count(), include_dashboard=False)
+        ray.init(log_to_driver=False, configure_logging=False, **kw)
+    n = max_concurrent or max(1, int(ray.cluster_resources().get("CPU", 1)))
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(fn)
+        pending, todo = {}, list(enumerate(jobs))
+        while todo or pending:
+            while todo and len(pending) < n:
+                i, job = todo.pop(0)
+                pending[task.remote(job)] = i
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                done(pending.pop(ref), ray.get(ref))
+    finally:
+        if started:
+            ray.shutdown()
+
+
+# --------------------------------------------------------------------------- training seeds
+
+
+def _train_job(job: dict) -> dict:
+    from .rl.train import train_seed
+
+    return train_seed(job["cfg"], job["veh"], Path(job["out"]), job["resume"], progress=False)
+
+
+def train_seeds(cfg, seeds, out: Path, veh, resume: bool = False, max_concurrent: int | None = None,
+                backend: str = "process", progress: bool = True) -> list[dict]:
+    """Train every seed of ``cfg`` into ``out/seed_<s>`` in parallel (see rl.train.train_seed);
+    returns their results in seed order, identical to training them one after another."""
+    jobs = [dict(cfg=replace(cfg, seed=int(s)), veh=veh, out=str(Path(out) / f"seed_{s}"),
+                 resume=resume) for s in seeds]
+    t0 = time.perf_counter()
+
+    def report(i, r):
+        if progress:
+            ev = r["eval"]
+            costs = ", ".join(f"SOC0 {s}: {ev[s]['cost_cny']:.2f}" for s in ev)
+            print(f"  seed {seeds[i]} trained after {time.perf_counter() - t0:.0f} s "
+                  f"(final policy {costs} CNY)", flush=True)
+
+    return run_jobs(_train_job, jobs, backend, None, max_concurrent, report)

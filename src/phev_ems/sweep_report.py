@@ -1,0 +1,168 @@
+"""Summaries of a sweep (``summary.json``, ``summary.md``) and the reproduction-study table.
+
+Gaps are relative cost differences in percent: ``gap_dp_pct = (cost - DP) / DP * 100``, likewise
+``gap_cdcs_pct`` against the rule-based CD-CS baseline (negative: cheaper than CD-CS).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def trial_line(rec: dict) -> str:
+    """One progress line: variant, seed, node, wall time, evaluation costs."""
+    head = f"{rec['variant']} seed {rec['seed']} on {rec['node']}"
+    if rec.get("interrupted"):
+        return f"{head}: interrupted after chunk {rec['chunks']}"
+    costs = ", ".join(f"{k} {e['cost_cny']:.2f}" for k, e in rec["eval"].items())
+    return f"{head}: {rec['wall_s']:.0f} s, cost {costs} CNY"
+
+
+def _with_gaps(rec: dict, base: dict) -> dict:
+    ev = {}
+    for key, e in rec["eval"].items():
+        dp, cd = base[key]["dp"], base[key]["cdcs"]
+        ev[key] = dict(e, gap_dp_pct=(e["cost_cny"] - dp) / dp * 100,
+                       gap_cdcs_pct=(e["cost_cny"] - cd) / cd * 100,
+                       beats_cdcs=bool(e["cost_cny"] < cd))
+    return dict(rec, eval=ev)
+
+
+def collect(spec, out: Path, base: dict) -> list[dict]:
+    """The records of every finished trial (spec order), with their gaps."""
+    from .sweep import trial_dir
+
+    recs = []
+    for v, s in spec.trials():
+        f = trial_dir(out, v.name, s) / "trial.json"
+        if f.is_file():
+            recs.append(_with_gaps(json.loads(f.read_text()), base))
+    return recs
+
+
+def _ms(vals, fmt: str = ".2f") -> str:
+    a = np.asarray(vals, float)
+    return f"{a.mean():{fmt}} +- {a.std():{fmt}}" if a.size else "n/a"
+
+
+def stats(recs: list[dict], variant: str, case: str) -> dict:
+    """Mean and std over the variant's finished seeds on one case; seeds beating CD-CS."""
+    rs = [r for r in recs if r["variant"] == variant]
+    e = [r["eval"][case] for r in rs]
+    return dict(n=len(rs), cost=[x["cost_cny"] for x in e], gap_dp=[x["gap_dp_pct"] for x in e],
+                gap_cdcs=[x["gap_cdcs_pct"] for x in e],
+                beats=[r["seed"] for r in rs if r["eval"][case]["beats_cdcs"]])
+
+
+def summary_md(spec, recs: list[dict], base: dict) -> str:
+    lines = [f"# Sweep {spec.name}", ""]
+    if spec.description:
+        lines += [spec.description, ""]
+    lines += [f"{len(recs)} of {len(spec.trials())} trials finished; seeds {list(spec.seeds)}; "
+              "each trial's best checkpoint (selected on its training cycle), evaluated "
+              "deterministically. Mean +- std over seeds.", ""]
+    for key, *_ in spec.cases():
+        dp, cd = base[key]["dp"], base[key]["cdcs"]
+        lines += [f"## {key}: DP {dp:.2f} CNY, CD-CS {cd:.2f} CNY", "",
+                  "| variant | seeds done | cost CNY | gap to DP % | gap to CD-CS % | "
+                  "seeds cheaper than CD-CS |", "|---|---|---|---|---|---|"]
+        for v in spec.variants:
+            s = stats(recs, v.name, key)
+            beats = ", ".join(map(str, s["beats"])) or "none"
+            lines.append(f"| {v.name} | {s['n']} | {_ms(s['cost'])} | {_ms(s['gap_dp'], '.1f')} "
+                         f"| {_ms(s['gap_cdcs'], '.1f')} | {beats if s['n'] else 'n/a'} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_summary(spec, out: Path, base: dict) -> dict:
+    """Write summary.json (one record per finished trial) and summary.md; return the former."""
+    from .sweep import write_json
+
+    recs = collect(spec, out, base)
+    doc = dict(spec=spec.name, n_trials=len(spec.trials()), n_finished=len(recs),
+               baselines={k: dict(dp_cost_cny=b["dp"], cdcs_cost_cny=b["cdcs"])
+                          for k, b in base.items()},
+               trials=recs)
+    write_json(out / "summary.json", doc)
+    tmp = out / "summary.md.tmp"
+    tmp.write_text(summary_md(spec, recs, base) + "\n")
+    tmp.replace(out / "summary.md")
+    return doc
+
+
+# --------------------------------------------------------------------------- reproduction table
+
+
+def _changes(v) -> str:
+    if not v.changes:
+        return "(as [sweep])" if v.extends is None else "(same as " + v.extends + ")"
+    return ", ".join(f"{k} = {val!r}" for k, val in v.changes.items())
+
+
+def reproduction_md(spec, recs: list[dict], base: dict) -> str:
+    """One row per variant on the first evaluation cycle: cost and gap to DP (mean +- std) at
+    each SOC0, seeds cheaper than CD-CS at every SOC0, and what the row's change bought: the
+    change of the mean gap to DP against the variant it extends, else the row above [percentage
+    points; negative: closer to DP]."""
+    cycle, rep = spec.eval_cycles[0]
+    keys = [k for k, c, r, _ in spec.cases() if (c, r) == (cycle, rep)]
+    socs = [k.split("@")[1] for k in keys]
+    head = ["variant", "change (on top of the row it extends)"]
+    for s in socs:
+        head += [f"cost SOC0 {s} CNY", f"gap to DP SOC0 {s} %"]
+    head += [f"seeds cheaper than CD-CS at every SOC0 (of {len(spec.seeds)})",
+             "what this change bought: mean gap change, pp (" + " / ".join(socs) + ")"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    seen: dict = {}
+    last = None
+    for v in spec.variants:
+        st = [stats(recs, v.name, k) for k in keys]
+        cells = [v.name, _changes(v)]
+        for s in st:
+            cells += [_ms(s["cost"]), _ms(s["gap_dp"], ".1f")]
+        n = st[0]["n"]
+        both = set.intersection(*(set(s["beats"]) for s in st)) if n else set()
+        cells.append(f"{len(both)} of {n}" if n else "n/a")
+        means = [float(np.mean(s["gap_dp"])) if s["n"] else None for s in st]
+        ref = seen.get(v.extends or last)
+        cells.append(" / ".join(f"{m - r:+.1f}" for m, r in zip(means, ref))
+                     if ref and None not in means and None not in ref else "")
+        seen[v.name], last = means, v.name
+        lines.append("| " + " | ".join(cells) + " |")
+    dp = ", ".join(f"{k} DP {base[k]['dp']:.2f} / CD-CS {base[k]['cdcs']:.2f}" for k in keys)
+    return "\n".join(lines) + f"\n\nBaselines (CNY): {dp}.\n"
+
+
+def write_reproduction(sweep_dir, out_file, title: str | None = None) -> str:
+    """Turn a finished sweep folder into a markdown table (docs/results/reproduction.md)."""
+    from .errors import InputError
+    from .sweep import Spec, Variant
+
+    d = Path(sweep_dir)
+    try:
+        sj = json.loads((d / "spec.json").read_text())
+        base = json.loads((d / "dp.json").read_text())
+    except FileNotFoundError:
+        raise InputError(f"{d} is not a sweep folder (no spec.json / dp.json)") from None
+    spec = Spec(name=sj["name"], description=sj["description"], seeds=tuple(sj["seeds"]),
+                eval_cycles=tuple((e.split("x", 1)[1], int(e.split("x", 1)[0]))
+                                  for e in sj["eval"]),
+                eval_soc0=tuple(sj["eval_soc0"]), vehicle=sj["vehicle"],
+                variants=tuple(Variant(v["name"], v["changes"], None, v["extends"])
+                               for v in sj["variants"]))
+    recs = collect(spec, d, base)
+    text = [f"# {title or 'Sweep ' + spec.name}", ""]
+    if spec.description:
+        text += [spec.description, ""]
+    text += [f"Generated by `phev-ems sweep-report` from the sweep `{spec.name}` "
+             f"({len(recs)} of {len(spec.trials())} trials finished; each seed's best checkpoint, "
+             f"evaluated on {spec.eval_cycles[0][1]}x{spec.eval_cycles[0][0]}).", "",
+             reproduction_md(spec, recs, base)]
+    out = Path(out_file)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(text))
+    return out.read_text()
