@@ -157,7 +157,7 @@ def add_commands(sub):
     c.add_argument("--steps", type=_positive_int, default=518_400)
     c.add_argument("--quick", action="store_true", help="tiny budgets (pipeline test)")
     c.add_argument("--max-concurrent", type=_positive_int, default=None, help="seeds trained at "
-                   "once in separate processes (default: the number of CPU cores)")
+                   "once in separate processes (default: the number of CPU cores; 1 with --quick)")
     c.set_defaults(func=_cmd_compare)
 
     t = sub.add_parser("train", help="train the PDQN-TD3 agent (or an ablation variant)")

@@ -194,12 +194,12 @@ def load_spec(path, sets: dict | None = None) -> Spec:
         raise InputError(f"sweep spec not found: {path}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: not valid TOML ({exc})") from None
+    if not isinstance(doc.get("sweep"), dict):
+        raise InputError(f"{path}: missing the [sweep] table")
     extra = sorted(set(doc) - {"sweep", "variant"})
     if extra:
         raise InputError(f"{path}: unknown table(s) {', '.join(extra)} (expected [sweep] and "
                          "[[variant]])")
-    if not isinstance(doc.get("sweep"), dict):
-        raise InputError(f"{path}: missing the [sweep] table")
     sets = dict(sets or {})
     top = {**doc["sweep"], **{k: sets.pop(k) for k in list(sets) if k in SWEEP_KEYS}}
     base = apply_overrides(Config(), _config_keys(

@@ -46,7 +46,9 @@ class CompareConfig:
     """Tiny budgets (short training, coarse DP): the same pipeline, for tests."""
     progress: bool = True
     max_concurrent: int | None = None
-    """Seeds trained at once, in separate processes (None: the CPU count; 1: sequentially)."""
+    """Seeds trained at once, in separate processes (rl.train.train; same results). None: the
+    CPU count, except 1 with ``quick`` (where each process's JAX import and compilation, ~20 s,
+    outweigh the training itself)."""
 
 
 def _say(msg: str, cfg: CompareConfig):
@@ -74,8 +76,8 @@ def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict):
     _say(f"training {tcfg.algo}: {len(cfg.seeds)} seeds x {tcfg.total_steps} steps on "
          f"{tcfg.repeat}x{tcfg.cycle}", cfg)
     t0 = time.perf_counter()
-    train(tcfg, cfg.seeds, run, veh=veh, progress=cfg.progress,
-          max_concurrent=cfg.max_concurrent or os.cpu_count() or 1)
+    parallel = cfg.max_concurrent or (1 if cfg.quick else os.cpu_count() or 1)
+    train(tcfg, cfg.seeds, run, veh=veh, progress=cfg.progress, max_concurrent=parallel)
     timings["training_s"] = time.perf_counter() - t0
     return {s: load_policy(run / f"seed_{s}" / POLICY_FILE) for s in cfg.seeds}, run
 

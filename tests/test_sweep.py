@@ -1,0 +1,344 @@
+"""`phev-ems sweep`: spec parsing, generic config overrides, the process and Ray backends (same
+costs), --resume, interruption, and the shipped reproduction spec. Tiny budgets throughout."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from phev_ems.cli import main
+from phev_ems.errors import InputError
+from phev_ems.overrides import apply_overrides
+from phev_ems.rl.pdqn_td3 import Config
+from phev_ems.sweep import load_spec, run_sweep
+from phev_ems.sweep_report import write_reproduction
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = """
+[sweep]
+seeds = [0, 1]
+eval = ["1xnedc"]
+eval_soc0 = [0.8, 0.3]
+cycle = "nedc"
+repeat = 1
+steps = 1180
+chunk_steps = 590
+learning_starts = 256
+buffer_size = 5000
+epsilon_decay_steps = 1000
+dp_soc_points = 31
+dp_torque_points = 31
+
+[[variant]]
+name = "base"
+
+[[variant]]
+name = "gamma-0.9"
+extends = "base"
+gamma = 0.9
+"""
+
+
+def _spec(tmp_path, text=TINY, name="tiny.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.fixture(scope="module", autouse=True)
+def jax_cache(tmp_path_factory):
+    """A persistent JAX compilation cache shared by the worker processes of this module (each
+    fresh worker would otherwise compile the training chunk again); numbers are unchanged."""
+    env = dict(JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    yield
+    for k, v in old.items():
+        os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+
+
+# --------------------------------------------------------------------------- spec
+
+
+def test_good_spec(tmp_path):
+    spec = load_spec(_spec(tmp_path))
+    assert [v.name for v in spec.variants] == ["base", "gamma-0.9"]
+    assert len(spec.trials()) == 4
+    base, g = (v.config for v in spec.variants)
+    assert base == replace(Config(), cycle="nedc", repeat=1, total_steps=1180, chunk_steps=590,
+                           learning_starts=256, buffer_size=5000, epsilon_decay_steps=1000)
+    assert g == replace(base, gamma=0.9) and spec.variants[1].changes == {"gamma": 0.9}
+    assert [k for k, *_ in spec.cases()] == ["1xnedc@0.8", "1xnedc@0.3"]
+    assert dict(spec.dp) == {"soc_points": 31, "torque_points": 31}
+    # --set overrides [sweep] keys and every variant, after the variants' own keys
+    s2 = load_spec(_spec(tmp_path), {"seeds": [3], "gamma": 0.7, "steps": 590})
+    assert s2.seeds == (3,) and {v.config.gamma for v in s2.variants} == {0.7}
+    assert s2.variants[0].config.total_steps == 590
+    tau = load_spec(_spec(tmp_path, TINY + "tau = 1\n")).variants[1].config.tau
+    assert tau == 1.0 and isinstance(tau, float)   # an int is accepted for a float field
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("gamma = 0.9", "gama = 0.9"), "unknown key 'gama' in variant 'gamma-0.9'; did you mean 'gamma'?"),
+    (("gamma = 0.9", 'gamma = "high"'), "'gamma' in variant 'gamma-0.9' must be float"),
+    (("steps = 1180", "steps = 1180.5"), "'total_steps' in [sweep] must be int"),
+    (("gamma = 0.9", "bound = 3"), "'bound' in variant 'gamma-0.9' must be str"),
+    (("gamma = 0.9", 'bound = "sigmoid"'), "variant 'gamma-0.9': unknown bound 'sigmoid'"),
+    (("gamma = 0.9", "action_modes = true"), "must be int"),
+    (("seeds = [0, 1]", "seeds = [0, 0]"), "seeds must be a list of distinct integers"),
+    (("seeds = [0, 1]", ""), "[sweep] needs seeds"),
+    (('eval = ["1xnedc"]', 'eval = ["1xnowhere"]'), "nowhere"),
+    (("eval_soc0 = [0.8, 0.3]", "eval_soc0 = [1.5]"), "1.5"),
+    (('extends = "base"', 'extends = "nope"'), "extends 'nope', which is not an earlier variant"),
+    (('name = "gamma-0.9"', 'name = "base"'), "variant name 'base' is used twice"),
+    (('name = "gamma-0.9"', 'name = "a/b"'), "needs a name"),
+    (("[[variant]]", "[other]\n[[variant]]"), "unknown table(s) other"),
+    (("[sweep]", "[sweeep]"), "missing the [sweep] table"),
+    (("[sweep]\n", ""), "missing the [sweep] table"),
+    (("[[variant]]", "[[variant]"), "not valid TOML"),
+])
+def test_bad_spec_is_one_clear_error(tmp_path, edit, message):
+    text = TINY.replace(*edit, 1)
+    with pytest.raises(InputError) as exc:
+        load_spec(_spec(tmp_path, text))
+    assert message in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_no_variants_and_cli_exit_status(tmp_path, capsys):
+    text = TINY.split("[[variant]]")[0]
+    with pytest.raises(InputError, match=r"at least one \[\[variant\]\]"):
+        load_spec(_spec(tmp_path, text))
+    bad = _spec(tmp_path, TINY.replace("gamma = 0.9", "gama = 0.9"), "bad.toml")
+    assert main(["sweep", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "did you mean 'gamma'" in err
+    assert not (tmp_path / "o").exists()
+
+
+@dataclass(frozen=True)
+class _Env:
+    soc0_low: float = 0.3
+    reward_scale: float = 10.0
+
+
+@dataclass(frozen=True)
+class _Net:
+    hidden: int = 64
+
+
+@dataclass(frozen=True)
+class _Algo:
+    gamma: float = 0.5
+    reward_scale: float = 1.0
+    env: _Env = field(default_factory=_Env)
+    actor: _Net = field(default_factory=_Net)
+    critic: _Net = field(default_factory=_Net)
+
+
+def test_overrides_recurse_into_nested_dataclasses():
+    """The training config may be split into algorithm and nested environment settings: a key
+    works wherever its field lives (a top-level field first); a dotted path picks one of two
+    equal names."""
+    c = apply_overrides(_Algo(), {"soc0_low": 0.8, "gamma": 1, "env.reward_scale": 2.0,
+                                  "reward_scale": 3.0, "critic.hidden": 32})
+    assert c == _Algo(gamma=1.0, reward_scale=3.0, env=_Env(soc0_low=0.8, reward_scale=2.0),
+                      critic=_Net(32))
+    with pytest.raises(InputError, match="ambiguous key 'hidden'.*actor.hidden, critic.hidden"):
+        apply_overrides(_Algo(), {"hidden": 32})
+    with pytest.raises(InputError, match="'env.soc0_low' must be float"):
+        apply_overrides(_Algo(), {"env.soc0_low": "low"})
+    with pytest.raises(InputError, match="did you mean 'soc0_low'"):
+        apply_overrides(_Algo(), {"soc_low": 0.8})
+
+
+def test_reproduction_spec_chain():
+    """The shipped study: the paper's agent first, one departure per row, ending at today's
+    training defaults (if this fails after a change of Config's defaults, update the spec)."""
+    spec = load_spec(ROOT / "sweeps" / "paper_reproduction.toml")
+    v = {x.name: x for x in spec.variants}
+    paper = v["paper"].config
+    assert (paper.action_modes, paper.bound, paper.equivalence_factor, paper.gamma,
+            paper.exploration_noise, paper.total_steps, paper.soc0_low, paper.soc0_high) == (
+        2, "tanh", 1.0, 0.99, 0.02, 172_800, 0.3, 0.8)
+    assert v["defaults"].config == Config(), "the chain must end at today's defaults"
+    assert v["defaults-fixed-soc0"].config == replace(Config(), soc0_low=0.8, soc0_high=0.8)
+    for prev, cur in zip(spec.variants, spec.variants[1:]):
+        assert cur.extends == prev.name and len(cur.changes) <= 2, cur.name
+    assert spec.seeds == (0, 1, 2, 3, 4) and spec.eval_soc0 == (0.8, 0.3)
+    assert spec.eval_cycles == (("wltc", 3),)
+
+
+# --------------------------------------------------------------------------- running
+
+
+def _costs(doc):
+    return {(r["variant"], r["seed"], k): e["cost_cny"] for r in doc["trials"]
+            for k, e in r["eval"].items()}
+
+
+@pytest.fixture(scope="module")
+def process_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sweep_process")
+    t0 = time.perf_counter()
+    doc = run_sweep(load_spec(_spec(tmp)), tmp / "out", backend="process", max_concurrent=2,
+                    progress=False)
+    return tmp / "out", doc, time.perf_counter() - t0
+
+
+def test_process_backend_writes_every_trial(process_run):
+    out, doc, wall = process_run
+    assert doc == json.loads((out / "summary.json").read_text())
+    assert doc["n_trials"] == doc["n_finished"] == 4
+    assert {(r["variant"], r["seed"]) for r in doc["trials"]} == {
+        ("base", 0), ("base", 1), ("gamma-0.9", 0), ("gamma-0.9", 1)}
+    base = json.loads((out / "dp.json").read_text())
+    for r in doc["trials"]:
+        assert r["node"] == socket.gethostname() and r["wall_s"] > 0
+        for key in ("1xnedc@0.8", "1xnedc@0.3"):
+            e, b = r["eval"][key], base[key]
+            assert e["gap_dp_pct"] == pytest.approx((e["cost_cny"] - b["dp"]) / b["dp"] * 100)
+            assert e["beats_cdcs"] is (e["cost_cny"] < b["cdcs"])
+        assert (out / "trials" / r["variant"] / f"seed_{r['seed']}" / "best_policy.npz").is_file()
+    md = (out / "summary.md").read_text()
+    assert "| base | 2 |" in md and "| gamma-0.9 | 2 |" in md and "1xnedc@0.3" in md
+    print(f"process sweep of 4 tiny trials: {wall:.0f} s")
+
+
+def test_existing_folder_refused_and_resume_reruns_only_missing(process_run, tmp_path, capsys):
+    src, doc, _ = process_run
+    out = tmp_path / "out"
+    shutil.copytree(src, out)
+    spec = load_spec(_spec(tmp_path))
+    with pytest.raises(InputError, match="pass --resume"):
+        run_sweep(spec, out, backend="process")
+    victim = out / "trials" / "gamma-0.9" / "seed_1" / "trial.json"
+    victim.unlink()
+    kept = {p: p.stat().st_mtime_ns for p in out.glob("trials/*/*/trial.json")}
+    capsys.readouterr()
+    doc2 = run_sweep(spec, out, backend="process", max_concurrent=1, resume=True)
+    text = capsys.readouterr().out
+    assert "1 of 4 trials to run" in text and text.count("] ") == 1
+    assert "gamma-0.9 seed 1" in text
+    assert all(p.stat().st_mtime_ns == t for p, t in kept.items())
+    assert victim.is_file() and _costs(doc2) == pytest.approx(_costs(doc))
+    changed = load_spec(_spec(tmp_path, TINY.replace("gamma = 0.9", "gamma = 0.8"), "t2.toml"))
+    with pytest.raises(InputError, match="spec differs"):
+        run_sweep(changed, out, backend="process", resume=True)
+
+
+def test_interrupted_trial_resumes_to_the_same_result(process_run, tmp_path):
+    """One trial stopped after its first chunk, then resumed: the numbers of the uninterrupted
+    run (here in-process, so also the serial backend against the process backend)."""
+    _, doc, _ = process_run
+    spec = load_spec(_spec(tmp_path), {"seeds": [1]})
+    spec = replace(spec, variants=spec.variants[:1])
+    out = tmp_path / "out"
+    d1 = run_sweep(spec, out, backend="serial", progress=False, stop_after_chunks=1)
+    assert d1["n_finished"] == 0
+    assert (out / "trials" / "base" / "seed_1" / "checkpoint.npz").is_file()
+    d2 = run_sweep(spec, out, backend="serial", progress=False, resume=True)
+    ref = {k: v for k, v in _costs(doc).items() if k[:2] == ("base", 1)}
+    assert _costs(d2) == pytest.approx(ref, rel=1e-9)
+
+
+def test_train_in_parallel_matches_the_sweep_trials(process_run, tmp_path):
+    """rl.train.train with max_concurrent (what compare uses) trains the same networks."""
+    from phev_ems.rl.train import train
+
+    src, _, _ = process_run
+    cfg = load_spec(_spec(tmp_path)).variants[0].config
+    train(cfg, [0, 1], tmp_path / "run", progress=False, max_concurrent=2)
+    for s in (0, 1):
+        a = np.load(tmp_path / "run" / f"seed_{s}" / "best_policy.npz")
+        b = np.load(src / "trials" / "base" / f"seed_{s}" / "best_policy.npz")
+        assert all(np.array_equal(a[k], b[k]) for k in a.files if k != "header")
+
+
+def test_sweep_report_table(process_run, tmp_path):
+    src, _, _ = process_run
+    text = write_reproduction(src, tmp_path / "docs" / "reproduction.md")
+    rows = [r for r in text.splitlines() if r.startswith("| ")]
+    assert len(rows) == 3 and rows[1].startswith("| base |") and rows[2].startswith("| gamma-0.9 |")
+    assert "gamma = 0.9" in rows[2] and "of 2" in rows[2]
+    assert rows[2].rstrip(" |").split("|")[-1].strip().count("/") == 1  # change vs. base row
+    assert str(tmp_path) not in text
+
+
+# --------------------------------------------------------------------------- Ray
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ray_address(jax_cache):
+    """A Ray head on this machine, started and stopped by this fixture (its own process group,
+    so teardown ends exactly the processes it started). Token authentication (on by default in
+    Ray 2.6x) with a random token in a private file."""
+    ray = pytest.importorskip("ray", reason="ray is not installed: pip install -e '.[ray]'")
+    tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))   # short: Ray's socket paths
+    token = tmp / "token"
+    token.write_text(os.urandom(32).hex())
+    token.chmod(0o600)
+    env = dict(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(token))
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    port = _free_port()
+    log = tmp / "head.log"
+    cmd = [str(Path(sys.executable).parent / "ray"), "start", "--head", "--block",
+           "--node-ip-address=127.0.0.1", f"--port={port}", "--num-cpus=2",
+           "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={tmp / 'r'}",
+           "--object-store-memory=100000000"]
+    proc = subprocess.Popen(cmd, stdout=log.open("w"), stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    try:
+        for _ in range(120):
+            if "Ray runtime started" in log.read_text() or proc.poll() is not None:
+                break
+            time.sleep(0.5)
+        assert proc.poll() is None and "Ray runtime started" in log.read_text(), log.read_text()
+        yield f"127.0.0.1:{port}"
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        for k, v in old.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def test_ray_cluster_backend_gives_the_same_costs(process_run, ray_address, tmp_path, capsys):
+    _, doc, _ = process_run
+    t0 = time.perf_counter()
+    assert main(["sweep", str(_spec(tmp_path)), "--out", str(tmp_path / "out"),
+                 "--address", ray_address, "--max-concurrent", "2"]) == 0
+    wall = time.perf_counter() - t0
+    text = capsys.readouterr().out
+    assert f"on ray at {ray_address}" in text and text.count("] ") == 4
+    rdoc = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert rdoc["n_finished"] == 4
+    assert all("/" in r["node"] for r in rdoc["trials"])        # Ray node IP / id
+    assert _costs(rdoc) == pytest.approx(_costs(doc), rel=1e-9)
+    print(f"ray sweep of 4 tiny trials: {wall:.0f} s")
