@@ -3,6 +3,7 @@ costs), --resume, interruption, and the shipped reproduction spec. Tiny budgets 
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
@@ -45,10 +46,13 @@ dp_torque_points = 31
 name = "base"
 
 [[variant]]
-name = "gamma-0.9"
+name = "longer"
 extends = "base"
-gamma = 0.9
+steps = 1770
 """
+# The variants differ only outside the compiled training chunk (its number of chunks), so every
+# worker compiles it once (the persistent cache below); a gamma would compile it twice.
+V2 = "steps = 1770"
 
 
 def _spec(tmp_path, text=TINY, name="tiny.toml"):
@@ -76,36 +80,36 @@ def jax_cache(tmp_path_factory):
 
 def test_good_spec(tmp_path):
     spec = load_spec(_spec(tmp_path))
-    assert [v.name for v in spec.variants] == ["base", "gamma-0.9"]
+    assert [v.name for v in spec.variants] == ["base", "longer"]
     assert len(spec.trials()) == 4
     base, g = (v.config for v in spec.variants)
     assert base == replace(Config(), cycle="nedc", repeat=1, total_steps=1180, chunk_steps=590,
                            learning_starts=256, buffer_size=5000, epsilon_decay_steps=1000)
-    assert g == replace(base, gamma=0.9) and spec.variants[1].changes == {"gamma": 0.9}
+    assert g == replace(base, total_steps=1770) and spec.variants[1].changes == {"steps": 1770}
     assert [k for k, *_ in spec.cases()] == ["1xnedc@0.8", "1xnedc@0.3"]
     assert dict(spec.dp) == {"soc_points": 31, "torque_points": 31}
     # --set overrides [sweep] keys and every variant, after the variants' own keys
     s2 = load_spec(_spec(tmp_path), {"seeds": [3], "gamma": 0.7, "steps": 590})
     assert s2.seeds == (3,) and {v.config.gamma for v in s2.variants} == {0.7}
-    assert s2.variants[0].config.total_steps == 590
+    assert {v.config.total_steps for v in s2.variants} == {590}
     tau = load_spec(_spec(tmp_path, TINY + "tau = 1\n")).variants[1].config.tau
     assert tau == 1.0 and isinstance(tau, float)   # an int is accepted for a float field
 
 
 @pytest.mark.parametrize("edit, message", [
-    (("gamma = 0.9", "gama = 0.9"), "unknown key 'gama' in variant 'gamma-0.9'; did you mean 'gamma'?"),
-    (("gamma = 0.9", 'gamma = "high"'), "'gamma' in variant 'gamma-0.9' must be float"),
+    ((V2, V2 + "\ngama = 0.9"), "unknown key 'gama' in variant 'longer'; did you mean 'gamma'?"),
+    ((V2, V2 + '\ngamma = "high"'), "'gamma' in variant 'longer' must be float"),
     (("steps = 1180", "steps = 1180.5"), "'total_steps' in [sweep] must be int"),
-    (("gamma = 0.9", "bound = 3"), "'bound' in variant 'gamma-0.9' must be str"),
-    (("gamma = 0.9", 'bound = "sigmoid"'), "variant 'gamma-0.9': unknown bound 'sigmoid'"),
-    (("gamma = 0.9", "action_modes = true"), "must be int"),
+    ((V2, V2 + "\nbound = 3"), "'bound' in variant 'longer' must be str"),
+    ((V2, V2 + '\nbound = "sigmoid"'), "variant 'longer': unknown bound 'sigmoid'"),
+    ((V2, V2 + "\naction_modes = true"), "must be int"),
     (("seeds = [0, 1]", "seeds = [0, 0]"), "seeds must be a list of distinct integers"),
     (("seeds = [0, 1]", ""), "[sweep] needs seeds"),
     (('eval = ["1xnedc"]', 'eval = ["1xnowhere"]'), "nowhere"),
     (("eval_soc0 = [0.8, 0.3]", "eval_soc0 = [1.5]"), "1.5"),
     (('extends = "base"', 'extends = "nope"'), "extends 'nope', which is not an earlier variant"),
-    (('name = "gamma-0.9"', 'name = "base"'), "variant name 'base' is used twice"),
-    (('name = "gamma-0.9"', 'name = "a/b"'), "needs a name"),
+    (('name = "longer"', 'name = "base"'), "variant name 'base' is used twice"),
+    (('name = "longer"', 'name = "a/b"'), "needs a name"),
     (("[[variant]]", "[other]\n[[variant]]"), "unknown table(s) other"),
     (("[sweep]", "[sweeep]"), "missing the [sweep] table"),
     (("[sweep]\n", ""), "missing the [sweep] table"),
@@ -122,7 +126,7 @@ def test_no_variants_and_cli_exit_status(tmp_path, capsys):
     text = TINY.split("[[variant]]")[0]
     with pytest.raises(InputError, match=r"at least one \[\[variant\]\]"):
         load_spec(_spec(tmp_path, text))
-    bad = _spec(tmp_path, TINY.replace("gamma = 0.9", "gama = 0.9"), "bad.toml")
+    bad = _spec(tmp_path, TINY + "gama = 0.9\n", "bad.toml")
     assert main(["sweep", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "did you mean 'gamma'" in err
@@ -201,10 +205,10 @@ def process_run(tmp_path_factory):
 
 def test_process_backend_writes_every_trial(process_run):
     out, doc, wall = process_run
-    assert doc == json.loads((out / "summary.json").read_text())
+    assert doc.pop("failed") == [] and doc == json.loads((out / "summary.json").read_text())
     assert doc["n_trials"] == doc["n_finished"] == 4
     assert {(r["variant"], r["seed"]) for r in doc["trials"]} == {
-        ("base", 0), ("base", 1), ("gamma-0.9", 0), ("gamma-0.9", 1)}
+        ("base", 0), ("base", 1), ("longer", 0), ("longer", 1)}
     base = json.loads((out / "dp.json").read_text())
     for r in doc["trials"]:
         assert r["node"] == socket.gethostname() and r["wall_s"] > 0
@@ -214,7 +218,7 @@ def test_process_backend_writes_every_trial(process_run):
             assert e["beats_cdcs"] is (e["cost_cny"] < b["cdcs"])
         assert (out / "trials" / r["variant"] / f"seed_{r['seed']}" / "best_policy.npz").is_file()
     md = (out / "summary.md").read_text()
-    assert "| base | 2 |" in md and "| gamma-0.9 | 2 |" in md and "1xnedc@0.3" in md
+    assert "| base | 2 |" in md and "| longer | 2 |" in md and "1xnedc@0.3" in md
     print(f"process sweep of 4 tiny trials: {wall:.0f} s")
 
 
@@ -225,32 +229,32 @@ def test_existing_folder_refused_and_resume_reruns_only_missing(process_run, tmp
     spec = load_spec(_spec(tmp_path))
     with pytest.raises(InputError, match="pass --resume"):
         run_sweep(spec, out, backend="process")
-    victim = out / "trials" / "gamma-0.9" / "seed_1" / "trial.json"
+    victim = out / "trials" / "longer" / "seed_1" / "trial.json"
     victim.unlink()
     kept = {p: p.stat().st_mtime_ns for p in out.glob("trials/*/*/trial.json")}
     capsys.readouterr()
     doc2 = run_sweep(spec, out, backend="process", max_concurrent=1, resume=True)
     text = capsys.readouterr().out
     assert "1 of 4 trials to run" in text and text.count("] ") == 1
-    assert "gamma-0.9 seed 1" in text
+    assert "longer seed 1" in text
     assert all(p.stat().st_mtime_ns == t for p, t in kept.items())
     assert victim.is_file() and _costs(doc2) == pytest.approx(_costs(doc))
-    changed = load_spec(_spec(tmp_path, TINY.replace("gamma = 0.9", "gamma = 0.8"), "t2.toml"))
+    changed = load_spec(_spec(tmp_path, TINY + "gamma = 0.8\n", "t2.toml"))
     with pytest.raises(InputError, match="spec differs"):
         run_sweep(changed, out, backend="process", resume=True)
 
 
 def test_interrupted_trial_resumes_to_the_same_result(process_run, tmp_path):
     """One trial stopped after its first chunk, then resumed: the numbers of the uninterrupted
-    run (here in-process, so also the serial backend against the process backend)."""
+    run."""
     _, doc, _ = process_run
     spec = load_spec(_spec(tmp_path), {"seeds": [1]})
     spec = replace(spec, variants=spec.variants[:1])
     out = tmp_path / "out"
-    d1 = run_sweep(spec, out, backend="serial", progress=False, stop_after_chunks=1)
+    d1 = run_sweep(spec, out, backend="process", progress=False, stop_after_chunks=1)
     assert d1["n_finished"] == 0
     assert (out / "trials" / "base" / "seed_1" / "checkpoint.npz").is_file()
-    d2 = run_sweep(spec, out, backend="serial", progress=False, resume=True)
+    d2 = run_sweep(spec, out, backend="process", progress=False, resume=True)
     ref = {k: v for k, v in _costs(doc).items() if k[:2] == ("base", 1)}
     assert _costs(d2) == pytest.approx(ref, rel=1e-9)
 
@@ -272,8 +276,8 @@ def test_sweep_report_table(process_run, tmp_path):
     src, _, _ = process_run
     text = write_reproduction(src, tmp_path / "docs" / "reproduction.md")
     rows = [r for r in text.splitlines() if r.startswith("| ")]
-    assert len(rows) == 3 and rows[1].startswith("| base |") and rows[2].startswith("| gamma-0.9 |")
-    assert "gamma = 0.9" in rows[2] and "of 2" in rows[2]
+    assert len(rows) == 3 and rows[1].startswith("| base |") and rows[2].startswith("| longer |")
+    assert "steps = 1770" in rows[2] and "of 2" in rows[2]
     assert rows[2].rstrip(" |").split("|")[-1].strip().count("/") == 1  # change vs. base row
     assert str(tmp_path) not in text
 
@@ -292,7 +296,8 @@ def ray_address(jax_cache):
     """A Ray head on this machine, started and stopped by this fixture (its own process group,
     so teardown ends exactly the processes it started). Token authentication (on by default in
     Ray 2.6x) with a random token in a private file."""
-    ray = pytest.importorskip("ray", reason="ray is not installed: pip install -e '.[ray]'")
+    if importlib.util.find_spec("ray") is None:
+        pytest.skip("ray is not installed: pip install -e '.[test,ray]'")
     tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))   # short: Ray's socket paths
     token = tmp / "token"
     token.write_text(os.urandom(32).hex())
@@ -300,6 +305,7 @@ def ray_address(jax_cache):
     env = dict(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(token))
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
+    import ray   # after the token settings: Ray reads them when first imported
     port = _free_port()
     log = tmp / "head.log"
     cmd = [str(Path(sys.executable).parent / "ray"), "start", "--head", "--block",
@@ -320,7 +326,7 @@ def ray_address(jax_cache):
             ray.shutdown()
         os.killpg(proc.pid, signal.SIGTERM)
         try:
-            proc.wait(10)
+            proc.wait(3)    # Ray drains for up to 30 s on SIGTERM; nothing to save here
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(10)

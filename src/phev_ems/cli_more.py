@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 
 def _cmd_dp_study(args) -> int:
@@ -102,7 +103,9 @@ def _cmd_sweep(args) -> int:
                     max_concurrent=args.max_concurrent, resume=args.resume)
     print(f"{doc['n_finished']} of {doc['n_trials']} trials finished; wrote {args.out}/"
           "summary.json and summary.md")
-    return 0
+    for rec in doc["failed"]:
+        print(f"failed: {rec['variant']} seed {rec['seed']}: {rec['error']}", file=sys.stderr)
+    return 1 if doc["failed"] else 0
 
 
 def _cmd_sweep_report(args) -> int:

@@ -16,8 +16,10 @@ backend returns the same numbers.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import socket
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
@@ -31,11 +33,9 @@ BACKENDS = ("auto", "ray", "process", "serial")
 
 
 def ray_available() -> bool:
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Whether ray is installed (without importing it: Ray reads its authentication settings
+    from the environment when first imported)."""
+    return importlib.util.find_spec("ray") is not None
 
 
 def choose_backend(backend: str, address: str | None = None) -> str:
@@ -52,14 +52,10 @@ def choose_backend(backend: str, address: str | None = None) -> str:
 
 def node_name() -> str:
     """Where this job runs: the Ray node's IP and short id inside a Ray task, else the hostname."""
-    try:
-        import ray
-
-        if ray.is_initialized():
-            ctx = ray.get_runtime_context()
-            return f"{ray.util.get_node_ip_address()}/{ctx.get_node_id()[:8]}"
-    except ImportError:
-        pass
+    ray = sys.modules.get("ray")   # imported by the Ray worker running this job, if any
+    if ray is not None and ray.is_initialized():
+        ctx = ray.get_runtime_context()
+        return f"{ray.util.get_node_ip_address()}/{ctx.get_node_id()[:8]}"
     return socket.gethostname()
 
 

@@ -246,10 +246,13 @@ def run_trial(job: dict) -> dict:
 
     t0 = time.perf_counter()
     out = Path(job["out"])
-    veh = load_vehicle(job["vehicle"])
-    res = train_seed(job["config"], veh, out, resume=True, progress=False,
-                     stop_after_chunks=job.get("stop_after_chunks"))
     head = dict(variant=job["variant"], seed=job["seed"], node=node_name())
+    try:
+        veh = load_vehicle(job["vehicle"])
+        res = train_seed(job["config"], veh, out, resume=True, progress=False,
+                         stop_after_chunks=job.get("stop_after_chunks"))
+    except Exception as exc:  # one failed trial must not end the others; reported, not saved
+        return dict(head, error=f"{type(exc).__name__}: {exc}")
     if res.get("interrupted"):
         return dict(head, interrupted=True, chunks=res["chunks"])
     policy = load_policy(out / "best_policy.npz")
@@ -318,13 +321,17 @@ def run_sweep(spec: Spec, out, backend: str = "auto", address: str | None = None
               f"{backend}" + (f" at {address}" if address else ""), flush=True)
     t0, n_done = time.perf_counter(), [0]
 
+    failed = []
+
     def finished(i, rec):
         n_done[0] += 1
-        if not rec.get("interrupted"):
+        if "error" in rec:
+            failed.append(rec)
+        elif not rec.get("interrupted"):
             write_json(Path(jobs[i]["out"]) / "trial.json", rec)
         if progress:
             print(f"[{n_done[0]}/{len(jobs)} {time.perf_counter() - t0:.0f} s] "
                   + sweep_report.trial_line(rec), flush=True)
 
     run_jobs(run_trial, jobs, backend, address, max_concurrent, finished)
-    return sweep_report.write_summary(spec, out, base)
+    return dict(sweep_report.write_summary(spec, out, base), failed=failed)

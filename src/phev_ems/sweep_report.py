@@ -17,6 +17,8 @@ def trial_line(rec: dict) -> str:
     head = f"{rec['variant']} seed {rec['seed']} on {rec['node']}"
     if rec.get("interrupted"):
         return f"{head}: interrupted after chunk {rec['chunks']}"
+    if "error" in rec:
+        return f"{head}: FAILED ({rec['error']}); run again with --resume"
     costs = ", ".join(f"{k} {e['cost_cny']:.2f}" for k, e in rec["eval"].items())
     return f"{head}: {rec['wall_s']:.0f} s, cost {costs} CNY"
 
