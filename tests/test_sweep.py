@@ -215,10 +215,11 @@ def test_process_backend_writes_every_trial(process_run):
         for key in ("1xnedc@0.8", "1xnedc@0.3"):
             e, b = r["eval"][key], base[key]
             assert e["gap_dp_pct"] == pytest.approx((e["cost_cny"] - b["dp"]) / b["dp"] * 100)
-            assert e["beats_cdcs"] is (e["cost_cny"] < b["cdcs"])
+            assert e["beats_cdcs"] is (e["cost_cny"] < b["cdcs"] and e["shortfall_s"] == 0)
+            assert e["comparable_with_dp"] is (e["shortfall_s"] == 0 and e["soc_min"] >= 0.2995)
         assert (out / "trials" / r["variant"] / f"seed_{r['seed']}" / "best_policy.npz").is_file()
     md = (out / "summary.md").read_text()
-    assert "| base | 2 |" in md and "| longer | 2 |" in md and "1xnedc@0.3" in md
+    assert "comparable with DP" in md and "| base | 2 |" in md and "| longer | 2 |" in md and "1xnedc@0.3" in md
     print(f"process sweep of 4 tiny trials: {wall:.0f} s")
 
 

@@ -21,6 +21,7 @@ import os
 import socket
 import sys
 import time
+import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from multiprocessing import get_context
@@ -94,7 +95,9 @@ def _run_ray(fn, jobs, address, max_concurrent, done):
     if started:
         kw = dict(address=address) if address else dict(
             address="local", num_cpus=max_concurrent or os.cpu_count(), include_dashboard=False)
-        ray.init(log_to_driver=False, configure_logging=False, **kw)
+        with warnings.catch_warnings():  # Ray starts its processes with fork + exec: harmless
+            warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
+            ray.init(log_to_driver=False, configure_logging=False, **kw)
     n = max_concurrent or max(1, int(ray.cluster_resources().get("CPU", 1)))
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(fn)

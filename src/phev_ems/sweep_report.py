@@ -1,7 +1,9 @@
 """Summaries of a sweep (``summary.json``, ``summary.md``) and the reproduction-study table.
 
 Gaps are relative cost differences in percent: ``gap_dp_pct = (cost - DP) / DP * 100``, likewise
-``gap_cdcs_pct`` against the rule-based CD-CS baseline (negative: cheaper than CD-CS).
+``gap_cdcs_pct`` against the rule-based CD-CS baseline (negative: cheaper than CD-CS). A run
+``comparable_with_dp`` met the demand and kept SOC in DP's window (report.compare.comparable); a
+seed ``beats_cdcs`` when it is cheaper than CD-CS with the demand met.
 """
 
 from __future__ import annotations
@@ -24,12 +26,15 @@ def trial_line(rec: dict) -> str:
 
 
 def _with_gaps(rec: dict, base: dict) -> dict:
+    from .report.compare import comparable
+
     ev = {}
     for key, e in rec["eval"].items():
         dp, cd = base[key]["dp"], base[key]["cdcs"]
         ev[key] = dict(e, gap_dp_pct=(e["cost_cny"] - dp) / dp * 100,
                        gap_cdcs_pct=(e["cost_cny"] - cd) / cd * 100,
-                       beats_cdcs=bool(e["cost_cny"] < cd))
+                       comparable_with_dp=comparable(e),
+                       beats_cdcs=bool(e["cost_cny"] < cd and e["shortfall_s"] == 0))
     return dict(rec, eval=ev)
 
 
@@ -56,6 +61,7 @@ def stats(recs: list[dict], variant: str, case: str) -> dict:
     e = [r["eval"][case] for r in rs]
     return dict(n=len(rs), cost=[x["cost_cny"] for x in e], gap_dp=[x["gap_dp_pct"] for x in e],
                 gap_cdcs=[x["gap_cdcs_pct"] for x in e],
+                n_comparable=sum(x["comparable_with_dp"] for x in e),
                 beats=[r["seed"] for r in rs if r["eval"][case]["beats_cdcs"]])
 
 
@@ -70,13 +76,17 @@ def summary_md(spec, recs: list[dict], base: dict) -> str:
         dp, cd = base[key]["dp"], base[key]["cdcs"]
         lines += [f"## {key}: DP {dp:.2f} CNY, CD-CS {cd:.2f} CNY", "",
                   "| variant | seeds done | cost CNY | gap to DP % | gap to CD-CS % | "
-                  "seeds cheaper than CD-CS |", "|---|---|---|---|---|---|"]
+                  "seeds cheaper than CD-CS | comparable with DP |", "|---|---|---|---|---|---|---|"]
         for v in spec.variants:
             s = stats(recs, v.name, key)
             beats = ", ".join(map(str, s["beats"])) or "none"
             lines.append(f"| {v.name} | {s['n']} | {_ms(s['cost'])} | {_ms(s['gap_dp'], '.1f')} "
-                         f"| {_ms(s['gap_cdcs'], '.1f')} | {beats if s['n'] else 'n/a'} |")
+                         f"| {_ms(s['gap_cdcs'], '.1f')} | {beats if s['n'] else 'n/a'} "
+                         f"| {s['n_comparable']} of {s['n']} |")
         lines.append("")
+    lines += ["Comparable with DP: demand met and SOC kept in DP's window; the other runs solve an "
+              "easier problem (their gaps can be negative). Cheaper than CD-CS counts only runs "
+              "that met the demand.", ""]
     return "\n".join(lines)
 
 
@@ -125,7 +135,8 @@ def reproduction_md(spec, recs: list[dict], base: dict) -> str:
         st = [stats(recs, v.name, k) for k in keys]
         cells = [v.name, _changes(v)]
         for s in st:
-            cells += [_ms(s["cost"]), _ms(s["gap_dp"], ".1f")]
+            mark = " †" if s["n_comparable"] < s["n"] else ""
+            cells += [_ms(s["cost"]), _ms(s["gap_dp"], ".1f") + mark]
         n = st[0]["n"]
         both = set.intersection(*(set(s["beats"]) for s in st)) if n else set()
         cells.append(f"{len(both)} of {n}" if n else "n/a")
@@ -136,7 +147,8 @@ def reproduction_md(spec, recs: list[dict], base: dict) -> str:
         seen[v.name], last = means, v.name
         lines.append("| " + " | ".join(cells) + " |")
     dp = ", ".join(f"{k} DP {base[k]['dp']:.2f} / CD-CS {base[k]['cdcs']:.2f}" for k in keys)
-    return "\n".join(lines) + f"\n\nBaselines (CNY): {dp}.\n"
+    return "\n".join(lines) + (f"\n\nBaselines (CNY): {dp}. †: a seed missed the demand or "
+                                "left DP's SOC window (not comparable with DP).\n")
 
 
 def write_reproduction(sweep_dir, out_file, title: str | None = None) -> str:
