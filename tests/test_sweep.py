@@ -260,6 +260,7 @@ def test_interrupted_trial_resumes_to_the_same_result(process_run, tmp_path):
     assert _costs(d2) == pytest.approx(ref, rel=1e-9)
 
 
+@pytest.mark.filterwarnings("ignore:Mean of empty slice", "ignore:All-NaN slice")
 def test_train_in_parallel_matches_the_sweep_trials(process_run, tmp_path):
     """rl.train.train with max_concurrent (what compare uses) trains the same networks."""
     from phev_ems.rl.train import train
