@@ -21,7 +21,7 @@ import pytest
 
 from phev_ems.cli import main
 from phev_ems.errors import InputError
-from phev_ems.overrides import apply_overrides
+from phev_ems.overrides import apply_overrides, get_value
 from phev_ems.rl.pdqn_td3 import Config
 from phev_ems.sweep import load_spec, run_sweep
 from phev_ems.sweep_report import write_reproduction
@@ -83,16 +83,17 @@ def test_good_spec(tmp_path):
     assert [v.name for v in spec.variants] == ["base", "longer"]
     assert len(spec.trials()) == 4
     base, g = (v.config for v in spec.variants)
-    assert base == replace(Config(), cycle="nedc", repeat=1, total_steps=1180, chunk_steps=590,
-                           learning_starts=256, buffer_size=5000, epsilon_decay_steps=1000)
+    assert base == apply_overrides(Config(), dict(
+        cycle="nedc", repeat=1, total_steps=1180, chunk_steps=590, learning_starts=256,
+        buffer_size=5000, epsilon_decay_steps=1000))
     assert g == replace(base, total_steps=1770) and spec.variants[1].changes == {"steps": 1770}
     assert [k for k, *_ in spec.cases()] == ["1xnedc@0.8", "1xnedc@0.3"]
     assert dict(spec.dp) == {"soc_points": 31, "torque_points": 31}
     # --set overrides [sweep] keys and every variant, after the variants' own keys
     s2 = load_spec(_spec(tmp_path), {"seeds": [3], "gamma": 0.7, "steps": 590})
-    assert s2.seeds == (3,) and {v.config.gamma for v in s2.variants} == {0.7}
+    assert s2.seeds == (3,) and {get_value(v.config, "gamma") for v in s2.variants} == {0.7}
     assert {v.config.total_steps for v in s2.variants} == {590}
-    tau = load_spec(_spec(tmp_path, TINY + "tau = 1\n")).variants[1].config.tau
+    tau = get_value(load_spec(_spec(tmp_path, TINY + "tau = 1\n")).variants[1].config, "tau")
     assert tau == 1.0 and isinstance(tau, float)   # an int is accepted for a float field
 
 
@@ -174,12 +175,13 @@ def test_reproduction_spec_chain():
     training defaults (if this fails after a change of Config's defaults, update the spec)."""
     spec = load_spec(ROOT / "sweeps" / "paper_reproduction.toml")
     v = {x.name: x for x in spec.variants}
-    paper = v["paper"].config
-    assert (paper.action_modes, paper.bound, paper.equivalence_factor, paper.gamma,
-            paper.exploration_noise, paper.total_steps, paper.soc0_low, paper.soc0_high) == (
+    keys = ("action_modes", "bound", "equivalence_factor", "gamma", "exploration_noise",
+            "total_steps", "soc0_low", "soc0_high")
+    assert tuple(get_value(v["paper"].config, k) for k in keys) == (
         2, "tanh", 1.0, 0.99, 0.02, 172_800, 0.3, 0.8)
     assert v["defaults"].config == Config(), "the chain must end at today's defaults"
-    assert v["defaults-fixed-soc0"].config == replace(Config(), soc0_low=0.8, soc0_high=0.8)
+    assert v["defaults-fixed-soc0"].config == apply_overrides(
+        Config(), dict(soc0_low=0.8, soc0_high=0.8))
     for prev, cur in zip(spec.variants, spec.variants[1:]):
         assert cur.extends == prev.name and len(cur.changes) <= 2, cur.name
     assert spec.seeds == (0, 1, 2, 3, 4) and spec.eval_soc0 == (0.8, 0.3)

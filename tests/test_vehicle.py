@@ -5,15 +5,30 @@ from importlib import resources
 
 import numpy as np
 import pytest
+from conftest import (
+    AREA,
+    CD,
+    ENGINE_MAX_SPEED,
+    ENGINE_MIN_ENGAGE,
+    ETA_EG,
+    ETA_T,
+    F_ROLL,
+    I_ENGINE,
+    I_GEN,
+    I_MOTOR,
+    MASS,
+    Q_C,
+    R_WHEEL,
+    RHO,
+    RPM,
+    G,
+)
 from numpy.testing import assert_allclose
 
 import phev_ems
 from phev_ems import InputError, load_vehicle
 from phev_ems.powertrain import wheel_demand
 from phev_ems.vehicle import Body
-
-from conftest import (AREA, CD, ENGINE_MAX_SPEED, ENGINE_MIN_ENGAGE, ETA_EG, ETA_T, F_ROLL, G,
-                      I_ENGINE, I_GEN, I_MOTOR, MASS, Q_C, R_WHEEL, RHO, RPM)
 
 TOML = resources.files("phev_ems") / "data" / "vehicles" / "byd_dmi.toml"
 
@@ -149,11 +164,11 @@ def test_local_map_file_takes_precedence(tmp_path):
     (("mass_kg = 1500.0", "mass_kg = -1500.0"), "mass_kg = -1500 is not physical"),
     (("capacity_ah = 26.0", "capacity_ah = 0.0"), "capacity_ah = 0 is not physical"),
     (("efficiency = 0.96", "efficiency = 1.2"), "efficiency = 1.2 is not physical"),
-    (("soc_min = 0.2", "soc_min = 0.95"), "soc_min must be below soc_max"),
+    (("soc_min = 0.3", "soc_min = 0.95"), "soc_min must be below soc_max"),
     (("mass_kg = 1500.0", 'mass_kg = "heavy"'), "mass_kg must be a finite number"),
     (("mass_kg = 1500.0", "mass_kg = true"), "mass_kg must be a finite number"),
     (("mass_kg = 1500.0", "mass_kg = nan"), "mass_kg must be a finite number"),
-    (("[cost]", "[costs]"), "missing section [cost]"),
+    (("[cost]", "[costs]"), "unknown section [costs] (did you mean [cost]?)"),
     (("mass_kg = 1500.0", "mass_kg = = 1"), "not valid TOML"),
     (('wot_csv = "maps/engine_advisor_prius_jpn_1nz_wot.csv"', 'wot_csv = "maps/none.csv"'),
      "map file not found: maps/none.csv"),

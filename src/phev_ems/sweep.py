@@ -38,7 +38,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .errors import InputError
-from .overrides import apply_overrides, as_flat_dict
+from .overrides import apply_overrides, as_flat_dict, get_value
 
 SWEEP_KEYS = ("seeds", "eval", "eval_soc0", "vehicle", "dp_soc_points", "dp_torque_points",
               "description")
@@ -131,7 +131,7 @@ def _eval_cycles(value, base) -> tuple:
     from .cycles import load_cycle
 
     if value is None:
-        return ((base.cycle, base.repeat),)
+        return ((get_value(base, "cycle"), get_value(base, "repeat")),)
     if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
         raise InputError(f"[sweep] eval must be a list like [\"3xwltc\"], got {value!r}")
     out = []

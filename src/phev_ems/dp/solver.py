@@ -1,0 +1,341 @@
+"""Dynamic Programming: the global optimum of the energy-management problem on a known cycle.
+
+A Bellman recursion in the manner of Sundstrom and Guzzella's dpm: SOC is the state, clutch x
+engine torque on a grid are the controls, the stage cost is the simulator's step cost (paper
+eq. 26), infeasible pairs are excluded, SOC stays in [soc_low, soc_high] on every step and the
+terminal constraint is configurable.
+
+* The model is the simulator's, through :mod:`phev_ems.powertrain.controls`: everything that
+  does not depend on SOC (operating points, fuel, battery terminal power, mechanical
+  feasibility) is tabulated once per (step, control) by :func:`~phev_ems.powertrain.controls.
+  tabulate`; :func:`~phev_ems.powertrain.controls.at_soc` adds the battery and the step cost per
+  (SOC grid point, control).
+* Backward pass: the cost-to-go is interpolated at the continuous next SOC; next states outside
+  the step's feasible SOC interval and infeasible pairs cost ``BIG``. The last step checks the
+  terminal constraint on the exact next SOC (no interpolation). Earlier steps carry the exact
+  feasible interval [lo_k, hi_k] (the SOCs from which the terminal constraint can still be met,
+  by a Newton step on the most-charging / most-discharging control) and the cost-to-go at its
+  ends: the boundary-line method of Sundstrom, Ambuhl and Guzzella (2010). Interpolation never
+  mixes a feasible grid value with an infeasible (BIG) one, which would turn the constraint into
+  a smeared penalty of ~BIG per grid cell whenever a bound falls between grid points (a terminal
+  constraint inside the SOC window, or steps that must discharge from the window floor); the
+  grid study (``phev-ems dp-study``) shows the remaining grid dependence. When the interval is
+  provably the window on every step (the default problem: terminal bound = window edge, and
+  every step can hold the SOC at either edge) the tracking is skipped, at no cost.
+* Forward pass from the actual SOC0, re-choosing the control at the actual SOC with the
+  interpolated cost-to-go; the action sequence is then replayed through
+  :func:`~phev_ems.simulate` so that the summary comes from the same pipeline as every strategy.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..cycles import DriveCycle
+from ..errors import InputError
+from ..powertrain.battery import battery, end_soc_credit_cny
+from ..powertrain.controls import (
+    ControlTable,
+    at_soc,
+    battery_request_w,
+    control_grid,
+    cycle_table,
+)
+from ..powertrain.step import start_cost_cny
+from ..simulation import SimResult, check_inputs, check_soc0, cycle_arrays, simulate
+from ..strategies import ActionSequence
+from ..vehicle import Vehicle
+from .boundary import bounds_newton, window_binds
+from .interp import interp_value, value_at
+from .problem import BIG, EDGE_TOL, SOC_TOL, DPConfig
+
+CHUNK = 450
+"""Backward-pass steps per compiled chunk (the progress bar advances per chunk)."""
+
+
+@dataclass
+class DPSolution:
+    """Result of :func:`solve_dp`."""
+
+    soc_grid: np.ndarray
+    """SOC grid [-] (soc_points,)."""
+    value_cny: np.ndarray
+    """Cost-to-go [CNY] at the start of every step and the end, by engine state before the step
+    (0 off, 1 on) and SOC (n_steps + 1, 2, soc_points); ``>= BIG`` marks infeasible states."""
+    engine_torque_nm: np.ndarray
+    """Optimal engine torque sequence [N m] (n_steps,)."""
+    clutch: np.ndarray
+    """Optimal clutch sequence, 0/1 (n_steps,)."""
+    dp_cost_cny: float
+    """Backward-pass optimal value at SOC0 [CNY]."""
+    result: SimResult
+    """The replay of the action sequence through :func:`~phev_ems.simulate`."""
+    backward_s: float
+    forward_s: float
+    soc_lower: np.ndarray | None = None
+    """Lower end of the exact feasible SOC interval at the start of every step and the end
+    (n_steps + 1,): below it the terminal constraint cannot be met [-]."""
+    soc_upper: np.ndarray | None = None
+    """Upper end of the feasible SOC interval (n_steps + 1,) [-]."""
+
+
+def _q_values(veh, soc, table: ControlTable, dt_s, window, futures, off_idx, start_cny):
+    """Total cost of each control at each SOC, from engine off and from engine on:
+    stage cost + start cost (from off, for a control that runs the engine) + cost-to-go of the
+    next (SOC, engine state). ``soc`` (S,), table fields (U,); ``futures = (off, on)`` give the
+    cost-to-go of each next engine state; ``off_idx`` are the engine-off controls (torque 0).
+    Returns two arrays (S, U): from off, from on."""
+    a = at_soc(veh, table, soc[:, None], dt_s)
+    nxt = a.batt.soc_next
+    ok = a.feasible & (nxt >= window[0] - SOC_TOL) & (nxt <= window[1] + SOC_TOL)
+    fut_off, fut_on = futures
+    off = jnp.asarray(off_idx)
+    v_next = fut_on(nxt).at[:, off].set(fut_off(nxt[:, off]))
+    q = jnp.where(ok, jnp.minimum(a.cost_cny + v_next, BIG), BIG)
+    start = jnp.full(q.shape[-1], start_cny, q.dtype).at[off].set(0.0)
+    return jnp.where(ok, jnp.minimum(q + start, BIG), BIG), q
+
+
+def _terminal_fn(veh, lo, hi, corrected: bool):
+    """Terminal cost of SOC_N [CNY]: BIG outside [lo, hi]; inside, minus the worth of the energy
+    left above the usable floor (objective ``corrected``) or 0 (``raw``)."""
+    def term(soc):
+        v = -end_soc_credit_cny(veh, soc) if corrected else jnp.zeros_like(soc)
+        return jnp.where((soc >= lo - SOC_TOL) & (soc <= hi + SOC_TOL), v, BIG)
+    return term
+
+
+def _futures(values, bnd, grid, quadratic, bounded):
+    """Cost-to-go functions (engine off, engine on) of the next step from its grid values (2, S)
+    and its feasible interval (lo, v_lo (2,), hi, v_hi (2,))."""
+    soc0, dsoc = grid[0], (grid[-1] - grid[0]) / (grid.shape[0] - 1)
+
+    def f(e):
+        b = (bnd[0], bnd[1][e], bnd[2], bnd[3][e]) if bounded else None
+        return lambda s: interp_value(values[e], s, soc0, dsoc, quadratic, b)
+    return f(0), f(1)
+
+
+def _step_values(veh, grid, table, dt_s, window, nxt_bounds, futures, off_idx, start_cny,
+                 bounded=True):
+    """One Bellman step: cost-to-go (2, S) on the grid (engine off, on), and the exact feasible
+    SOC interval of the step with the cost-to-go at its ends (boundary-line method).
+    ``bounded=False``: the interval is known to be the window (see
+    :func:`phev_ems.dp.boundary.window_binds`)."""
+    lo1, hi1 = nxt_bounds[0], nxt_bounds[2]
+
+    def values(socs):
+        q_off, q_on = _q_values(veh, socs, table, dt_s, window, futures, off_idx, start_cny)
+        return jnp.stack([jnp.min(q_off, axis=1), jnp.min(q_on, axis=1)])
+
+    v = values(grid)
+    if not bounded:
+        return v, (lo1, v[:, 0], hi1, v[:, -1])
+    lo, hi = bounds_newton(veh, lo1, hi1, lo1, hi1, table, dt_s, window)
+
+    # The bounds need refining, and their values computing, only where one is inside the window.
+    def refine():
+        lo2, hi2 = bounds_newton(veh, lo1, hi1, lo, hi, table, dt_s, window)
+        vb = values(jnp.stack([lo2, hi2]))
+        return lo2, vb[:, 0], hi2, vb[:, 1]
+
+    active = (lo > grid[0] + EDGE_TOL) | (hi < grid[-1] - EDGE_TOL)
+    bnd = jax.lax.cond(active, refine, lambda: (lo, v[:, 0], hi, v[:, -1]))
+    return v, bnd
+
+
+def _backward_chunk(veh, quadratic, bounded, off_idx, grid, table, v_next, bounds_next, dt_s,
+                    window, start_cny):
+    """Backward recursion over a chunk of steps (table fields of shape (C, U)), from its last
+    step."""
+
+    def body(carry, tbl):
+        v, bnd = carry
+        fut = _futures(v, bnd, grid, quadratic, bounded)
+        v_new, bnd_new = _step_values(veh, grid, tbl, dt_s, window, bnd, fut, off_idx, start_cny,
+                                      bounded)
+        return (v_new, bnd_new), (v_new, bnd_new)
+
+    first, (vs, bs) = jax.lax.scan(body, (v_next, bounds_next), table, reverse=True)
+    return first, vs, bs
+
+
+_backward_chunk_jit = jax.jit(_backward_chunk, static_argnums=(0, 1, 2, 3))
+_cycle_table_jit = jax.jit(cycle_table, static_argnums=0)
+
+
+def _forward(veh, quadratic, bounded, corrected, off_idx, grid, values, bounds, table, soc_start,
+             dt_s, window, term_lo_hi, start_cny):
+    """Forward pass from the actual SOC0, engine off: index of the best control on every
+    step."""
+    n = table.fuel_cny.shape[0]
+    term = _terminal_fn(veh, *term_lo_hi, corrected)
+
+    def body(carry, x):
+        soc, on = carry
+        k, tbl, v_next, bnd = x
+        fut = _futures(v_next, bnd, grid, quadratic, bounded)
+        fut = tuple((lambda s, f=f: jnp.where(k == n - 1, term(s), f(s))) for f in fut)
+        q_off, q_on = _q_values(veh, soc[None], tbl, dt_s, window, fut, off_idx, start_cny)
+        q = jnp.where(on, q_on[0], q_off[0])
+        u = jnp.argmin(q)
+        row = jax.tree_util.tree_map(lambda a: a[u], tbl)
+        soc_next = battery(veh, soc, battery_request_w(veh, row, soc), dt_s).soc_next
+        return (soc_next, row.engine_on), (u, q[u])
+
+    xs = (jnp.arange(n), table, values[1:], tuple(x[1:] for x in bounds))
+    carry0 = (jnp.asarray(soc_start, jnp.float32), jnp.asarray(False))
+    _, (u, q) = jax.lax.scan(body, carry0, xs)
+    return u, q
+
+
+_forward_jit = jax.jit(_forward, static_argnums=(0, 1, 2, 3, 4))
+
+
+def _last_step_values(veh, corrected, off_idx, grid, table, dt, window, lo, hi, start_cny):
+    """Cost-to-go at the last step: the exact terminal cost on the continuous next SOC.
+
+    Also returns the feasible interval of the last step and the values at its ends."""
+    lo = jnp.clip(jnp.float32(lo), window[0], window[1])
+    hi = jnp.clip(jnp.float32(hi), window[0], window[1])
+    term = _terminal_fn(veh, lo, hi, corrected)
+    ends = (lo, jnp.stack([term(lo)] * 2), hi, jnp.stack([term(hi)] * 2))
+    return _step_values(veh, grid, table, dt, window, ends, (term, term), off_idx, start_cny)
+
+
+_last_step_values_jit = jax.jit(_last_step_values, static_argnums=(0, 1, 2))
+
+
+def _backward(veh, cfg: DPConfig, table: ControlTable, grid, dt, window, term, off_idx,
+              start_cny, progress):
+    """The whole backward pass: cost-to-go (n + 1, 2, S) by (step, engine off/on, SOC) and the
+    feasible intervals (lower bound (n + 1,), its values (n + 1, 2), upper bound, its values);
+    also whether bounds were tracked."""
+    term_lo, term_hi = term
+    n = table.fuel_cny.shape[0]
+    quad = cfg.interpolation == "quadratic"
+    corrected = cfg.objective == "corrected"
+    # Last step: exact terminal cost at the continuous next SOC. Every step also carries its
+    # exact feasible SOC interval and the cost-to-go at its ends (boundary-line method).
+    last = jax.tree_util.tree_map(lambda t: t[n - 1], table)
+    v_last, b_last = _last_step_values_jit(veh, corrected, off_idx, grid, last, dt, window,
+                                           term_lo, term_hi, start_cny)
+    terminal = _terminal_fn(veh, term_lo, term_hi, corrected)
+    v_terminal = jnp.stack([terminal(grid)] * 2)
+    t_lo, t_hi = max(term_lo, cfg.soc_low), min(term_hi, cfg.soc_high)
+    b_terminal = (t_lo, jnp.stack([terminal(jnp.float32(t_lo))] * 2), t_hi,
+                  jnp.stack([terminal(jnp.float32(t_hi))] * 2))
+    # Track the feasible interval only if it can differ from the window (the default problem
+    # never needs it: its terminal bound is the window edge, which every step can hold).
+    bounded = (t_lo > cfg.soc_low + EDGE_TOL or t_hi < cfg.soc_high - EDGE_TOL
+               or bool(window_binds(veh, table, dt, window)))
+
+    # Steps n-2 .. 0 in chunks of CHUNK steps; the first chunk is padded at its start with
+    # neutral steps (zero power, zero cost, feasible) whose values are discarded.
+    m = n - 1
+    n_chunks = max(1, math.ceil(m / CHUNK)) if m > 0 else 0
+    pad = n_chunks * CHUNK - m
+    neutral = ControlTable(*(jnp.zeros((pad, t.shape[1]), t.dtype) for t in table))
+    neutral = neutral._replace(engine_ok=~neutral.engine_ok)
+    padded = jax.tree_util.tree_map(lambda a, t: jnp.concatenate([a, t[: n - 1]]), neutral, table)
+    values, bounds = [None] * n_chunks, [None] * n_chunks
+    v, bnd = v_last, b_last
+    bar = _progress(n_chunks, progress, cfg)
+    for j in reversed(range(n_chunks)):
+        chunk = jax.tree_util.tree_map(lambda t: t[j * CHUNK:(j + 1) * CHUNK], padded)
+        (v, bnd), vs, bs = _backward_chunk_jit(veh, quad, bounded, off_idx, grid, chunk, v, bnd,
+                                               dt, window, start_cny)
+        values[j], bounds[j] = vs, bs
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    tail = [jnp.stack([jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)])
+            for x, y in zip(b_last, b_terminal)]
+    if n_chunks:
+        value = jnp.concatenate([jnp.concatenate(values)[pad:], v_last[None], v_terminal[None]])
+        bound = tuple(jnp.concatenate([jnp.concatenate([bs[i] for bs in bounds])[pad:], tail[i]])
+                      for i in range(4))
+    else:
+        value = jnp.stack([v_last, v_terminal])
+        bound = tuple(tail)
+    return jax.block_until_ready(value), bound, bounded
+
+
+def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int | None = None,
+             torque_points: int | None = None, config: DPConfig | None = None,
+             progress: bool = False) -> DPSolution:
+    """Solve the DP problem on ``cycle`` from ``soc0`` and replay the optimal actions.
+
+    ``soc_points`` / ``torque_points`` override those of ``config``. The replayed summary carries
+    the extra keys ``dp_cost_cny`` (backward value at SOC0) and ``dp_replay_error_pct``.
+    """
+    cycle = check_inputs(vehicle, cycle)
+    cfg = (config or DPConfig()).resolved(vehicle)
+    if soc_points is not None or torque_points is not None:
+        cfg = replace(cfg, soc_points=soc_points or cfg.soc_points,
+                      torque_points=torque_points or cfg.torque_points)
+    soc0 = check_soc0(soc0)
+    term = cfg.validate(soc0)
+    t_start = time.perf_counter()
+    ca = cycle_arrays(vehicle, cycle)
+    dt = ca.dt_s
+    torque, clutch = control_grid(vehicle, cfg.torque_points)
+    grid = jnp.linspace(cfg.soc_low, cfg.soc_high, cfg.soc_points, dtype=jnp.float32)
+    window = (cfg.soc_low, cfg.soc_high)
+    table = _cycle_table_jit(vehicle, ca.wheel_speed_rad_per_s, ca.demand_torque_nm, torque,
+                             clutch, dt)
+    off_idx = tuple(int(i) for i in np.flatnonzero(torque == 0.0))
+    start_cny = float(start_cost_cny(vehicle))
+    value, bound, bounded = _backward(vehicle, cfg, table, grid, dt, window, term, off_idx,
+                                      start_cny, progress)
+    t_back = time.perf_counter() - t_start
+
+    t1 = time.perf_counter()
+    u, _ = _forward_jit(vehicle, cfg.interpolation == "quadratic", bounded,
+                        cfg.objective == "corrected", off_idx, grid, value, bound, table, soc0, dt,
+                        window, term, start_cny)
+    u = np.asarray(u)
+    t_fwd = time.perf_counter() - t1
+    value_np = np.asarray(value, float)                    # (n + 1, 2, S): engine off, on
+    grid_np = np.asarray(grid, float)
+    bound_np = [np.asarray(x, float) for x in bound]
+    lo, v_lo, hi, v_hi = (x[0] for x in bound_np)
+    dp_cost = value_at(grid_np, value_np[0, 0], lo, v_lo[0], hi, v_hi[0], soc0)  # engine off
+    if dp_cost >= BIG / 2:
+        raise InputError(f"DP found no feasible solution from SOC0 {soc0:g} with terminal "
+                         f"constraint '{cfg.terminal}' on this cycle")
+    res = _replay(vehicle, cycle, soc0, torque[u], clutch[u], dp_cost, t_start, cfg)
+    res.extra.update(dp_backward_s=t_back, dp_forward_s=t_fwd, soc_points=cfg.soc_points,
+                     torque_points=cfg.torque_points, terminal=cfg.terminal,
+                     objective=cfg.objective)
+    return DPSolution(grid_np, value_np, torque[u], clutch[u], dp_cost, res, t_back, t_fwd,
+                      bound_np[0], bound_np[2])
+
+
+def _replay(vehicle, cycle, soc0, torque, clutch, dp_cost, t_start, cfg) -> SimResult:
+    """The optimal actions replayed through :func:`~phev_ems.simulate`, with the DP keys:
+    ``dp_cost_cny`` (the backward value at SOC0, of the DP's objective) and
+    ``dp_replay_error_pct`` (the replay's cost of that objective relative to it)."""
+    res = simulate(vehicle, cycle, ActionSequence.from_arrays(torque, clutch, name="dp"), soc0)
+    s = res.summary
+    replayed = s["cost_corrected_cny"] if cfg.objective == "corrected" else s["cost_cny"]
+    s["wall_s"] = time.perf_counter() - t_start
+    s["dp_cost_cny"] = dp_cost
+    s["dp_replay_error_pct"] = abs(replayed - dp_cost) / max(abs(dp_cost), 1e-9) * 100
+    return res
+
+
+def _progress(total: int, enabled: bool, cfg: DPConfig):
+    if not enabled or total < 2:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=f"DP backward {cfg.soc_points}x{cfg.torque_points}x2",
+                unit="chunk", leave=False)
