@@ -45,8 +45,9 @@ SWEEP_KEYS = ("seeds", "eval", "eval_soc0", "vehicle", "dp_soc_points", "dp_torq
 """Keys of the [sweep] table that are not training-config fields."""
 VARIANT_KEYS = ("name", "extends", "description")
 ALIASES = {"steps": "total_steps"}
-EVAL_KEYS = ("cost_cny", "fuel_l", "electricity_kwh", "soc_end", "soc_min", "shortfall_s",
-             "clutch_engaged_pct")
+EVAL_KEYS = ("cost_cny", "cost_corrected_cny", "fuel_l", "electricity_kwh", "soc_end", "soc_min",
+             "shortfall_s", "clutch_engaged_pct")
+"""Summary keys kept per evaluation run (those the simulator reports); gaps use cost_cny."""
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 _CASE = re.compile(r"^(?:(\d+)x)?(.+)$")
 
@@ -259,7 +260,7 @@ def run_trial(job: dict) -> dict:
     ev = {}
     for key, cycle, repeat, soc0 in job["cases"]:
         s = simulate(veh, load_cycle(cycle, repeat), policy, soc0).summary
-        ev[key] = {k: s[k] for k in EVAL_KEYS}
+        ev[key] = {k: s[k] for k in EVAL_KEYS if k in s}
     return dict(head, wall_s=time.perf_counter() - t0, steps=res["steps"], eval=ev)
 
 
