@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from .cli_args import Parser, number, positive_int
@@ -42,12 +41,33 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+NUMERIC_KEYS = ("soc_end", "soc_min", "soc_max", "distance_km", "fuel_l", "fuel_l_per_100km",
+                "electricity_kwh", "cost_cny", "shortfall_s", "dp_cost_cny", "dp_replay_error_pct")
+"""Summary values that must be finite for a result (else an error, never exit status 0)."""
+
+
+def provenance(veh, vehicle_file, cycle) -> dict:
+    """What a written summary records of its inputs: vehicle (name, file, fingerprint), the
+    cycle's source and the package version."""
+    from . import __version__
+    from .runfolder import display_path, vehicle_fingerprint
+
+    return dict(vehicle=dict(name=veh.name, file=display_path(vehicle_file) if vehicle_file
+                             else "built-in", fingerprint=vehicle_fingerprint(veh)),
+                cycle_source=cycle.source, phev_ems_version=__version__)
+
+
 def _cmd_simulate(args) -> int:
+    from dataclasses import replace
+
     from .cycles import load_cycle
+    from .runfolder import check_out_dir, dumps, require_finite
     from .simulation import check_soc0, simulate
     from .strategies import get_strategy
     from .vehicle import load_vehicle
 
+    if args.out:
+        check_out_dir(args.out)
     soc0 = check_soc0(args.soc0)
     cycle = load_cycle(args.cycle, args.repeat)
     veh = load_vehicle(args.vehicle)
@@ -71,14 +91,15 @@ def _cmd_simulate(args) -> int:
             raise InputError(f"--policy is for the trained strategies ({', '.join(ALGOS)}), not "
                              f"for --strategy {args.strategy}")
         result = simulate(veh, cycle, get_strategy(args.strategy.strip()), soc0)
-    s = result.summary
+    require_finite(result.summary, NUMERIC_KEYS, f"{args.strategy} on {cycle.label}")
+    s = dict(result.summary, **provenance(veh, args.vehicle, cycle))
     if s["shortfall_s"] > 0:
         print(f"warning: the vehicle could not meet the demand on {s['shortfall_s']:.0f} s of the "
               "cycle (speed or acceleration beyond its limits)", file=sys.stderr)
     if args.out:
-        result.write(args.out)
+        replace(result, summary=s).write(args.out)
     if args.json:
-        print(json.dumps(s, indent=2))
+        print(dumps(s), end="")
     else:
         print(format_summary(s))
         if args.out:
@@ -95,12 +116,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="run one strategy over a drive cycle")
     s.add_argument("--strategy", default="cdcs", help="cdcs, ecms, ev-only, dp, pdqn-td3 (with "
-                   "--policy), or your own: FILE.py:NAME or package.module:NAME (default: cdcs)")
-    s.add_argument("--cycle", default="wltc", help="built-in name or CSV (time_s,speed_kmh[,grade_pct])")
+                   "--policy), or your own: FILE.py:NAME or package.module:NAME")
+    s.add_argument("--cycle", default="wltc", help="built-in name (phev-ems cycles) or CSV file "
+                   "(time_s,speed_kmh[,grade_pct], uniform step)")
     s.add_argument("--repeat", type=positive_int, default=1, help="number of back-to-back cycles")
     s.add_argument("--soc0", type=number, default=0.8, help="initial state of charge in (0, 1)")
-    s.add_argument("--vehicle", default=None, help="vehicle TOML file (default: built-in DM-i)")
-    s.add_argument("--policy", default=None, help="trained policy file (pdqn-td3)")
+    s.add_argument("--vehicle", default=None, help="vehicle TOML file (default: the built-in "
+                   "BYD DM-i)")
+    s.add_argument("--policy", default=None, help="trained policy file or run folder (for "
+                   "pdqn-td3, pdqn, mp-dqn)")
     s.add_argument("--soc-points", type=positive_int, default=SOC_POINTS, help="DP SOC grid points")
     s.add_argument("--torque-points", type=positive_int, default=TORQUE_POINTS,
                    help="DP engine-torque grid points")
@@ -108,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "free, >=VALUE or band:WIDTH")
     s.add_argument("--interpolation", default="quadratic", choices=("linear", "quadratic"),
                    help="DP cost-to-go interpolation")
-    s.add_argument("--out", default=None, help="folder for summary.json, trajectory.csv, plots")
+    s.add_argument("--out", default=None, help="folder for summary.json, trajectory.csv and PNG "
+                   "plots (checked before the run; default: nothing written)")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.set_defaults(func=_cmd_simulate)
 
@@ -118,13 +143,36 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def quiet_xla():
+    """Hide XLA's C++ log lines below FATAL (e.g. the ``slow_operation_alarm`` of constant
+    folding on very long cycles: --repeat 10000), unless the user set TF_CPP_MIN_LOG_LEVEL.
+    Errors still reach the user as Python exceptions."""
+    import os
+
+    if "TF_CPP_MIN_LOG_LEVEL" in os.environ:
+        return
+    os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"  # for a backend not yet initialized
+    try:
+        from jaxlib import utils
+
+        utils.absl_set_min_log_level(3)   # the backend is already up once phev_ems is imported
+    except (ImportError, AttributeError):
+        pass
+
+
 def main(argv=None) -> int:
+    quiet_xla()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return args.func(args)
     except InputError as exc:
         print(f"phev-ems: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # disk full, permissions, a folder removed under the run ...
+        where = f": {exc.filename}" if exc.filename else ""
+        msg = " ".join(f"{exc.strerror or exc}{where}".splitlines())
+        print(f"phev-ems: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("phev-ems: interrupted", file=sys.stderr)

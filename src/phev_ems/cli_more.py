@@ -1,19 +1,22 @@
-"""Sub-commands beyond ``cycles`` and ``simulate``: the DP grid study (and later layers)."""
+"""Sub-commands beyond ``cycles`` and ``simulate``: training, the comparison, the DP grid study."""
 
 from __future__ import annotations
 
-import json
+import os
 
-from .cli_args import int_list, number, positive_int, seed_list
-from .defaults import ALGOS, EVAL_SOC0, TRAIN_SEEDS, TRAIN_STEPS
+from .cli_args import experiment_list, int_list, number, positive_int, seed_list
+from .defaults import ALGOS, EVAL_SOC0, EXPERIMENTS, TRAIN_SEEDS, TRAIN_STEPS
 
 
 def _cmd_dp_study(args) -> int:
     from .cycles import load_cycle
     from .dp.study import SOC_GRIDS, TORQUE_GRIDS, dp_study, format_study, write_study
+    from .runfolder import check_out_dir, dumps, require_finite
     from .simulation import check_soc0
     from .vehicle import load_vehicle
 
+    if args.out:
+        check_out_dir(args.out)
     soc0 = check_soc0(args.soc0)
     cycle = load_cycle(args.cycle, args.repeat)
     veh = load_vehicle(args.vehicle)
@@ -21,6 +24,8 @@ def _cmd_dp_study(args) -> int:
     torques = int_list(args.torque_grids) if args.torque_grids else TORQUE_GRIDS
     rows = dp_study(veh, cycle, soc0, socs, torques, terminal=args.terminal_soc,
                     interpolation=args.interpolation, progress=not args.json)
+    for r in rows:
+        require_finite(r, [k for k in r if k.endswith("_cny")], f"DP grid study row {r}")
     title = (f"DP grid study: {cycle.label} from SOC0 {soc0:g}, terminal {args.terminal_soc}, "
              f"{args.interpolation} interpolation")
     meta = dict(title=title, cycle=cycle.name, repeat=cycle.repeat, soc0=soc0,
@@ -28,7 +33,7 @@ def _cmd_dp_study(args) -> int:
     if args.out:
         write_study(rows, args.out, meta)
     if args.json:
-        print(json.dumps(dict(meta, rows=rows), indent=2))
+        print(dumps(dict(meta, rows=rows)), end="")
     else:
         print(format_study(rows, title))
         if args.out:
@@ -36,27 +41,40 @@ def _cmd_dp_study(args) -> int:
     return 0
 
 
-def _cmd_train(args) -> int:
+def cost_text(mean: float, std: float, shortfall_s: float) -> str:
+    """An evaluation cost for people: flagged, never a plain number, when demand was missed."""
+    text = f"cost {mean:.3f} +- {std:.3f} CNY"
+    if shortfall_s > 0:
+        text += f" ({shortfall_s:.0f} s of demand missed: not a valid result)"
+    return text
 
+
+def _cmd_train(args) -> int:
     from .rl.pdqn_td3 import Config, configure
     from .rl.train import train
+    from .runfolder import check_out_dir, dumps
     from .vehicle import load_vehicle
 
+    out = args.out or f"runs/{args.algo}"
+    check_out_dir(out)
     seeds = seed_list(args.seeds)
     cfg = configure(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
                     total_steps=args.steps).validate()
-    out = args.out or f"runs/{args.algo}"
     veh = load_vehicle(args.vehicle)
-    summary = train(cfg, seeds, out, veh=veh, resume=args.resume, progress=not args.json)
+    summary = train(cfg, seeds, out, veh=veh, resume=args.resume, progress=not args.json,
+                    overwrite=args.overwrite, vehicle_file=args.vehicle)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(dumps(summary), end="")
         return 0
-    print(f"{args.algo}: {len(seeds)} seed(s), {summary['per_seed'][0]['steps']} steps each, "
-          f"{summary['train_sps_mean']:.0f} env steps/s, {summary['wall_s']:.0f} s")
+    sps = summary["train_sps_mean"]
+    seeds_txt = f"{len(seeds)} seed" + ("s" if len(seeds) != 1 else "")
+    print(f"{args.algo}: {seeds_txt}, {summary['per_seed'][0]['steps']} steps each, "
+          + (f"{sps:.0f} env steps/s, " if sps is not None else "")
+          + f"{summary['wall_s']:.0f} s")
     for s in EVAL_SOC0:
-        print(f"  SOC0 {s}: cost {summary[f'cost_cny_soc{s}_mean']:.3f} +- "
-              f"{summary[f'cost_cny_soc{s}_std']:.3f} CNY, fuel "
-              f"{summary[f'fuel_l_soc{s}_mean']:.3f} L, clutch "
+        cost = cost_text(summary[f"cost_cny_soc{s}_mean"], summary[f"cost_cny_soc{s}_std"],
+                         summary[f"shortfall_s_soc{s}_max"])
+        print(f"  SOC0 {s}: {cost}, fuel {summary[f'fuel_l_soc{s}_mean']:.3f} L, clutch "
               f"{summary[f'clutch_engaged_pct_soc{s}_mean']:.1f} %")
     print(f"wrote {out}/ (policy.npz, summary.json, learning_curve.png, seed_*/)")
     return 0
@@ -64,45 +82,75 @@ def _cmd_train(args) -> int:
 
 def _cmd_compare(args) -> int:
     from .report.compare import CompareConfig, run_compare
+    from .runfolder import check_out_dir
 
-    cfg = CompareConfig(out=args.out, policy=args.policy, seeds=tuple(seed_list(args.seeds)),
-                        steps=args.steps, quick=args.quick, progress=True)
+    check_out_dir(args.out)
+    policy = os.path.relpath(args.policy) if args.policy else None  # no machine paths
+    cfg = CompareConfig(out=args.out, policy=policy, seeds=tuple(seed_list(args.seeds)),
+                        steps=args.steps, quick=args.quick, progress=True, vehicle=args.vehicle,
+                        experiments=experiment_list(args.cycle, dict(EXPERIMENTS)))
     run_compare(cfg)
     return 0
+
+
+STEPS_HELP = ("environment steps per seed, rounded up to whole chunks of 5400 steps (the "
+              "checkpoint and evaluation interval)")
+PAPER_CYCLES = ",".join(f"{n}:{r}" for n, r in EXPERIMENTS)
 
 
 def add_commands(sub):
     c = sub.add_parser("compare", help="the paper's experiment: DP, CD-CS, ECMS and PDQN-TD3 on "
                        "3xWLTC, 5xNEDC and 3xCLTC, tables, figures and a report")
-    c.add_argument("--out", default="results")
-    c.add_argument("--policy", default=None, help="trained run folder or policy file (skip training)")
-    c.add_argument("--seeds", default=",".join(map(str, TRAIN_SEEDS)))
-    c.add_argument("--steps", type=positive_int, default=TRAIN_STEPS)
-    c.add_argument("--quick", action="store_true", help="tiny budgets (pipeline test)")
+    c.add_argument("--out", default="results", help="output folder (checked before the work)")
+    c.add_argument("--policy", default=None, help="trained run folder or policy file (skip "
+                   "training; default: train into OUT/training)")
+    c.add_argument("--seeds", default=",".join(map(str, TRAIN_SEEDS)),
+                   help="comma-separated training seeds")
+    c.add_argument("--steps", type=positive_int, default=TRAIN_STEPS, help=STEPS_HELP)
+    c.add_argument("--vehicle", default=None, help="vehicle TOML file (default: the built-in "
+                   "BYD DM-i)")
+    c.add_argument("--cycle", default=PAPER_CYCLES, help="experiment cycles NAME[:REPEAT],...; "
+                   "the first is the training and Table 3 cycle, the others Table 5's")
+    c.add_argument("--quick", action="store_true", help="tiny budgets (a pipeline test; the "
+                   "numbers are not results)")
     c.set_defaults(func=_cmd_compare)
 
     t = sub.add_parser("train", help="train the PDQN-TD3 agent (or an ablation variant)")
-    t.add_argument("--algo", default=ALGOS[0], choices=ALGOS)
-    t.add_argument("--cycle", default="wltc")
-    t.add_argument("--repeat", type=positive_int, default=3)
-    t.add_argument("--steps", type=positive_int, default=TRAIN_STEPS)
-    t.add_argument("--seeds", default="0")
-    t.add_argument("--vehicle", default=None)
-    t.add_argument("--out", default=None, help="run folder (default runs/ALGO)")
-    t.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
-    t.add_argument("--json", action="store_true")
+    t.add_argument("--algo", default=ALGOS[0], choices=ALGOS, help="agent")
+    t.add_argument("--cycle", default="wltc", help="training cycle: built-in name or CSV file")
+    t.add_argument("--repeat", type=positive_int, default=3, help="back-to-back cycles per "
+                   "episode")
+    t.add_argument("--steps", type=positive_int, default=TRAIN_STEPS, help=STEPS_HELP)
+    t.add_argument("--seeds", default="0", help="comma-separated seeds, trained one after "
+                   "the other")
+    t.add_argument("--vehicle", default=None, help="vehicle TOML file (default: the built-in "
+                   "BYD DM-i)")
+    t.add_argument("--out", default=None, help="run folder (default: runs/ALGO; checked before "
+                   "the work, locked while training)")
+    t.add_argument("--resume", action="store_true", help="continue from the last checkpoints "
+                   "(the settings must be the run's)")
+    t.add_argument("--overwrite", action="store_true", help="start afresh in a folder that "
+                   "holds an earlier run (its checkpoints are lost)")
+    t.add_argument("--json", action="store_true", help="print the summary as JSON (no "
+                   "progress bar)")
     t.set_defaults(func=_cmd_train)
 
     d = sub.add_parser("dp-study", help="DP cost and time over SOC and torque grids")
-    d.add_argument("--cycle", default="wltc")
-    d.add_argument("--repeat", type=positive_int, default=3)
-    d.add_argument("--soc0", type=number, default=0.8)
-    d.add_argument("--vehicle", default=None)
-    d.add_argument("--soc-grids", default=None, help="comma list (default 61,121,241,601)")
-    d.add_argument("--torque-grids", default=None, help="comma list (default 61,121,241)")
-    d.add_argument("--terminal-soc", default="min")
-    d.add_argument("--interpolation", default="quadratic", choices=("linear", "quadratic"))
-    d.add_argument("--out", default=None, help="folder for dp_study.json and dp_study.md")
-    d.add_argument("--json", action="store_true")
+    d.add_argument("--cycle", default="wltc", help="built-in name or CSV file")
+    d.add_argument("--repeat", type=positive_int, default=3, help="number of back-to-back cycles")
+    d.add_argument("--soc0", type=number, default=0.8, help="initial state of charge in (0, 1)")
+    d.add_argument("--vehicle", default=None, help="vehicle TOML file (default: the built-in "
+                   "BYD DM-i)")
+    d.add_argument("--soc-grids", default=None, help="comma list of SOC grid sizes (default "
+                   "61,121,241,601)")
+    d.add_argument("--torque-grids", default=None, help="comma list of torque grid sizes "
+                   "(default 61,121,241)")
+    d.add_argument("--terminal-soc", default="min", help="terminal constraint: min, free, "
+                   ">=VALUE or band:WIDTH")
+    d.add_argument("--interpolation", default="quadratic", choices=("linear", "quadratic"),
+                   help="cost-to-go interpolation")
+    d.add_argument("--out", default=None, help="folder for dp_study.json and dp_study.md "
+                   "(checked before the work)")
+    d.add_argument("--json", action="store_true", help="print the study as JSON")
     d.set_defaults(func=_cmd_dp_study)
     return sub

@@ -37,8 +37,11 @@ def draw_engine_map(ax, veh: Vehicle):
                     cmap="viridis", linewidths=0.8)
     ax.clabel(cs, fontsize=7, fmt="%d")
     e = veh.engine
-    ws = e.max_torque_curve_nm.x
-    ax.plot(rad_per_s_to_rpm(ws), np.asarray(e.max_torque_curve_nm.values), "k-", lw=1.5, label="max torque")
+    ws = np.asarray(e.max_torque_curve_nm.x, float)
+    fuel_x = np.asarray(e.fuel_rate_g_per_s.x, float)
+    on_map = (ws >= max(fuel_x[0], float(e.min_map_speed_rad_per_s)) - 1e-6) & (ws <= fuel_x[-1] + 1e-6)
+    ax.plot(rad_per_s_to_rpm(ws[on_map]), np.asarray(e.max_torque_curve_nm.values)[on_map], "k-",
+            lw=1.5, label="max torque (over the map's speed range)")
     ot = e.ool_speed_rad_per_s.x
     ax.plot(rad_per_s_to_rpm(np.asarray(e.ool_speed_rad_per_s.values)), ot, "r--", lw=1.5,
             label="optimal operating line")

@@ -44,6 +44,11 @@ class CompareConfig:
     quick: bool = False
     """Tiny budgets (short training, coarse DP): the same pipeline, for tests."""
     progress: bool = True
+    vehicle: str | None = None
+    """Vehicle TOML file; None: the built-in DM-i."""
+    experiments: tuple = EXPERIMENTS
+    """(cycle, repeats) of the experiments: Table 3 (and training) on the first, Table 5 on the
+    others."""
 
 
 def _say(msg: str, cfg: CompareConfig):
@@ -87,11 +92,11 @@ def run_compare(cfg: CompareConfig) -> dict:
     t_start = time.perf_counter()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    veh = load_vehicle()
+    veh = load_vehicle(cfg.vehicle)
     timings: dict = {}
     policies, run_dir = _policies(cfg, veh, timings)
     dp_cfg = DPConfig(soc_points=31, torque_points=31) if cfg.quick else DPConfig()
-    experiments = EXPERIMENTS[:1] + ((("nedc", 1),) if cfg.quick else EXPERIMENTS[1:])
+    experiments = cfg.experiments[:1] + ((("nedc", 1),) if cfg.quick else cfg.experiments[1:])
     summary: dict = {}
     trajs: dict = {}
     dp_times = []

@@ -18,6 +18,25 @@ def read_metrics(path: Path) -> dict[str, np.ndarray]:
             for k in keys}
 
 
+def _nanmean0(y):
+    """Mean over axis 0 ignoring NaN, NaN (without a warning) where a column is all NaN."""
+    ok = np.isfinite(y)
+    total = np.where(ok, y, 0.0).sum(axis=0)
+    count = ok.sum(axis=0)
+    return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
+def _mark_missed(ax, steps, mean, ms, soc: str, n: int):
+    """Red crosses on the evaluations where any seed missed the demand (not valid results)."""
+    key = f"eval/shortfall_s_soc{soc}"
+    if not all(key in m for m in ms):
+        return
+    missed = np.any(np.stack([m[key][:n] for m in ms]) > 0, axis=0)
+    if missed.any():
+        ax.plot(steps[missed], mean[missed], "rx", ms=7,
+                label=f"SOC0 {soc}: demand missed, not a valid result")
+
+
 def plot_learning_curve(run_dir: Path, seed_dirs: list[str], out_name="learning_curve.png"):
     """Episode return and evaluation cost against steps: mean and min-max band over seeds."""
     run_dir = Path(run_dir)
@@ -38,10 +57,13 @@ def plot_learning_curve(run_dir: Path, seed_dirs: list[str], out_name="learning_
             if k2 is None:
                 continue
             y = np.stack([m[k2][:n] for m in ms])
-            mean = np.nanmean(y, axis=0)
-            ax.plot(steps, mean, color=color, label=f"{lab} (mean of {len(ms)} seeds)")
+            mean = _nanmean0(y)
+            seeds = f"{len(ms)} seed" + ("s" if len(ms) != 1 else "")
+            ax.plot(steps, mean, color=color, label=f"{lab} (mean of {seeds})")
             ax.fill_between(steps, np.nanmin(y, axis=0), np.nanmax(y, axis=0), color=color,
                             alpha=0.2)
+            if "eval" in key:
+                _mark_missed(ax, steps, mean, ms, k2.rsplit("soc", 1)[1], n)
         ax.set_xlabel("environment steps")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError
+from ..runfolder import save_npz, verify_npz
 from ..strategies.base import Action, Observation, Strategy, strategy_dataclass
 from .actions import MODE_PARAMS, PARAM_DIM, decode_action, to_env_action
 from .env import observe
@@ -55,18 +56,14 @@ def _unflatten(data, prefix):
 
 def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
     """Write a policy (actor and first-critic weights, algorithm and actor bound) plus metadata
-    (JSON) to ``path`` atomically."""
+    (JSON, with the sha256 of the arrays, checked by :func:`load_policy`) to ``path``
+    atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     info = dict(format=FORMAT, algo=policy.name, bound=policy.bound, **(meta or {}))
     actor, critic = policy.actor, policy.critic
     arrays = {**_flatten("actor", actor), **_flatten("critic", critic)}
-    tmp = path.with_name(path.name + ".tmp.npz")
-    try:
-        np.savez(tmp, meta=np.asarray(json.dumps(info)), **arrays)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    save_npz(path, info, arrays)
     return path
 
 
@@ -101,6 +98,7 @@ def load_policy(path) -> PolicyStrategy:
             actor = _unflatten(data, "actor")
             critic = _unflatten(data, "critic")
             _check_shapes(actor, critic)
+            verify_npz(data, meta, p)
     except Exception as exc:  # not a zip, CRC error, truncated, bad JSON, missing entries
         raise InputError(f"{path}: not a readable phev-ems policy file "
                          f"({type(exc).__name__}: {exc})") from None
