@@ -143,25 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def quiet_xla():
-    """Hide XLA's C++ log lines below FATAL (e.g. the ``slow_operation_alarm`` of constant
-    folding on very long cycles: --repeat 10000), unless the user set TF_CPP_MIN_LOG_LEVEL.
-    Errors still reach the user as Python exceptions."""
-    import os
-
-    if "TF_CPP_MIN_LOG_LEVEL" in os.environ:
-        return
-    os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"  # for a backend not yet initialized
-    try:
-        from jaxlib import utils
-
-        utils.absl_set_min_log_level(3)   # the backend is already up once phev_ems is imported
-    except (ImportError, AttributeError):
-        pass
-
-
 def main(argv=None) -> int:
-    quiet_xla()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
