@@ -59,7 +59,7 @@ def test_env_episode_matches_simulator(veh):
 def test_soc_penalty_signs():
     assert float(E.soc_penalty(0.5)) == 0.0
     assert_allclose(float(E.soc_penalty(0.24)), 0.1 * 0.06 / 0.3, rtol=1e-5)   # positive below
-    assert_allclose(float(E.soc_penalty(0.95)), 0.1 * 0.05 / 0.9, rtol=1e-5)
+    assert_allclose(float(E.soc_penalty(0.95)), 0.1 * 0.05 / (1 - 0.9), rtol=1e-4)  # / (1 - SOC_h)
 
 
 def test_decode_action_projection(veh):
@@ -354,3 +354,80 @@ def test_inverting_gradients_never_vanish_at_a_bound_and_push_back_beyond():
     # Acting clips the unsquashed parameters into [-1, 1].
     x = A.actor_apply([dict(w=jnp.zeros((3, 2)), b=jnp.array([1.7, -0.3]))], obs[0], "inverting")
     assert np.allclose(np.asarray(x), [1.0, -0.3])
+
+
+def _perturbed(tree, scale=1.7, shift=0.3):
+    return jax.tree_util.tree_map(lambda a: a * scale + shift, tree)
+
+
+@pytest.mark.parametrize("online", ["actor", "critics", "both"])
+def test_td_target_reads_the_target_networks_not_the_online_ones(online):
+    """The hand-computed TD target of the tiny agent (its target networks), with ONLINE networks
+    made different: reading the online actor or critics instead of the targets fails."""
+    cfg = replace(A.Config(), algo="pdqn-td3", policy_noise=0.0, bound="tanh")
+    ag = _tiny_agent(cfg)
+    if online in ("actor", "both"):
+        ag = ag._replace(actor=_perturbed(ag.actor))
+    if online in ("critics", "both"):
+        ag = ag._replace(critics=_perturbed(ag.critics))
+    batch = A.Batch(jnp.array([[0.5, 0.2, 0.3]]), jnp.array([1]), jnp.array([[0.2, -0.4]]),
+                    jnp.array([-1.5]), jnp.array([[0.1, 0.1, 0.2]]), jnp.array([0.0]))
+    s_next = 0.4
+    x_next = np.tanh(np.array([s_next, -s_next]))
+    h1 = max(s_next + x_next.sum(), 0)
+    h2 = max(0.5 * (s_next + x_next.sum()), 0)
+    y = -1.5 + cfg.gamma * np.max(np.minimum([h1, 2 * h1 + 0.5], [h2, 2 * h2 + 0.5]))
+    key = jax.random.PRNGKey(0)
+    assert_allclose(float(A.td_target(cfg, ag, batch, key)[0]), y, rtol=1e-5)
+    # The perturbation matters: as target networks, the online ones give another y.
+    swapped = ag._replace(actor_target=ag.actor, critics_target=ag.critics)
+    assert abs(float(A.td_target(cfg, swapped, batch, key)[0]) - y) > 1e-3
+
+
+@pytest.mark.parametrize("soc, side", [(0.25, "low"), (0.95, "high")])
+def test_reward_carries_the_active_soc_penalty(veh, soc, side):
+    """Below SOC_l = 0.3 and above SOC_h = 0.9 the reward loses p_max (SOC_l - SOC') / SOC_l
+    and p_max (SOC' - SOC_h) / (1 - SOC_h) respectively (times the reward scale)."""
+    from phev_ems.defaults import POWER_TOL_W, TORQUE_TOL_NM
+    from phev_ems.powertrain import step as pt_step
+
+    cyc = phev_ems.load_cycle("wltc")
+    p = E.make_env_params(veh, cyc)                     # the paper's reward: weight 1
+    t, k, x = 600, 0, jnp.asarray([-1.0, 0.0], jnp.float32)   # EV on a driving step
+    s = E.EnvState(jnp.asarray(t), jnp.float32(soc), jnp.float32(0), jnp.float32(0))
+    _, _, r, _, _ = E.step(p, s, k, x)
+    torque, clutch, proj = X.decode_action(veh, p.wheel_speed_rad_per_s[t], k, x)
+    out = pt_step(veh, soc, p.wheel_speed_rad_per_s[t], p.demand_torque_nm[t], torque, clutch,
+                  1.0)
+    soc_next = float(out.batt.soc_next)
+    pen_soc = (0.1 * (0.3 - soc_next) / 0.3 if side == "low"
+               else 0.1 * (soc_next - 0.9) / (1 - 0.9))
+    assert pen_soc > 0
+    unmet = (float(out.mech.shortfall_nm) > TORQUE_TOL_NM) | (float(out.batt.shortfall_w)
+                                                              > POWER_TOL_W)
+    pen = 0.05 * float(bool(proj) | (not bool(out.feasible))) + 0.5 * float(unmet)
+    no_soc = -(float(out.cost_cny) - float(p.baseline_cost_cny[t]) + pen) * p.reward_scale
+    assert float(r) == pytest.approx(no_soc - pen_soc * p.reward_scale, rel=1e-5, abs=1e-6)
+    assert float(r) < no_soc
+
+
+def test_fuel_of_a_two_second_cycle_by_hand(veh):
+    """2 s at 90 km/h, clutch engaged, 60 N m: fuel = 2 s x the bilinear fuel map at the engine
+    speed v / r_tyre x ratio, over the fuel density."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    from phev_ems.cycles import cycle_from_arrays
+
+    cyc = cycle_from_arrays("flat90", [0.0, 1.0, 2.0], [90.0, 90.0, 90.0])
+    torque = 60.0
+    res = phev_ems.simulate(veh, cyc, phev_ems.ActionSequence.from_arrays([torque] * 2, [1.0] * 2),
+                            0.6)
+    assert np.all(res.trajectory["engine_torque_nm"] == torque)
+    w_e = 90 / 3.6 / veh.body.tyre_radius_m * veh.transmission.engine_to_wheel_ratio
+    t = veh.engine.fuel_rate_g_per_s
+    fmap = RegularGridInterpolator((np.asarray(t.x, float), np.asarray(t.y, float)),
+                                   np.asarray(t.values, float))
+    rate_g_per_s = float(fmap([w_e, torque])[0])
+    fuel_l = 2 * 1.0 * rate_g_per_s / 1000.0 / veh.engine.fuel_density_kg_per_l
+    assert res.summary["fuel_l"] == pytest.approx(fuel_l, rel=1e-6)
+    assert res.summary["fuel_l"] > 0

@@ -32,6 +32,13 @@ def veh():
     return phev_ems.load_vehicle()
 
 
+@pytest.fixture(scope="module")
+def ref_run(veh, tmp_path_factory):
+    """An uninterrupted TINY run (the reference of the interrupted ones)."""
+    cfg = A.configure(A.Config(), **TINY)
+    return train_seed(cfg, veh, tmp_path_factory.mktemp("ref"), progress=False)
+
+
 def strict_load(path):
     def bad(name):
         raise AssertionError(f"{path}: {name} in JSON")
@@ -42,8 +49,9 @@ def strict_load(path):
 
 
 def test_second_writer_is_refused_and_a_stale_lock_taken_over(tmp_path, capsys):
+    holder = rf"in use by another run \(pid {os.getpid()} on .*, started 20"
     with runfolder.RunLock(tmp_path):
-        with pytest.raises(phev_ems.InputError, match=rf"in use by another run \(pid {os.getpid()}"):
+        with pytest.raises(phev_ems.InputError, match=holder):
             with runfolder.RunLock(tmp_path):
                 pass
     assert not (tmp_path / runfolder.LOCK_NAME).exists()
@@ -107,9 +115,9 @@ def _corrupt_arrays(path: Path):
     np.savez(path, **arrays)
 
 
-def test_damaged_latest_checkpoint_resumes_from_the_previous(veh, tmp_path, capsys):
+def test_damaged_latest_checkpoint_resumes_from_the_previous(veh, ref_run, tmp_path, capsys):
     cfg = A.configure(A.Config(), **TINY)
-    ref = train_seed(cfg, veh, tmp_path / "ref", progress=False)
+    ref = ref_run
     run = tmp_path / "run"
     assert train_seed(cfg, veh, run, progress=False, stop_after_chunks=2)["interrupted"]
     assert (run / "checkpoint.prev.npz").is_file()
@@ -179,7 +187,8 @@ train_seed(cfg, phev_ems.load_vehicle(), __import__("pathlib").Path(sys.argv[1])
 """
 
 
-def test_sigkill_mid_run_then_resume_is_bit_identical(veh, tmp_path):
+@pytest.mark.slow
+def test_sigkill_mid_run_then_resume_is_bit_identical(veh, ref_run, tmp_path):
     """A training process killed (SIGKILL) after its first checkpoint, resumed here, ends with
     the numbers of an uninterrupted run."""
     cfg = A.configure(A.Config(), **TINY)
@@ -197,9 +206,8 @@ def test_sigkill_mid_run_then_resume_is_bit_identical(veh, tmp_path):
         proc.wait()
     assert (run / runfolder.LOCK_NAME).exists()          # left behind: a stale lock
     got = train_seed(cfg, veh, run, resume=True, progress=False)
-    ref = train_seed(cfg, veh, tmp_path / "ref", progress=False)
     for s in ("0.8", "0.3"):
-        assert got["eval"][s]["cost_cny"] == ref["eval"][s]["cost_cny"]
+        assert got["eval"][s]["cost_cny"] == ref_run["eval"][s]["cost_cny"]
 
 
 # --------------------------------------------------------------------------- the CLI
@@ -330,3 +338,20 @@ def test_ev_only_engine_starts_do_not_double_when_dt_halves(veh):
     plain = phev_ems.EVOnly(hysteresis=0.0)
     p1 = phev_ems.simulate(veh, coarse, plain, floor + 0.01).summary["engine_starts"]
     assert p1 > s1
+
+
+def test_learning_curve_says_one_seed_and_marks_missed_demand(tmp_path, monkeypatch):
+    import phev_ems.rl.curves as C
+    from phev_ems.rl.train import METRIC_KEYS, _write_metrics
+
+    figs = []
+    real = C.subplots
+    monkeypatch.setattr(C, "subplots", lambda *a, **k: figs.append(real(*a, **k)) or figs[-1])
+    (tmp_path / "seed_0").mkdir()
+    rows = [{k: 1.0 for k in METRIC_KEYS} | {"global_step": s, "eval/shortfall_s_soc0.3": sh}
+            for s, sh in ((1180, 0.0), (2360, 12.0))]
+    _write_metrics(tmp_path / "seed_0" / "metrics.csv", rows)
+    assert C.plot_learning_curve(tmp_path, ["seed_0"]).is_file()
+    labels = [t.get_text() for ax in figs[0][1] for t in ax.get_legend().get_texts()]
+    assert any("(mean of 1 seed)" in t for t in labels), labels
+    assert any("demand missed, not a valid result" in t for t in labels), labels

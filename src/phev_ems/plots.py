@@ -39,7 +39,8 @@ def draw_engine_map(ax, veh: Vehicle):
     e = veh.engine
     ws = np.asarray(e.max_torque_curve_nm.x, float)
     fuel_x = np.asarray(e.fuel_rate_g_per_s.x, float)
-    on_map = (ws >= max(fuel_x[0], float(e.min_map_speed_rad_per_s)) - 1e-6) & (ws <= fuel_x[-1] + 1e-6)
+    lo = max(fuel_x[0], float(e.min_map_speed_rad_per_s))
+    on_map = (ws >= lo - 1e-6) & (ws <= fuel_x[-1] + 1e-6)   # not drawn to 0 rpm
     ax.plot(rad_per_s_to_rpm(ws[on_map]), np.asarray(e.max_torque_curve_nm.values)[on_map], "k-",
             lw=1.5, label="max torque (over the map's speed range)")
     ot = e.ool_speed_rad_per_s.x

@@ -104,7 +104,8 @@ def _differences(a: dict, b: dict, prefix: str = "", then: str = "in the checkpo
         if isinstance(va, dict) and isinstance(vb, dict):
             out += _differences(va, vb, f"{name}.", then)
         elif va != vb:
-            flag = CLI_FLAGS.get(name.removeprefix("config."))
+            bare = name.removeprefix("config.")
+            flag = CLI_FLAGS.get(bare) or CLI_FLAGS.get(bare.split(".")[0])
             label = f"{flag} ({name})" if flag else name
             out.append(f"{label}: {vb!r} {then}, {va!r} now")
     return out
