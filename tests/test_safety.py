@@ -131,6 +131,7 @@ def test_damaged_latest_checkpoint_resumes_from_the_previous(veh, ref_run, tmp_p
     for s in ("0.8", "0.3"):
         assert got["eval"][s]["cost_cny"] == ref["eval"][s]["cost_cny"]   # bit-identical
     assert not list(run.glob("*.tmp*")) and not (run / runfolder.LOCK_NAME).exists()
+    assert (run / "checkpoint.damaged.npz").is_file()
     _corrupt_arrays(run / "checkpoint.npz")
     _corrupt_arrays(run / "checkpoint.prev.npz")
     with pytest.raises(phev_ems.InputError, match="damaged checkpoint"):

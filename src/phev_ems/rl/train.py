@@ -196,8 +196,10 @@ def _start(cfg: Config, params, out: Path, resume: bool, overwrite: bool, identi
             except DamagedCheckpoint as exc:
                 if path == prev or not prev.is_file():
                     raise
+                path.replace(out / "checkpoint.damaged.npz")   # kept aside, never rotated in
                 print(f"phev-ems: note: {exc}; resuming from the previous checkpoint {prev.name}"
-                      " (one chunk earlier)", file=sys.stderr)
+                      " (one chunk earlier; the damaged file is checkpoint.damaged.npz)",
+                      file=sys.stderr)
                 continue
             return ts, meta["chunks"], meta["best"], meta["rows"]
     elif (ckpt.is_file() or prev.is_file()) and not overwrite:
