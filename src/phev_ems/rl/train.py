@@ -2,16 +2,18 @@
 
 Run folder layout (``runs/NAME``)::
 
-    config.json                      the Config of the run (every seed)
+    config.json                      the Config of the run (every seed), seeds and vehicle
     run.lock                         while a process writes the folder (pid, host, start)
     seed_<s>/checkpoint.npz          full training state after the last finished chunk (atomic,
                                      sha256 of its arrays in its meta)
-    seed_<s>/checkpoint.prev.npz     the one before (used on resume if the latest is damaged)
+    seed_<s>/checkpoint.prev.npz     the one before (used on resume if the latest is damaged;
+                                     that one is then set aside as checkpoint.damaged.npz)
     seed_<s>/tb/                     TensorBoard scalars of metrics.csv (if a writer is installed)
     seed_<s>/metrics.csv             one row per chunk, namespaced keys (see docs/pdqn_td3.md)
     seed_<s>/policy.npz              final deterministic policy
-    seed_<s>/best_policy.npz         policy with the best mean evaluation cost
-    policy.npz                       best seed's final policy (for `simulate --policy runs/NAME`)
+    seed_<s>/best_policy.npz         policy with the best selection score (selection_score)
+    policy.npz                       the final policy of the seed with the best selection score
+                                     (for `simulate --policy runs/NAME`)
     summary.json, learning_curve.png mean and std over seeds
 """
 
