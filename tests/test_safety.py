@@ -305,6 +305,8 @@ def test_compare_passes_vehicle_cycles_and_a_relative_policy(tmp_path, capsys, m
     assert cfg.experiments == (("wltc", 3), ("nedc", 2), ("udds", 1))
     with pytest.raises(phev_ems.InputError, match="repeat"):
         experiment_list("wltc:x", {})
+    code, _, err = run_cli(["compare", "--cycle", "cltc", "--out", "res"], capsys)
+    assert_one_line_error(code, err, "first cycle must be wltc")
 
 
 def test_costs_of_policies_that_miss_the_demand_are_flagged():

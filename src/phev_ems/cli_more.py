@@ -6,6 +6,7 @@ import os
 
 from .cli_args import experiment_list, int_list, number, positive_int, seed_list
 from .defaults import ALGOS, EVAL_SOC0, EXPERIMENTS, TRAIN_SEEDS, TRAIN_STEPS
+from .errors import InputError
 
 
 def _cmd_dp_study(args) -> int:
@@ -85,10 +86,14 @@ def _cmd_compare(args) -> int:
     from .runfolder import check_out_dir
 
     check_out_dir(args.out)
+    experiments = experiment_list(args.cycle, dict(EXPERIMENTS))
+    if experiments[0][0].lower() != "wltc":
+        raise InputError(f"--cycle {args.cycle}: the first cycle must be wltc in this version "
+                         "(training, Table 3 and the figures are on it); list others after it")
     policy = os.path.relpath(args.policy) if args.policy else None  # no machine paths
     cfg = CompareConfig(out=args.out, policy=policy, seeds=tuple(seed_list(args.seeds)),
                         steps=args.steps, quick=args.quick, progress=True, vehicle=args.vehicle,
-                        experiments=experiment_list(args.cycle, dict(EXPERIMENTS)))
+                        experiments=experiments)
     run_compare(cfg)
     return 0
 
@@ -109,8 +114,9 @@ def add_commands(sub):
     c.add_argument("--steps", type=positive_int, default=TRAIN_STEPS, help=STEPS_HELP)
     c.add_argument("--vehicle", default=None, help="vehicle TOML file (default: the built-in "
                    "BYD DM-i)")
-    c.add_argument("--cycle", default=PAPER_CYCLES, help="experiment cycles NAME[:REPEAT],...; "
-                   "the first is the training and Table 3 cycle, the others Table 5's")
+    c.add_argument("--cycle", default=PAPER_CYCLES, help="experiment cycles NAME[:REPEAT],... "
+                   "(REPEAT default: the paper's, else 1); the first, wltc, is the training and "
+                   "Table 3 cycle, the others Table 5's")
     c.add_argument("--quick", action="store_true", help="tiny budgets (a pipeline test; the "
                    "numbers are not results)")
     c.set_defaults(func=_cmd_compare)
