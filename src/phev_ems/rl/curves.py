@@ -72,5 +72,10 @@ def plot_learning_curve(run_dir: Path, seed_dirs: list[str], out_name="learning_
     axes[1].set_title("Deterministic evaluation on the training cycle")
     fig.tight_layout()
     path = run_dir / out_name
-    fig.savefig(path, dpi=110)
+    tmp = path.with_name(path.stem + ".tmp.png")
+    try:
+        fig.savefig(tmp, dpi=110)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
