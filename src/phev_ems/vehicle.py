@@ -88,6 +88,9 @@ class Engine:
     """Torque of the map's peak-efficiency point [N m] (the "optimal torque" of the CD-CS rules)."""
     best_efficiency_speed_rad_per_s: float
     """Speed of the map's peak-efficiency point [rad/s]."""
+    start_fuel_g: float = 0.0
+    """Fuel charged on every engine start (off -> on) [g]: spinning the engine up and the start
+    enrichment (docs/model.md, "Engine starts"); 0 charges nothing."""
 
 
 @jax.tree_util.register_dataclass
@@ -174,14 +177,18 @@ class Vehicle:
 
 
 def load_vehicle(path: str | Path | None = None) -> Vehicle:
-    """Load a vehicle from a TOML file, or the built-in BYD DM-i when ``path`` is None.
+    """Load a vehicle from a TOML file, or the built-in BYD DM-i when ``path`` is None (a
+    packaged vehicle by name: ``byd_dmi``, ``byd_dmi_paper_calibrated``).
 
     The file must follow :data:`phev_ems.vehicle_schema.SCHEMA` exactly. Raises
     :class:`~phev_ems.errors.InputError` naming the problem (one line) for an unreadable file, a
     missing, unknown or non-physical key, or a map CSV that is missing or invalid.
     """
+    packaged = (_DATA / "vehicles" / f"{path}.toml") if isinstance(path, str) and path.isidentifier() else None
     if path is None:
         source, base, label = _DATA / "vehicles" / f"{BUILTIN_VEHICLE}.toml", None, BUILTIN_VEHICLE
+    elif packaged is not None and packaged.is_file() and not Path(path).exists():
+        source, base, label = packaged, None, path
     elif isinstance(path, (str, os.PathLike)):
         source, base, label = Path(path), Path(path).parent, str(path)
     else:
@@ -285,6 +292,7 @@ def _build_engine(c: dict, read) -> Engine:
         min_map_speed_rad_per_s=float(speed_rpm.min() * w),
         fuel_lhv_j_per_kg=c["fuel_lhv_j_per_kg"],
         fuel_density_kg_per_l=c["fuel_density_kg_per_l"],
+        start_fuel_g=c["start_fuel_g"],
         fuel_rate_g_per_s=fuel_t,
         max_torque_curve_nm=wot_t,
         series_torque_by_power_nm=None,
