@@ -398,7 +398,7 @@ def test_reward_carries_the_active_soc_penalty(veh, soc, side):
     _, _, r, _, _ = E.step(p, s, k, x)
     torque, clutch, proj = X.decode_action(veh, p.wheel_speed_rad_per_s[t], k, x)
     out = pt_step(veh, soc, p.wheel_speed_rad_per_s[t], p.demand_torque_nm[t], torque, clutch,
-                  1.0)
+                  1.0, s.engine_on)
     soc_next = float(out.batt.soc_next)
     pen_soc = (0.1 * (0.3 - soc_next) / 0.3 if side == "low"
                else 0.1 * (soc_next - 0.9) / (1 - 0.9))
@@ -413,7 +413,7 @@ def test_reward_carries_the_active_soc_penalty(veh, soc, side):
 
 def test_fuel_of_a_two_second_cycle_by_hand(veh):
     """2 s at 90 km/h, clutch engaged, 60 N m: fuel = 2 s x the bilinear fuel map at the engine
-    speed v / r_tyre x ratio, over the fuel density."""
+    speed v / r_tyre x ratio, plus one start's fuel, over the fuel density."""
     from scipy.interpolate import RegularGridInterpolator
 
     from phev_ems.cycles import cycle_from_arrays
@@ -428,6 +428,7 @@ def test_fuel_of_a_two_second_cycle_by_hand(veh):
     fmap = RegularGridInterpolator((np.asarray(t.x, float), np.asarray(t.y, float)),
                                    np.asarray(t.values, float))
     rate_g_per_s = float(fmap([w_e, torque])[0])
-    fuel_l = 2 * 1.0 * rate_g_per_s / 1000.0 / veh.engine.fuel_density_kg_per_l
+    start_g = float(veh.engine.start_fuel_g)   # the engine starts once, on the first step
+    fuel_l = (2 * 1.0 * rate_g_per_s + start_g) / 1000.0 / veh.engine.fuel_density_kg_per_l
     assert res.summary["fuel_l"] == pytest.approx(fuel_l, rel=1e-6)
     assert res.summary["fuel_l"] > 0
