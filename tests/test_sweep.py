@@ -23,8 +23,7 @@ from phev_ems.cli import main
 from phev_ems.errors import InputError
 from phev_ems.overrides import apply_overrides, get_value
 from phev_ems.rl.pdqn_td3 import Config
-from phev_ems.sweep import load_spec, run_sweep
-from phev_ems.sweep_report import write_reproduction
+from phev_ems.sweep import load_spec, run_sweep, write_reproduction
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = """
@@ -309,7 +308,7 @@ def ray_address(jax_cache):
     env = dict(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(token))
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
-    import ray   # after the token settings: Ray reads them when first imported
+    import ray  # after the token settings: Ray reads them when first imported
     port = _free_port()
     log = tmp / "head.log"
     cmd = [str(Path(sys.executable).parent / "ray"), "start", "--head", "--block",

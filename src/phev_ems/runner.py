@@ -118,17 +118,19 @@ def _run_ray(fn, jobs, address, max_concurrent, done):
 
 
 def _train_job(job: dict) -> dict:
-    from .rl.train import train_seed
+    return job["fn"](job["cfg"], job["veh"], Path(job["out"]), job["resume"], progress=False,
+                     overwrite=job.get("overwrite", False))
 
-    return train_seed(job["cfg"], job["veh"], Path(job["out"]), job["resume"], progress=False)
 
-
-def train_seeds(cfg, seeds, out: Path, veh, resume: bool = False, max_concurrent: int | None = None,
-                backend: str = "process", progress: bool = True) -> list[dict]:
-    """Train every seed of ``cfg`` into ``out/seed_<s>`` in parallel (see rl.train.train_seed);
-    returns their results in seed order, identical to training them one after another."""
-    jobs = [dict(cfg=replace(cfg, seed=int(s)), veh=veh, out=str(Path(out) / f"seed_{s}"),
-                 resume=resume) for s in seeds]
+def train_seeds(train_seed, cfg, seeds, out: Path, veh, resume: bool = False,
+                max_concurrent: int | None = None, backend: str = "process", progress: bool = True,
+                overwrite: bool = False) -> list[dict]:
+    """Train every seed of ``cfg`` into ``out/seed_<s>`` in parallel with ``train_seed``
+    (rl.train.train_seed, passed in so that this module does not import the agent); returns
+    their results in seed order, identical to training them one after another."""
+    jobs = [dict(fn=train_seed, cfg=replace(cfg, seed=int(s)), veh=veh,
+                 out=str(Path(out) / f"seed_{s}"), resume=resume, overwrite=overwrite)
+            for s in seeds]
     t0 = time.perf_counter()
 
     def report(i, r):

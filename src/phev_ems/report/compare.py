@@ -51,6 +51,11 @@ class CompareConfig:
     """Seeds trained at once, in separate processes (rl.train.train; same results). None: the
     CPU count, except 1 with ``quick`` (where each process's JAX import and compilation, ~20 s,
     outweigh the training itself)."""
+    vehicle: str | None = None
+    """Vehicle TOML file; None: the built-in DM-i."""
+    experiments: tuple = EXPERIMENTS
+    """(cycle, repeats) of the experiments: Table 3 (and training) on the first, Table 5 on the
+    others."""
 
 
 def _say(msg: str, cfg: CompareConfig):
@@ -75,7 +80,8 @@ def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict):
          f"{tcfg.env.repeat}x{tcfg.env.cycle}", cfg)
     t0 = time.perf_counter()
     parallel = cfg.max_concurrent or (1 if cfg.quick else os.cpu_count() or 1)
-    train(tcfg, cfg.seeds, run, veh=veh, progress=cfg.progress, max_concurrent=parallel)
+    train(tcfg, cfg.seeds, run, veh=veh, progress=cfg.progress, max_concurrent=parallel,
+          overwrite=True)
     timings["training_s"] = time.perf_counter() - t0
     return {s: load_policy(run / f"seed_{s}" / POLICY_FILE) for s in cfg.seeds}, run
 
@@ -108,8 +114,8 @@ def _case(veh: Vehicle, cyc, soc0: float, policies: dict, dp_cfg: DPConfig, pape
 
 def _experiments(cfg: CompareConfig):
     if cfg.quick:
-        return [load_cycle("wltc", 1), load_cycle("nedc", 1)]
-    return [load_cycle(n, r) for n, r in EXPERIMENTS]
+        return [load_cycle(n, 1) for n, _ in cfg.experiments[:2]]
+    return [load_cycle(n, r) for n, r in cfg.experiments]
 
 
 def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, dp_cfg: DPConfig, timings: dict):
@@ -170,7 +176,7 @@ def run_compare(cfg: CompareConfig) -> dict:
     t_start = time.perf_counter()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    veh = load_vehicle()
+    veh = load_vehicle(cfg.vehicle)
     timings: dict = {}
     policies, run_dir = _policies(cfg, veh, timings)
     dp_cfg = DPConfig(soc_points=31, torque_points=31) if cfg.quick else DPConfig()
@@ -210,7 +216,8 @@ def train_config(cfg: CompareConfig):
     """The training configuration of a compare run (tiny with ``quick``)."""
     from ..rl.pdqn_td3 import Config, configure
 
-    tcfg = configure(Config(), total_steps=cfg.steps)
+    name, repeat = cfg.experiments[0]
+    tcfg = configure(Config(), total_steps=cfg.steps, cycle=name, repeat=repeat)
     if cfg.quick:
         tcfg = configure(tcfg, total_steps=2 * 1180, chunk_steps=1180, cycle="nedc", repeat=1,
                          learning_starts=256, buffer_size=10_000, epsilon_decay_steps=1000)
