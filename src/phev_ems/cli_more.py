@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from .cli_args import int_list, number, positive_int, seed_list
-from .defaults import ALGOS, EVAL_SOC0, TRAIN_SEEDS, TRAIN_STEPS
+from .defaults import ALGOS, EVAL_SOC0, OBSERVATIONS, TRAIN_SEEDS, TRAIN_STEPS
 
 
 def _cmd_dp_study(args) -> int:
@@ -43,8 +43,11 @@ def _cmd_train(args) -> int:
     from .vehicle import load_vehicle
 
     seeds = seed_list(args.seeds)
+    extra = {} if args.observation is None else dict(observation=args.observation)
+    if args.steps is not None:
+        extra["total_steps"] = args.steps
     cfg = configure(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
-                    total_steps=args.steps).validate()
+                    **extra).validate()
     out = args.out or f"runs/{args.algo}"
     veh = load_vehicle(args.vehicle)
     summary = train(cfg, seeds, out, veh=veh, resume=args.resume, progress=not args.json)
@@ -85,8 +88,13 @@ def add_commands(sub):
     t.add_argument("--algo", default=ALGOS[0], choices=ALGOS)
     t.add_argument("--cycle", default="wltc")
     t.add_argument("--repeat", type=positive_int, default=3)
-    t.add_argument("--steps", type=positive_int, default=TRAIN_STEPS)
+    t.add_argument("--steps", type=positive_int, default=None,
+                   help=f"environment steps per seed (default: the Config's, {TRAIN_STEPS:,})")
     t.add_argument("--seeds", default="0")
+    t.add_argument("--observation", default=None, choices=OBSERVATIONS,
+                   help="agent observation: trip (with trip distance, distance so far, battery "
+                        "energy per remaining km, engine on before the step) or paper (speed, "
+                        "demand torque, SOC); default: the Config's (trip)")
     t.add_argument("--vehicle", default=None)
     t.add_argument("--out", default=None, help="run folder (default runs/ALGO)")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoints")

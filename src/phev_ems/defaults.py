@@ -44,7 +44,12 @@ SOC_POINTS = 61
 
 ALGOS = ("pdqn-td3", "pdqn", "mp-dqn")
 """Agents of :mod:`phev_ems.rl`: PDQN-TD3 and its ablations."""
-TRAIN_STEPS = 518_400
-"""Default training budget per seed [environment steps]: 96 episodes of 3 x WLTC."""
+OBSERVATIONS = ("paper", "trip")
+"""Observations of the RL environment: ``paper`` (speed, demand torque, SOC), eq. (24);
+``trip``: the same plus what a navigation system knows of the trip and whether the engine ran
+on the previous step (:func:`phev_ems.rl.env.observe_trip`); never the future speed trace."""
+TRAIN_STEPS = 172_800
+"""Default training budget per seed [environment steps, all environments together]: 32 episodes
+of 3 x WLTC, the paper's ~1.7e5 (docs/pdqn_td3.md, "Sample efficiency")."""
 TRAIN_SEEDS = (0, 1, 2, 3, 4)
 """Seeds of ``phev-ems compare``."""

@@ -12,7 +12,8 @@ from .train import env_params_of
 
 
 def rl_rows(veh, quick: bool = False):
-    """Environment steps per second with one gradient update per step (after compile)."""
+    """Environment steps per second of the default training (Config(): 4 environments, 2
+    gradient updates per 4 environment steps), after compile."""
     cfg = Config()
     params = env_params_of(cfg, veh, load_cycle("wltc", 3))
     ts = init_train_state(cfg, params)
@@ -24,4 +25,4 @@ def rl_rows(veh, quick: bool = False):
         ts, m = train_chunk_jit(cfg, params, ts, cfg.chunk_steps)
         jax.block_until_ready(m)
         best = max(best, cfg.chunk_steps / (time.perf_counter() - t))
-    return [("rl_train_env_steps_per_s", best, "1/s", ">= 2500", best >= 2500)]
+    return [("rl_train_env_steps_per_s", best, "1/s", ">= 3000", best >= 3000)]

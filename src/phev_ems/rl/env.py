@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..cycles import DriveCycle
-from ..defaults import PAPER_SOC_HIGH, PAPER_SOC_LOW, POWER_TOL_W, TORQUE_TOL_NM
+from ..defaults import OBSERVATIONS, PAPER_SOC_HIGH, PAPER_SOC_LOW, POWER_TOL_W, TORQUE_TOL_NM
 from ..errors import InputError
 from ..powertrain import mechanics, step_cost_cny
 from ..powertrain import step as pt_step
@@ -43,6 +43,12 @@ P_INFEASIBLE = 0.05
 P_SHORTFALL = 0.5
 """Extra penalty of a step whose demand is not met (battery empty or beyond its limits, motor
 beyond its envelope) [CNY]: the car must follow the cycle, about 100x a step's fuel cost."""
+TRIP_SCALE_M = 100_000.0
+"""Observation scaling of the trip distances [m] (100 km -> 1)."""
+ENERGY_PER_KM_SCALE_KWH = 0.2
+"""Observation scaling of the battery energy per remaining km [kWh/km]."""
+MIN_REMAINING_KM = 1.0
+"""Floor of the remaining distance in the energy per remaining km [km] (finite at the end)."""
 
 
 @jax.tree_util.register_dataclass
@@ -65,6 +71,15 @@ class EnvParams:
     equivalence_soc_high: float
     dt_s: float = field(metadata=dict(static=True))
     vehicle: Vehicle = field(metadata=dict(static=True))
+    distance_m: jax.Array = None
+    """Distance driven before each step [m], n_steps + 1 values (the last: the trip's total)."""
+    trip_gain: float = 0.0
+    """Trip-based electricity weight (:func:`trip_electricity_weight`): the weight falls by this
+    much per kWh/km of battery energy above equivalence_soc_low per remaining km (0: SOC only)."""
+    floor_gain: float = 0.0
+    """Extra electricity weight per unit of SOC below equivalence_soc_low (0: none)."""
+    observation: str = field(default="paper", metadata=dict(static=True))
+    """``paper`` or ``trip`` (OBSERVATIONS)."""
 
     @property
     def n_steps(self) -> int:
@@ -104,6 +119,17 @@ class EnvConfig:
     """SOC where the reward's electricity weight reaches equivalence_factor [-]."""
     equivalence_soc_high: float = 0.8
     """SOC where the reward's electricity weight is 1 (the tariff) [-]."""
+    observation: str = "paper"
+    """What the agent observes (OBSERVATIONS): ``paper`` (speed, demand torque, SOC; eq. (24))
+    or ``trip`` (plus trip distance, distance so far, battery energy per remaining km and
+    whether the engine ran on the previous step; :func:`observe_trip`)."""
+    trip_gain: float = 0.0
+    """Trip-based electricity weight of the reward (:func:`trip_electricity_weight`): the weight
+    falls by this much per kWh/km of battery energy above equivalence_soc_low per remaining km;
+    0: SOC only (:func:`electricity_weight`)."""
+    floor_gain: float = 0.0
+    """Extra electricity weight per unit of SOC below equivalence_soc_low
+    (:func:`trip_electricity_weight`); 0: none."""
 
     def validate(self) -> "EnvConfig":
         lo, hi = check_soc0(self.soc0_low), check_soc0(self.soc0_high)
@@ -120,6 +146,13 @@ class EnvConfig:
                              f"({e_lo}, {e_hi})")
         if not (np.isfinite(self.reward_scale) and self.reward_scale > 0):
             raise InputError(f"reward_scale must be a positive number, got {self.reward_scale}")
+        if self.observation not in OBSERVATIONS:
+            raise InputError(f"unknown observation '{self.observation}' (available: "
+                             f"{', '.join(OBSERVATIONS)})")
+        for name in ("trip_gain", "floor_gain"):
+            g = float(getattr(self, name))
+            if not (np.isfinite(g) and g >= 0.0):
+                raise InputError(f"{name} must be >= 0, got {getattr(self, name)}")
         return self
 
 
@@ -133,10 +166,25 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
     ev = mechanics(vehicle, f(ca.wheel_speed_rad_per_s), f(ca.demand_torque_nm), 0.0, 0.0)
     ef = float(s.equivalence_factor)
     base = ef * step_cost_cny(vehicle, 0.0, ev.battery_power_w, ca.dt_s)
+    dist = trip_distance_m(ca.speed_mps, ca.dt_s)
     return EnvParams(f(ca.speed_mps), f(ca.accel_mps2), f(ca.wheel_speed_rad_per_s),
                      f(ca.demand_torque_nm), f(base), float(s.soc0_low), float(s.soc0_high),
                      float(s.reward_scale), ef, float(s.equivalence_soc_low),
-                     float(s.equivalence_soc_high), float(ca.dt_s), vehicle)
+                     float(s.equivalence_soc_high), float(ca.dt_s), vehicle, f(dist),
+                     float(s.trip_gain), float(s.floor_gain), s.observation)
+
+
+def trip_distance_m(speed_mps, dt_s):
+    """Distance driven before each step [m]: ``n_steps + 1`` values from 0 to the trip's total
+    (the step-mean speeds times the step, i.e. the cycle's trapezoid distance)."""
+    return np.concatenate([[0.0], np.cumsum(np.asarray(speed_mps, float) * float(dt_s))])
+
+
+def battery_energy_per_km(veh: Vehicle, soc, distance_m, trip_m, soc_floor):
+    """Battery energy above ``soc_floor`` per remaining km of the trip [kWh/km] (negative below
+    the floor); the remaining distance is floored at MIN_REMAINING_KM."""
+    remaining_km = jnp.maximum((trip_m - distance_m) / 1000.0, MIN_REMAINING_KM)
+    return (soc - soc_floor) * veh.battery.energy_kwh / remaining_km
 
 
 def electricity_weight(p: EnvParams, soc):
@@ -149,6 +197,29 @@ def electricity_weight(p: EnvParams, soc):
     """
     u = (p.equivalence_soc_high - soc) / (p.equivalence_soc_high - p.equivalence_soc_low)
     return 1.0 + (p.equivalence_factor - 1.0) * jnp.maximum(u, 0.0)
+
+
+def trip_electricity_weight(p: EnvParams, soc, t):
+    """The reward's electricity weight: with ``trip_gain > 0`` an adaptive ECMS on the trip's
+    distance, ``max(1, ef - trip_gain e)`` with ``e`` the battery energy above
+    equivalence_soc_low per remaining km [kWh/km] (:func:`battery_energy_per_km`; negative
+    below that SOC, so the weight rises above ``ef`` there). Energy that would be left at the
+    trip's end gets ever cheaper as the end nears, so the battery is spent over the whole trip
+    (blended) instead of first depleted and then sustained; with an empty battery (``e <= 0``)
+    the weight is the charge-sustaining ``ef``. Only the trip's distances are used (what a
+    navigation system knows), never the future speed trace. ``trip_gain = 0``:
+    :func:`electricity_weight` (SOC only). Either way ``floor_gain (soc_low - SOC)`` is added
+    below ``soc_low = equivalence_soc_low``: a steep rise that makes sustaining charge below the
+    floor clearly costly in the step's own reward (the SOC penalty p_soc hardly differs between
+    the actions of one step, so a short-horizon agent barely feels it)."""
+    w_soc = electricity_weight(p, soc)
+    below = p.floor_gain * jnp.maximum(p.equivalence_soc_low - soc, 0.0)
+    if p.distance_m is None:
+        return w_soc + below
+    e = battery_energy_per_km(p.vehicle, soc, p.distance_m[t], p.distance_m[-1],
+                              p.equivalence_soc_low)
+    w_trip = jnp.maximum(p.equivalence_factor - p.trip_gain * e, 1.0)
+    return jnp.where(p.trip_gain > 0, w_trip, w_soc) + below
 
 
 OBS_LOW = np.array([0.0, -5.0, 0.0], np.float32)
@@ -164,8 +235,37 @@ def observe(speed_mps, demand_torque_nm, soc):
     return jnp.clip(o, OBS_LOW, OBS_HIGH)
 
 
-def _obs_at(p: EnvParams, t, soc):
+TRIP_OBS_LOW = np.array([0.0, -5.0, 0.0, 0.0, 0.0, -2.0, 0.0], np.float32)
+TRIP_OBS_HIGH = np.array([2.5, 5.0, 1.0, 10.0, 10.0, 10.0, 1.0], np.float32)
+
+
+def observe_trip(veh: Vehicle, speed_mps, demand_torque_nm, soc, distance_m, trip_m, engine_on):
+    """Trip observation: :func:`observe`'s three plus the trip's total distance / 100 km, the
+    distance driven so far / 100 km, the battery energy above SOC_LOW per remaining km /
+    0.2 kWh/km (:func:`battery_energy_per_km`) and 1 if the engine ran on the previous step
+    (else 0: a start in this step costs fuel), clipped to [TRIP_OBS_LOW, TRIP_OBS_HIGH]. The
+    distances are what a navigation system knows; the future speed trace is never used."""
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    soc, distance_m, trip_m = f(soc), f(distance_m), f(trip_m)
+    trip = jnp.stack([jnp.broadcast_to(trip_m, distance_m.shape) / TRIP_SCALE_M,
+                      distance_m / TRIP_SCALE_M,
+                      battery_energy_per_km(veh, soc, distance_m, trip_m, SOC_LOW)
+                      / ENERGY_PER_KM_SCALE_KWH,
+                      jnp.broadcast_to(f(engine_on), distance_m.shape)], axis=-1)
+    o = jnp.concatenate([observe(speed_mps, demand_torque_nm, soc), trip], axis=-1)
+    return jnp.clip(o, TRIP_OBS_LOW, TRIP_OBS_HIGH)
+
+
+def obs_dim(observation: str) -> int:
+    """Length of the observation vector of ``observation`` (OBSERVATIONS)."""
+    return {"paper": 3, "trip": 7}[observation]
+
+
+def _obs_at(p: EnvParams, t, soc, engine_on=False):
     i = jnp.minimum(t, p.n_steps - 1)
+    if p.observation == "trip":
+        return observe_trip(p.vehicle, p.speed_mps[i], p.demand_torque_nm[i], soc,
+                            p.distance_m[t], p.distance_m[-1], engine_on)
     return observe(p.speed_mps[i], p.demand_torque_nm[i], soc)
 
 
@@ -184,7 +284,7 @@ def reset(p: EnvParams, key, soc0=None):
     soc0 = jnp.asarray(soc0, jnp.float32)
     s = EnvState(jnp.asarray(0, jnp.int32), soc0, jnp.float32(0.0), jnp.float32(0.0),
                  jnp.asarray(False))
-    return s, _obs_at(p, s.t, soc0)
+    return s, _obs_at(p, s.t, soc0, s.engine_on)
 
 
 def step(p: EnvParams, s: EnvState, k, x):
@@ -211,7 +311,7 @@ def step(p: EnvParams, s: EnvState, k, x):
     penalty = (jnp.where(infeasible, P_INFEASIBLE, 0.0) + jnp.where(unmet, P_SHORTFALL, 0.0)
                + soc_penalty(soc_next))
     elec = step_cost_cny(veh, 0.0, out.batt.power_w, p.dt_s)
-    priced = out.cost_cny + (electricity_weight(p, s.soc) - 1.0) * elec
+    priced = out.cost_cny + (trip_electricity_weight(p, s.soc, t) - 1.0) * elec
     reward = -(priced - p.baseline_cost_cny[t] + penalty) * p.reward_scale
     t_next = t + 1
     done = t_next >= p.n_steps
@@ -219,7 +319,7 @@ def step(p: EnvParams, s: EnvState, k, x):
                   out.mech.engine_on)
     info = dict(cost_cny=out.cost_cny, infeasible=infeasible, soc=soc_next,
                 engine_torque_nm=out.mech.engine_torque_nm, clutch=out.mech.clutch)
-    return ns, _obs_at(p, t_next, soc_next), reward, done, info
+    return ns, _obs_at(p, t_next, soc_next, ns.engine_on), reward, done, info
 
 
 # --------------------------------------------------------------------------- Gymnasium wrapper
@@ -238,13 +338,20 @@ class DMiEnv(gym.Env):
     :func:`phev_ems.simulate`.
 
     ## Observation Space
-    ``Box(low=[0, -5, 0], high=[2.5, 5, 1], shape=(3,), float32)``, paper eq. (24), clipped:
+    ``observation="paper"`` (default): ``Box(low=[0, -5, 0], high=[2.5, 5, 1], shape=(3,),
+    float32)``, paper eq. (24), clipped. ``observation="trip"``: ``shape=(7,)``, low
+    ``[0, -5, 0, 0, 0, -2, 0]``, high ``[2.5, 5, 1, 10, 10, 10, 1]``, the three plus the trip as
+    a navigation system knows it (never the future speed trace) and the engine state:
 
     | index | observation | unit | scaling |
     |---|---|---|---|
     | 0 | vehicle speed (step mean) | m/s | / 40 |
     | 1 | wheel demand torque | N m | / 2000 |
     | 2 | battery state of charge | - | none |
+    | 3 | trip distance (trip only) | m | / 100 km |
+    | 4 | distance driven so far (trip only) | m | / 100 km |
+    | 5 | battery energy above SOC 0.3 per remaining km (trip only; remaining >= 1 km) | kWh/km | / 0.2 |
+    | 6 | engine on before this step, 0/1 (trip only; a start costs fuel) | - | none |
 
     ## Action Space
     ``Tuple(Discrete(2), Box(-1, 1, (2,), float32))``: the clutch k (0 open: EV or series;
@@ -261,9 +368,10 @@ class DMiEnv(gym.Env):
 
     ## Reward
     ``-(r_c + (w(SOC) - 1) r_el - b_t + p_omega_e + p_soc) * reward_scale``: r_c the step cost in
-    CNY (fuel 7.6 CNY/L plus battery energy at 1.0 CNY/kWh over eta_b eta_chr), r_el its
-    electricity part, w(SOC) the electricity weight of :func:`electricity_weight` (1 everywhere
-    with ``equivalence_factor=1``, the paper's reward), b_t the reward-priced cost of the same
+    CNY (fuel 7.6 CNY/L, engine starts included, plus battery energy at 1.0 CNY/kWh over
+    eta_b eta_chr), r_el its electricity part, w(SOC) the electricity weight of
+    :func:`trip_electricity_weight` (1 everywhere with ``equivalence_factor=1``,
+    ``trip_gain=0`` and ``floor_gain=0``, the paper's reward), b_t the reward-priced cost of the same
     step in EV mode (a cycle-only baseline that leaves the optimal policy unchanged),
     p_omega_e = 0.05 CNY on an infeasible step (plus 0.5 CNY when the demand is not met),
     p_soc = 0.1 (SOC - 0.9)/(1 - 0.9) above 0.9 and 0.1 (0.3 - SOC)/0.3 below 0.3.
@@ -278,7 +386,8 @@ class DMiEnv(gym.Env):
     ## Arguments
     ``cycle="wltc"``, ``repeat=3``, ``soc0=None`` (fixed SOC0) or ``soc0_range=(0.3, 0.8)``,
     ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=10``,
-    ``equivalence_factor=1.0`` and ``equivalence_soc=(0.31, 0.8)`` (the electricity weight).
+    ``equivalence_factor=1.0``, ``equivalence_soc=(0.31, 0.8)``, ``trip_gain=0.0`` and
+    ``floor_gain=0.0`` (the electricity weight), ``observation="paper"`` or ``"trip"``.
 
     ## Version History
     v0: initial version.
@@ -287,7 +396,8 @@ class DMiEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, cycle="wltc", repeat=3, soc0=None, soc0_range=(0.3, 0.8), vehicle=None,
-                 reward_scale=10.0, equivalence_factor=1.0, equivalence_soc=(0.31, 0.8)):
+                 reward_scale=10.0, equivalence_factor=1.0, equivalence_soc=(0.31, 0.8),
+                 observation="paper", trip_gain=0.0, floor_gain=0.0):
         from ..cycles import load_cycle
         from ..vehicle import load_vehicle
 
@@ -298,9 +408,11 @@ class DMiEnv(gym.Env):
                              soc0_high=soc0_range[1], reward_scale=reward_scale,
                              equivalence_factor=equivalence_factor,
                              equivalence_soc_low=equivalence_soc[0],
-                             equivalence_soc_high=equivalence_soc[1])
+                             equivalence_soc_high=equivalence_soc[1], observation=observation,
+                             trip_gain=trip_gain, floor_gain=floor_gain)
         self.params = make_env_params(veh, cyc, settings)
-        self.observation_space = spaces.Box(low=OBS_LOW, high=OBS_HIGH, dtype=np.float32)
+        lo, hi = (OBS_LOW, OBS_HIGH) if observation == "paper" else (TRIP_OBS_LOW, TRIP_OBS_HIGH)
+        self.observation_space = spaces.Box(low=lo, high=hi, dtype=np.float32)
         self.action_space = spaces.Tuple(
             (spaces.Discrete(2), spaces.Box(-1.0, 1.0, (2,), np.float32)))
         self._step = jax.jit(step)

@@ -30,11 +30,15 @@ from . import env as E
 from .actions import MODE_PARAMS, PARAM_DIM, to_env_action
 
 OBS_DIM = 3
+"""Observation length of the paper's observation (Config.obs_dim gives the configured one)."""
 
 
 def _agent_env() -> E.EnvConfig:
-    """The agent's training environment: the paper's, with the ECMS-style reward weight 2.0."""
-    return E.EnvConfig(equivalence_factor=2.0)
+    """The agent's training environment: the paper's episodes, with the ECMS-style reward weight
+    2.0, the trip observation, the trip-based weight (trip_gain 5) and the steeper weight below
+    the SOC floor (floor_gain 10); docs/pdqn_td3.md, "Sample efficiency"."""
+    return E.EnvConfig(equivalence_factor=2.0, observation="trip", trip_gain=5.0,
+                       floor_gain=10.0)
 
 
 @dataclass(frozen=True)
@@ -44,15 +48,15 @@ class Config:
     algo: str = "pdqn-td3"
     """pdqn-td3 (twin critics, smoothing, delay), pdqn (single critic) or mp-dqn (multi-pass)."""
     total_steps: int = TRAIN_STEPS
-    """Environment steps (one gradient update per step once learning starts); rounded up to
-    whole chunks. The paper trains ~1.7e5; 96 episodes of 3 x WLTC (3 x 172,800) kept lowering
-    the cost on the seeds measured (docs/pdqn_td3.md)."""
+    """Environment steps (all environments together); rounded up to whole chunks. The paper
+    trains ~1.7e5: 32 episodes of 3 x WLTC (docs/pdqn_td3.md, "Sample efficiency")."""
     seed: int = 0
     """Seed of all randomness (network init, exploration, SOC0 draws, minibatches)."""
     env: E.EnvConfig = field(default_factory=_agent_env)
     """The training environment (cycle, SOC0 randomization, reward). Its ``equivalence_factor``
     is 2.0 here, the charge-sustaining equivalence factor of the ECMS baseline (docs/model.md);
-    1.0 is the paper's reward."""
+    1.0 is the paper's reward. Also the trip observation and trip-based reward weight
+    (``observation``, ``trip_gain``, ``floor_gain``)."""
     gamma: float = 0.5
     """Discount factor (Table 2: 0.99). With the reward's equivalence factor carrying the value
     of battery energy, a short horizon suffices and gives far less noisy TD targets
@@ -98,20 +102,46 @@ class Config:
     """The agent's discrete actions: 2, the paper's (the clutch; clutch open means EV or series
     through the engine-off band of x_0); 3, EV, series and clutch engaged, so that the critics,
     not the actor's gradient, choose between EV and series (see to_env_action)."""
+    n_envs: int = 4
+    """Environments stepped in parallel (vmap), started at evenly spaced points of the cycle;
+    each chunk still has chunk_steps environment steps in all."""
+    updates_per_step: int = 2
+    """Gradient updates per (vectorized) step of the n_envs environments (default: 2 per 4
+    environment steps, an update-to-data ratio of 0.5)."""
+    actor_grad: str = "own"
+    """Which critic heads move which parameter in the actor update: ``all`` (P-DQN: every
+    parameter by the gradient of sum_k Q_k) or ``own`` (each parameter only by the heads of the
+    discrete actions that use it, MODE_PARAMS; see actor_loss_and_grad)."""
+    n_step: int = 1
+    """Steps of the return in the TD target (1: the paper's one-step target; see
+    buffer_sample_nstep)."""
 
     def validate(self):
         if self.algo not in ALGOS:
             raise InputError(f"unknown algo '{self.algo}' (available: {', '.join(ALGOS)})")
         for name in ("total_steps", "buffer_size", "batch_size", "hidden", "chunk_steps",
-                     "policy_delay"):
+                     "policy_delay", "n_envs", "updates_per_step", "n_step"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name} must be >= 1")
         self.env.validate()
+        if self.actor_grad not in ("all", "own"):
+            raise InputError(f"actor_grad must be all or own, got {self.actor_grad!r}")
+        if self.buffer_size % self.n_envs:
+            raise InputError(f"buffer_size ({self.buffer_size}) must be a multiple of n_envs "
+                             f"({self.n_envs})")
+        if self.chunk_steps % self.n_envs:
+            raise InputError(f"chunk_steps ({self.chunk_steps}) must be a multiple of n_envs "
+                             f"({self.n_envs})")
         if self.bound not in BOUNDS:
             raise InputError(f"unknown bound '{self.bound}' (available: {', '.join(BOUNDS)})")
         if self.action_modes not in MODE_PARAMS:
             raise InputError(f"action_modes must be 2 or 3, got {self.action_modes}")
         return self
+
+    @property
+    def obs_dim(self) -> int:
+        """Length of the observation of ``env.observation``."""
+        return E.obs_dim(self.env.observation)
 
     @property
     def twin(self) -> bool:
@@ -223,8 +253,9 @@ def init_agent(cfg: Config, key) -> Agent:
     ka, kc = jax.random.split(key)
     n_critics = 2 if cfg.twin else 1
     h = cfg.hidden
-    actor = mlp_init(ka, [OBS_DIM, h, h, PARAM_DIM])
-    critics = jax.vmap(lambda k: mlp_init(k, [OBS_DIM + PARAM_DIM, h, h, cfg.action_modes]))(
+    d = cfg.obs_dim
+    actor = mlp_init(ka, [d, h, h, PARAM_DIM])
+    critics = jax.vmap(lambda k: mlp_init(k, [d + PARAM_DIM, h, h, cfg.action_modes]))(
         jax.random.split(kc, n_critics))
     a_opt, c_opt = optimizers(cfg)
     copy = lambda t: jax.tree_util.tree_map(jnp.array, t)  # noqa: E731  (distinct buffers)
@@ -233,7 +264,7 @@ def init_agent(cfg: Config, key) -> Agent:
 
 
 class Batch(NamedTuple):
-    obs: jax.Array      # (B, 3)
+    obs: jax.Array      # (B, obs_dim)
     k: jax.Array        # (B,) int32
     x: jax.Array        # (B, 2) parameters as acted
     reward: jax.Array   # (B,)
@@ -241,8 +272,10 @@ class Batch(NamedTuple):
     done: jax.Array     # (B,) 1.0 at the episode's last step
 
 
-def td_target(cfg: Config, agent: Agent, batch: Batch, key):
-    """y = r + gamma (1 - done) max_k min_i Q'_i(s', k, x~(s'))."""
+def td_target(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
+    """y = r + gamma (1 - done) max_k min_i Q'_i(s', k, x~(s')). ``discount`` (per sample)
+    replaces gamma for n-step returns (r then the discounted n-step reward sum, s' the state
+    after its last step: gamma^n, or gamma^j when the episode ended after j steps)."""
     x_next = actor_apply(agent.actor_target, batch.next_obs, cfg.bound)
     if cfg.smoothing:
         noise = jnp.clip(cfg.policy_noise * jax.random.normal(key, x_next.shape),
@@ -250,7 +283,8 @@ def td_target(cfg: Config, agent: Agent, batch: Batch, key):
         x_next = jnp.clip(x_next + noise, -1.0, 1.0)
     q_next = critics_apply(agent.critics_target, batch.next_obs, x_next, cfg.multipass)
     q_next = jnp.min(q_next, axis=0).max(axis=-1)
-    return batch.reward + cfg.gamma * (1.0 - batch.done) * q_next
+    g = cfg.gamma if discount is None else discount
+    return batch.reward + g * (1.0 - batch.done) * q_next
 
 
 def critic_loss(critics, cfg: Config, batch: Batch, y):
@@ -272,13 +306,32 @@ def actor_loss_and_grad(actor, critics, cfg: Config, obs):
     gradients (2016) on the unsquashed parameters p: dQ/dp is scaled by (1 - p) / 2 where it
     pushes p up and by (p + 1) / 2 where it pushes p down, so that p approaches the bounds
     ever more slowly and is pushed back beyond them, and the gradient never vanishes at a
-    bound as tanh's does (a parameter squashed to -1 stays there)."""
-    if cfg.bound == "tanh":
+    bound as tanh's does (a parameter squashed to -1 stays there).
+
+    ``actor_grad="own"``: every head Q_k still sees both parameters, but only those of action k
+    (MODE_PARAMS) carry its gradient (the others pass through stop_gradient), so that the value
+    of EV or series does not move the clutched engine torque, and so on."""
+    if cfg.bound == "tanh" and cfg.actor_grad == "all":
         return jax.value_and_grad(actor_loss)(actor, critics, cfg, obs)
     c1 = jax.tree_util.tree_map(lambda a: a[0], critics)
-    p, vjp = jax.vjp(lambda a: mlp(a, obs), actor)
-    q_sum = lambda x: jnp.sum(critic_apply(c1, obs, x, cfg.multipass))  # noqa: E731
+    if cfg.bound == "tanh":
+        p, vjp = jax.vjp(lambda a: actor_apply(a, obs, "tanh"), actor)
+    else:
+        p, vjp = jax.vjp(lambda a: mlp(a, obs), actor)
+    if cfg.actor_grad == "own":
+        masks = jnp.asarray(MODE_PARAMS[n_modes(c1)], jnp.float32)
+
+        def q_sum(x):
+            heads = [critic_apply(c1, obs, m * x + (1 - m) * jax.lax.stop_gradient(x),
+                                  cfg.multipass)[..., k] for k, m in enumerate(masks)]
+            return jnp.sum(jnp.stack(heads, axis=-1))
+    else:
+        q_sum = lambda x: jnp.sum(critic_apply(c1, obs, x, cfg.multipass))  # noqa: E731
     q, dq = jax.value_and_grad(q_sum)(p)
+    if cfg.bound == "tanh":
+        n = obs.shape[0]
+        (grads,) = vjp(-dq / n)
+        return -q / n, grads
     scale = jnp.where(dq > 0, (1.0 - p) * 0.5, (p + 1.0) * 0.5)
     n = obs.shape[0]
     (grads,) = vjp(-dq * scale / n)
@@ -289,10 +342,11 @@ def soft_update(target, online, tau):
     return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
-def update(cfg: Config, agent: Agent, batch: Batch, key):
-    """One critic update; every ``delay`` updates also the actor and the targets."""
+def update(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
+    """One critic update; every ``delay`` updates also the actor and the targets (``discount``:
+    see td_target)."""
     a_opt, c_opt = optimizers(cfg)
-    y = td_target(cfg, agent, batch, key)
+    y = td_target(cfg, agent, batch, key, discount)
     (c_loss, q_mean), grads = jax.value_and_grad(critic_loss, has_aux=True)(
         agent.critics, cfg, batch, y)
     upd, c_state = c_opt.update(grads, agent.critic_opt, agent.critics)
@@ -363,7 +417,8 @@ class Buffer(NamedTuple):
 def init_buffer(cfg: Config) -> Buffer:
     n = cfg.buffer_size
     z = lambda *s: jnp.zeros((n, *s), jnp.float32)  # noqa: E731
-    return Buffer(z(OBS_DIM), jnp.zeros((n,), jnp.int32), z(PARAM_DIM), z(), z(OBS_DIM), z(),
+    return Buffer(z(cfg.obs_dim), jnp.zeros((n,), jnp.int32), z(PARAM_DIM), z(), z(cfg.obs_dim),
+                  z(),
                   jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
 
 
@@ -395,9 +450,25 @@ class TrainState(NamedTuple):
 def init_train_state(cfg: Config, params: E.EnvParams) -> TrainState:
     key = jax.random.PRNGKey(cfg.seed)
     key, ka, ke = jax.random.split(key, 3)
-    env_state, obs = E.reset(params, ke)
+    if cfg.n_envs > 1 or cfg.n_step > 1:
+        env_state, obs = reset_staggered(params, ke, cfg.n_envs)
+    else:
+        env_state, obs = E.reset(params, ke)
     return TrainState(init_agent(cfg, ka), init_buffer(cfg), env_state, obs, key,
                       jnp.asarray(0, jnp.int32))
+
+
+def reset_staggered(params: E.EnvParams, key, n_envs: int):
+    """``n_envs`` environments (leading axis), each with its own SOC0 draw, environment i
+    started at step ``i * n_steps // n_envs`` of the cycle with the engine off (so that together
+    they cover the whole cycle from the first chunk on); after their first episode all start at
+    step 0."""
+    states, _ = jax.vmap(lambda k: E.reset(params, k))(jax.random.split(key, n_envs))
+    t0 = jnp.arange(n_envs, dtype=jnp.int32) * params.n_steps // n_envs
+    states = states._replace(t=t0)
+    obs = jax.vmap(lambda t, soc, on: E._obs_at(params, t, soc, on))(t0, states.soc,
+                                                                       states.engine_on)
+    return states, obs
 
 
 def train_chunk(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
@@ -430,4 +501,95 @@ def train_chunk(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
     return jax.lax.scan(body, ts, None, length=n_steps)
 
 
-train_chunk_jit = jax.jit(train_chunk, static_argnums=(0, 3), donate_argnums=(2,))
+def buffer_sample_nstep(b: Buffer, key, batch_size: int, n: int, n_envs: int, gamma: float):
+    """A minibatch of n-step transitions from a buffer filled by :func:`buffer_add_many` with
+    ``n_envs`` environments (so environment e's consecutive steps lie ``n_envs`` slots apart).
+
+    From a uniformly drawn stored step, the reward is ``sum_j gamma^j r_j`` over its ``n`` steps
+    (fewer if the episode ends: the sum stops after the step with done), ``next_obs`` and
+    ``done`` are those of the last summed step, and the returned discount is ``gamma^(steps
+    summed)``. Only steps whose ``n - 1`` successors are already stored are drawn."""
+    cap = b.obs.shape[0]
+    span = (n - 1) * n_envs
+    j = jax.random.randint(key, (batch_size,), 0, jnp.maximum(b.size - span, 1))
+    start = (b.ptr - b.size + j) % cap
+    idx = (start[:, None] + n_envs * jnp.arange(n)[None, :]) % cap          # (B, n)
+    r, d = b.reward[idx], b.done[idx]
+    alive = jnp.cumprod(jnp.concatenate([jnp.ones_like(d[:, :1]), 1.0 - d[:, :-1]], axis=1),
+                        axis=1)                                            # step j summed
+    g = gamma ** jnp.arange(n, dtype=jnp.float32)
+    ret = jnp.sum(alive * g * r, axis=1)
+    last = jnp.sum(alive, axis=1).astype(jnp.int32) - 1
+    rows = jnp.arange(batch_size)
+    end = idx[rows, last]
+    batch = Batch(b.obs[start], b.k[start], b.x[start], ret, b.next_obs[end], b.done[end])
+    return batch, gamma ** (last + 1).astype(jnp.float32)
+
+
+def buffer_add_many(b: Buffer, obs, k, x, r, next_obs, done) -> Buffer:
+    """Add a batch of transitions (leading axis) at the ring buffer's pointer."""
+    m = obs.shape[0]
+    n = b.obs.shape[0]
+    i = (b.ptr + jnp.arange(m)) % n
+    return Buffer(b.obs.at[i].set(obs), b.k.at[i].set(k), b.x.at[i].set(x),
+                  b.reward.at[i].set(r), b.next_obs.at[i].set(next_obs),
+                  b.done.at[i].set(done), (b.ptr + m) % n, jnp.minimum(b.size + m, n))
+
+
+def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
+    """:func:`train_chunk` with ``cfg.n_envs`` environments stepped in parallel (vmap):
+    ``n_steps`` environment steps in all, i.e. ``n_steps // n_envs`` vectorized steps, each
+    followed by ``cfg.updates_per_step`` gradient updates. Per-step metrics have a leading
+    axis of vectorized steps and one of environments."""
+    m = cfg.n_envs
+
+    def body(ts: TrainState, _):
+        key, k_act, k_upd, k_rst = jax.random.split(ts.key, 4)
+        steps = ts.step + jnp.arange(m, dtype=jnp.int32)
+        k, x = jax.vmap(lambda o, s, kk: explore(cfg, ts.agent, o, s, kk))(
+            ts.obs, steps, jax.random.split(k_act, m))
+        ka, xa = to_env_action(cfg.action_modes, k, x)
+        es, obs2, r, done, info = jax.vmap(lambda s, kk, xx: E.step(params, s, kk, xx))(
+            ts.env_state, ka, xa)
+        buf = buffer_add_many(ts.buffer, ts.obs, k, x, r, obs2, done.astype(jnp.float32))
+        ep_cost, ep_return = es.ep_cost, es.ep_return
+        es_reset, obs_reset = jax.vmap(lambda kk: E.reset(params, kk))(
+            jax.random.split(k_rst, m))
+        sel = lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+        es = jax.tree_util.tree_map(sel, es_reset, es)
+        obs2 = sel(obs_reset, obs2)
+
+        def one_update(agent, kk):
+            k_smp, k_u = jax.random.split(kk)
+            if cfg.n_step > 1:
+                batch, disc = buffer_sample_nstep(buf, k_smp, cfg.batch_size, cfg.n_step, m,
+                                                  cfg.gamma)
+                return update(cfg, agent, batch, k_u, disc)
+            return update(cfg, agent, buffer_sample(buf, k_smp, cfg.batch_size), k_u)
+
+        def learn(agent):
+            agent, losses = jax.lax.scan(one_update, agent,
+                                         jax.random.split(k_upd, cfg.updates_per_step))
+            return agent, jax.tree_util.tree_map(jnp.nanmean, losses)
+
+        def wait(agent):
+            nan = jnp.float32(jnp.nan)
+            return agent, dict(critic=nan, actor=nan, q=nan)
+
+        agent, losses = jax.lax.cond(buf.size >= cfg.learning_starts, learn, wait, ts.agent)
+        out = dict(reward=r, done=done, episode_cost=ep_cost, episode_return=ep_return,
+                   infeasible=info["infeasible"], **{f"loss_{n}": v for n, v in losses.items()})
+        return TrainState(agent, buf, es, obs2, key, ts.step + m), out
+
+    return jax.lax.scan(body, ts, None, length=n_steps // m)
+
+
+def train_chunk_any(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
+    """:func:`train_chunk` for one environment and one-step targets, :func:`train_chunk_vec`
+    otherwise."""
+    if cfg.n_envs > 1 or cfg.n_step > 1:
+        return train_chunk_vec(cfg, params, ts, n_steps)
+    return train_chunk(cfg, params, ts, n_steps)
+
+
+train_chunk_jit = jax.jit(train_chunk_any, static_argnums=(0, 3), donate_argnums=(2,))

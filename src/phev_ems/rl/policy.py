@@ -12,8 +12,8 @@ import numpy as np
 from ..errors import InputError
 from ..strategies.base import Action, Observation, Strategy, strategy_dataclass
 from .actions import MODE_PARAMS, PARAM_DIM, decode_action, to_env_action
-from .env import observe
-from .pdqn_td3 import BOUNDS, OBS_DIM, actor_apply, critic_apply, n_modes
+from .env import OBSERVATIONS, obs_dim, observe, observe_trip
+from .pdqn_td3 import BOUNDS, actor_apply, critic_apply, n_modes
 
 FORMAT = "phev-ems-pdqn-policy-v2"
 """v2: clutch engaged always runs the engine (10-100 % of T_max); v1 files decode differently."""
@@ -28,9 +28,24 @@ class PolicyStrategy(Strategy):
     multipass: bool = field(default=False, metadata=dict(static=True))
     name: str = field(default="pdqn-td3", metadata=dict(static=True))
     bound: str = field(default="inverting", metadata=dict(static=True))
+    observation: str = field(default="paper", metadata=dict(static=True))
+    """The environment observation the networks were trained on (env.OBSERVATIONS)."""
+
+    def prepare(self, veh, obs: Observation):
+        """``trip``: the distance driven before each step and the trip's total [m], from the
+        whole cycle's step-mean speeds (what a navigation system knows of the trip)."""
+        if self.observation != "trip":
+            return None
+        step_m = obs.speed_mps * obs.dt_s
+        done_m = jnp.cumsum(step_m) - step_m
+        return dict(distance_m=done_m, trip_m=jnp.broadcast_to(jnp.sum(step_m), done_m.shape))
 
     def act(self, veh, state, obs: Observation):
-        o = observe(obs.speed_mps, obs.demand_torque_nm, obs.soc)
+        if self.observation == "trip":
+            o = observe_trip(veh, obs.speed_mps, obs.demand_torque_nm, obs.soc,
+                             obs.prep["distance_m"], obs.prep["trip_m"], obs.engine_on)
+        else:
+            o = observe(obs.speed_mps, obs.demand_torque_nm, obs.soc)
         x = actor_apply(self.actor, o, self.bound)
         k = jnp.argmax(critic_apply(self.critic, o, x, self.multipass), axis=-1)
         k, x = to_env_action(n_modes(self.critic), k, x)
@@ -58,7 +73,8 @@ def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
     (JSON) to ``path`` atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    info = dict(format=FORMAT, algo=policy.name, bound=policy.bound, **(meta or {}))
+    info = dict(format=FORMAT, algo=policy.name, bound=policy.bound,
+                observation=policy.observation, **(meta or {}))
     actor, critic = policy.actor, policy.critic
     arrays = {**_flatten("actor", actor), **_flatten("critic", critic)}
     tmp = path.with_name(path.name + ".tmp.npz")
@@ -70,10 +86,11 @@ def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
     return path
 
 
-def _check_shapes(actor, critic):
+def _check_shapes(actor, critic, observation="paper"):
     """Input and output sizes of the networks must be those of the environment."""
-    for name, layers, n_in, n_out in (("actor", actor, OBS_DIM, (PARAM_DIM,)),
-                                      ("critic", critic, OBS_DIM + PARAM_DIM, tuple(MODE_PARAMS))):
+    d = obs_dim(observation)
+    for name, layers, n_in, n_out in (("actor", actor, d, (PARAM_DIM,)),
+                                      ("critic", critic, d + PARAM_DIM, tuple(MODE_PARAMS))):
         if not layers:
             raise ValueError(f"no {name} layers")
         shapes = [layer["w"].shape for layer in layers]
@@ -100,7 +117,10 @@ def load_policy(path) -> PolicyStrategy:
                                  f"this one" if old else "unknown format")
             actor = _unflatten(data, "actor")
             critic = _unflatten(data, "critic")
-            _check_shapes(actor, critic)
+            observation = meta.get("observation", "paper")
+            if observation not in OBSERVATIONS:
+                raise ValueError(f"unknown observation {observation!r}")
+            _check_shapes(actor, critic, observation)
     except Exception as exc:  # not a zip, CRC error, truncated, bad JSON, missing entries
         raise InputError(f"{path}: not a readable phev-ems policy file "
                          f"({type(exc).__name__}: {exc})") from None
@@ -108,4 +128,5 @@ def load_policy(path) -> PolicyStrategy:
     bound = meta.get("bound", "tanh")
     if bound not in BOUNDS:
         raise InputError(f"{path}: unknown actor bound {bound!r} in the policy file")
-    return PolicyStrategy(actor, critic, multipass=algo == "mp-dqn", name=algo, bound=bound)
+    return PolicyStrategy(actor, critic, multipass=algo == "mp-dqn", name=algo, bound=bound,
+                          observation=observation)
