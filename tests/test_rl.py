@@ -188,7 +188,8 @@ def test_td_target_clipped_double_q_and_actor_loss_by_hand(bound):
 
 def test_pdqn_single_critic_and_mpdqn_passes():
     assert A.init_agent(replace(A.Config(), algo="pdqn"), jax.random.PRNGKey(0)).critics[0]["w"].shape[0] == 1
-    cfg = replace(A.Config(), algo="mp-dqn", action_modes=2)   # the paper's clutch actions
+    cfg = A.configure(A.Config(), algo="mp-dqn", action_modes=2,   # the paper's clutch actions
+                      observation="paper")
     ag = A.init_agent(cfg, jax.random.PRNGKey(0))
     c1 = A.first_critic(ag.critics)
     obs = jnp.array([[0.3, 0.1, 0.5]])
@@ -265,7 +266,7 @@ def test_bad_policy_file(tmp_path):
     # A file of an older format (different action decoding) or with networks of the wrong size.
     import json
 
-    ok = A.init_agent(A.Config(), jax.random.PRNGKey(0))
+    ok = A.init_agent(A.configure(A.Config(), observation="paper"), jax.random.PRNGKey(0))
     good = save_policy(tmp_path / "good.npz", PolicyStrategy(ok.actor, A.first_critic(ok.critics)))
     with np.load(good) as d:
         arrays = {k: d[k] for k in d.files}
@@ -287,7 +288,8 @@ def test_short_training_learns(veh, tmp_path):
     cfg = A.configure(A.Config(), cycle="nedc", repeat=1, total_steps=8 * 1180, chunk_steps=1180,
                       learning_starts=512, buffer_size=20_000, epsilon_decay_steps=4000, seed=1)
     cyc = phev_ems.load_cycle("nedc")
-    params = E.make_env_params(veh, cyc, E.EnvConfig(reward_scale=cfg.env.reward_scale))
+    from phev_ems.rl.train import env_params_of
+    params = env_params_of(cfg, veh, cyc)
     untrained = evaluate(veh, policy_of(cfg, A.init_train_state(cfg, params)), cyc)
     before = np.mean([selection_score(untrained[s]) for s in (0.8, 0.3)])
     train_seed(cfg, veh, tmp_path / "run", progress=False)
@@ -317,7 +319,7 @@ def test_three_action_modes_map_onto_the_env_action(veh):
     k2, xe2 = X.to_env_action(2, jnp.asarray(1), x)                # 2 modes: unchanged
     assert int(k2) == 1 and np.array_equal(np.asarray(xe2), np.asarray(x))
     # Multi-pass masks: EV sees no parameter, series only x_0, clutch only x_1.
-    cfg = replace(A.Config(), action_modes=3, algo="mp-dqn")
+    cfg = A.configure(A.Config(), action_modes=3, algo="mp-dqn", observation="paper")
     agent = A.init_agent(cfg, jax.random.PRNGKey(0))
     c1 = A.first_critic(agent.critics)
     obs = jnp.array([0.5, 0.2, 0.5])
@@ -342,7 +344,7 @@ def test_inverting_gradients_never_vanish_at_a_bound_and_push_back_beyond():
 
     def grad_b0(bound, b0):
         actor = [dict(w=jnp.zeros((3, 2)), b=jnp.array([b0, 0.0]))]   # x = bias, one layer
-        cfg = replace(A.Config(), bound=bound)
+        cfg = replace(A.Config(), bound=bound, actor_grad="all")   # P-DQN's sum over heads
         _, g = A.actor_loss_and_grad(actor, critics, cfg, obs)
         return float(g[0]["b"][0])
 
@@ -354,3 +356,342 @@ def test_inverting_gradients_never_vanish_at_a_bound_and_push_back_beyond():
     # Acting clips the unsquashed parameters into [-1, 1].
     x = A.actor_apply([dict(w=jnp.zeros((3, 2)), b=jnp.array([1.7, -0.3]))], obs[0], "inverting")
     assert np.allclose(np.asarray(x), [1.0, -0.3])
+
+
+# --------------------------------------------------------------------------- trip observation,
+# engine state, trip-based reward weight, vectorized environments
+
+
+def test_trip_observation_distances_exact_on_nedc(veh):
+    """observation="trip": distance so far and trip distance are the cycle's (hand-summed from
+    the speed trace), the energy per remaining km is (SOC - 0.3) E / remaining km, the last input
+    is the engine state before the step, and the simulator's PolicyStrategy builds the same
+    distances from whole-cycle arrays."""
+    cyc = phev_ems.load_cycle("nedc")
+    p = E.make_env_params(veh, cyc, E.EnvConfig(observation="trip"))
+    v = np.asarray(cyc.speed_mps, float)
+    step_m = 0.5 * (v[1:] + v[:-1]) * cyc.dt_s          # trapezoid: the step-mean speed x dt
+    total = float(step_m.sum())
+    assert total == pytest.approx(cyc.distance_m, rel=1e-12)
+    assert total == pytest.approx(11_023, rel=2e-3)        # NEDC: 11.02 km
+    state, obs = E.reset(p, jax.random.PRNGKey(0), 0.7)
+    assert obs.shape == (7,)
+    assert_allclose(np.asarray(obs[3:5]), [total / 1e5, 0.0], rtol=1e-6)
+    assert float(obs[6]) == 0.0                            # the engine is off at the start
+    stepf = jax.jit(E.step)
+    for t in range(400):
+        state, obs, *_ = stepf(p, state, 0, jnp.asarray([-1.0, 0.0]))
+    done_m = float(step_m[:400].sum())
+    assert done_m > 1000                                   # the car has moved
+    assert float(obs[4]) * 1e5 == pytest.approx(done_m, rel=1e-5)
+    assert float(obs[3]) * 1e5 == pytest.approx(total, rel=1e-6)
+    e = (float(state.soc) - 0.3) * veh.battery.energy_kwh / ((total - done_m) / 1000)
+    assert float(obs[5]) == pytest.approx(e / 0.2, rel=1e-4)
+    assert float(obs[6]) == 0.0 and not bool(state.engine_on)   # EV all along
+    assert_allclose(np.asarray(obs[:3]), np.asarray(E.observe(p.speed_mps[400],
+                                                               p.demand_torque_nm[400],
+                                                               state.soc)), rtol=1e-6)
+    # Series (engine on): the next observation says the engine ran; EV again: it is off.
+    state, obs, *_ = stepf(p, state, 0, jnp.asarray([1.0, 0.0]))
+    assert bool(state.engine_on) and float(obs[6]) == 1.0
+    state, obs, *_ = stepf(p, state, 0, jnp.asarray([-1.0, 0.0]))
+    assert not bool(state.engine_on) and float(obs[6]) == 0.0
+    # The paper's observation is unchanged: 3 values.
+    _, o3 = E.reset(E.make_env_params(veh, cyc), jax.random.PRNGKey(0), 0.7)
+    assert o3.shape == (3,)
+    # The policy at simulation time: same distances from prepare().
+    cfg = A.configure(A.Config(), observation="trip")
+    ag = A.init_agent(cfg, jax.random.PRNGKey(0))
+    pol = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="trip")
+    from phev_ems.simulation import cycle_arrays
+    ca = cycle_arrays(veh, cyc)
+    from phev_ems.strategies import Observation
+    n = ca.speed_mps.shape[0]
+    whole = Observation(jnp.arange(n), jnp.asarray(ca.speed_mps, jnp.float32), None, None, None,
+                        None, None, ca.dt_s)
+    prep = pol.prepare(veh, whole)
+    assert float(prep["distance_m"][400]) == pytest.approx(done_m, rel=1e-5)
+    assert float(prep["trip_m"][400]) == pytest.approx(total, rel=1e-5)
+    assert float(prep["distance_m"][0]) == 0.0
+    with pytest.raises(phev_ems.InputError):
+        E.make_env_params(veh, cyc, E.EnvConfig(observation="future"))
+    env = E.DMiEnv(cycle="nedc", repeat=1, observation="trip")
+    o, _ = env.reset(seed=0)
+    assert env.observation_space.shape == (7,) and env.observation_space.contains(o)
+    # The Gymnasium default stays the paper's observation and reward.
+    paper = E.DMiEnv(cycle="nedc", repeat=1)
+    assert paper.observation_space.shape == (3,)
+    assert paper.params.trip_gain == 0.0 and paper.params.floor_gain == 0.0
+    assert paper.params.equivalence_factor == 1.0
+
+
+def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh):
+    """A trip policy driven through the environment (greedy actions from the environment's
+    observations) and through simulate() (observations from PolicyStrategy.act, the engine state
+    from obs.engine_on) takes the same actions: the same SOC trace and cost, engine starts
+    included."""
+    cyc = phev_ems.load_cycle("nedc")
+    cfg = A.configure(A.Config(), observation="trip", hidden=16)
+    ag = A.init_agent(cfg, jax.random.PRNGKey(11))
+    pol = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="trip")
+    p = E.make_env_params(veh, cyc, E.EnvConfig(observation="trip"))
+
+    def run(carry, _):
+        s, o = carry
+        k, x = A.greedy(cfg, pol.actor, pol.critic, o)
+        s, o, _, _, info = E.step(p, s, *X.to_env_action(cfg.action_modes, k, x))
+        return (s, o), (info["soc"], info["cost_cny"], s.engine_on)
+
+    s0, o0 = E.reset(p, jax.random.PRNGKey(0), 0.6)
+    _, (soc, cost, on) = jax.jit(lambda c: jax.lax.scan(run, c, None, length=p.n_steps))((s0, o0))
+    res = phev_ems.simulate(veh, cyc, pol, 0.6)
+    assert_allclose(np.asarray(soc), np.asarray(res.trajectory["soc_next"]), atol=1e-5)
+    assert float(np.sum(cost)) == pytest.approx(res.summary["cost_cny"], rel=1e-4)
+    starts = int(np.sum(np.diff(np.concatenate([[0], np.asarray(on).astype(int)])) == 1))
+    assert starts > 1 and starts == res.summary["engine_starts"]   # the engine starts, stops
+
+
+def test_trip_electricity_weight_by_hand(veh):
+    """trip_gain > 0: weight max(1, ef - gain e), e the energy above 0.31 per remaining km; it
+    enters the reward as (w - 1) times the step's electricity cost."""
+    from phev_ems.powertrain import step as pt_step, step_cost_cny
+
+    cyc = phev_ems.load_cycle("wltc")
+    p = E.make_env_params(veh, cyc, E.EnvConfig(equivalence_factor=2.0, observation="trip",
+                                                trip_gain=5.0, floor_gain=10.0))
+    total = float(p.distance_m[-1])
+    t = 600
+    done_m = float(p.distance_m[t])
+    for soc in (0.32, 0.35, 0.7):
+        e = (soc - 0.31) * veh.battery.energy_kwh / ((total - done_m) / 1000)
+        w = max(1.0, 2.0 - 5.0 * e) + 10.0 * max(0.31 - soc, 0.0)
+        assert float(E.trip_electricity_weight(p, jnp.float32(soc), t)) == pytest.approx(w, rel=1e-5)
+        s = E.EnvState(jnp.asarray(t), jnp.float32(soc), jnp.float32(0), jnp.float32(0),
+                       jnp.asarray(False))
+        x = jnp.asarray([-1.0, 0.0], jnp.float32)             # EV
+        _, _, r, _, _ = E.step(p, s, 0, x)
+        torque, clutch, _ = X.decode_action(veh, p.wheel_speed_rad_per_s[t], 0, x)
+        out = pt_step(veh, soc, p.wheel_speed_rad_per_s[t], p.demand_torque_nm[t], torque,
+                      clutch, 1.0, False)
+        elec = float(step_cost_cny(veh, 0.0, out.batt.power_w, 1.0))
+        pen = float(E.soc_penalty(out.batt.soc_next))
+        expect = -(float(out.cost_cny) + (w - 1) * elec - float(p.baseline_cost_cny[t])
+                   + pen) * 10
+        assert float(r) == pytest.approx(expect, rel=1e-5, abs=1e-6)
+    # Below the floor the weight rises by floor_gain per unit of SOC (the battery holds SOC >=
+    # 0.3, so only the weight function itself sees SOC below it).
+    e = (0.25 - 0.31) * veh.battery.energy_kwh / ((total - done_m) / 1000)
+    assert float(E.trip_electricity_weight(p, jnp.float32(0.25), t)) == pytest.approx(
+        max(1.0, 2.0 - 5.0 * e) + 10.0 * 0.06, rel=1e-5)
+    # At a full battery far from the end the weight drops below the SOC-only weight; at 0.31 it
+    # is the charge-sustaining ef.
+    assert float(E.trip_electricity_weight(p, jnp.float32(0.31), t)) == pytest.approx(2.0)
+    p0 = E.make_env_params(veh, cyc, E.EnvConfig(equivalence_factor=2.0, observation="trip"))
+    assert float(E.trip_electricity_weight(p0, jnp.float32(0.6), t)) == pytest.approx(
+        float(E.electricity_weight(p0, jnp.float32(0.6))))
+    for bad in (dict(trip_gain=-1.0), dict(floor_gain=float("nan"))):
+        with pytest.raises(phev_ems.InputError):
+            E.make_env_params(veh, cyc, E.EnvConfig(**bad))
+
+
+def test_vmapped_envs_equal_single_envs(veh):
+    """Several environments stepped with vmap give exactly what each gives stepped alone, and
+    the staggered reset starts environment i at step i n / n_envs."""
+    cyc = phev_ems.load_cycle("nedc")
+    p = E.make_env_params(veh, cyc, E.EnvConfig(equivalence_factor=2.0, observation="trip",
+                                                trip_gain=5.0))
+    n_envs = 4
+    states, obs = A.reset_staggered(p, jax.random.PRNGKey(3), n_envs)
+    assert np.array_equal(np.asarray(states.t), [i * p.n_steps // n_envs for i in range(4)])
+    assert len(set(np.asarray(states.soc).tolist())) == 4                  # own SOC0 draws
+    assert not np.asarray(states.engine_on).any()
+    rng = np.random.default_rng(0)
+    vstep = jax.jit(jax.vmap(lambda s, k, x: E.step(p, s, k, x)))
+    sstep = jax.jit(E.step)
+    singles = [jax.tree_util.tree_map(lambda a, i=i: a[i], states) for i in range(n_envs)]
+    for i in range(n_envs):
+        assert_allclose(np.asarray(obs[i]), np.asarray(E._obs_at(p, singles[i].t,
+                                                                 singles[i].soc,
+                                                                 singles[i].engine_on)),
+                        rtol=1e-6, atol=1e-7)
+    for _ in range(30):
+        k = rng.integers(0, 2, n_envs).astype(np.int32)
+        x = rng.uniform(-1, 1, (n_envs, 2)).astype(np.float32)
+        states, obs, r, done, _ = vstep(states, jnp.asarray(k), jnp.asarray(x))
+        for i in range(n_envs):
+            singles[i], o, ri, di, _ = sstep(p, singles[i], int(k[i]), jnp.asarray(x[i]))
+            assert_allclose(np.asarray(obs[i]), np.asarray(o), rtol=1e-6, atol=1e-7)
+            assert float(r[i]) == pytest.approx(float(ri), rel=1e-5, abs=1e-7)
+            assert float(states.soc[i]) == pytest.approx(float(singles[i].soc), abs=1e-7)
+            assert int(states.t[i]) == int(singles[i].t) and bool(done[i]) == bool(di)
+            assert bool(states.engine_on[i]) == bool(singles[i].engine_on)
+
+
+def test_vectorized_training_chunk_counts_and_buffer(veh):
+    """n_envs environments in the training chunk: chunk_steps environment steps in all, every
+    transition stored once, the step counter at chunk_steps."""
+    cfg = A.configure(A.Config(), **SHORT, observation="trip", trip_gain=5.0, n_envs=4,
+                      updates_per_step=2)
+    cyc = phev_ems.load_cycle("nedc")
+    from phev_ems.rl.train import env_params_of
+    p = env_params_of(cfg, veh, cyc)
+    ts = A.init_train_state(cfg, p)
+    ts, m = A.train_chunk_jit(cfg, p, ts, cfg.chunk_steps)
+    assert int(ts.step) == cfg.chunk_steps
+    assert int(ts.buffer.size) == cfg.chunk_steps and int(ts.buffer.ptr) == cfg.chunk_steps
+    assert np.asarray(m["reward"]).shape == (cfg.chunk_steps // 4, 4)
+    # Stored next observations follow their observations along each environment's trajectory.
+    b = ts.buffer
+    n = cfg.chunk_steps
+    o = np.asarray(b.obs)[:n].reshape(-1, 4, 7)
+    o2 = np.asarray(b.next_obs)[:n].reshape(-1, 4, 7)
+    d = np.asarray(b.done)[:n].reshape(-1, 4)[:-1] > 0
+    assert np.allclose(o[1:][~d], o2[:-1][~d])
+    # The engine state is an input: both values occur in the stored observations.
+    assert set(np.unique(o[..., 6]).tolist()) == {0.0, 1.0}
+    # The agent learned (updates ran): critics moved from their init.
+    a0 = A.init_agent(cfg, jax.random.split(jax.random.PRNGKey(cfg.seed), 3)[1])
+    assert not np.allclose(np.asarray(ts.agent.critics[0]["w"]), np.asarray(a0.critics[0]["w"]))
+    # Updates start at the vectorized step that fills the buffer to learning_starts (256 / 4 =
+    # step 64 of 295), updates_per_step = 2 each.
+    assert int(ts.agent.updates) == 2 * (295 - 64 + 1)
+    with pytest.raises(phev_ems.InputError):
+        replace(cfg, n_envs=7).validate()
+
+
+def test_trip_policy_file_records_observation(veh, tmp_path):
+    """A trip policy's file records its observation: loading needs no flag and simulates the
+    same; the networks' input width must match the recorded observation."""
+    import json
+
+    cfg = A.configure(A.Config(), observation="trip")
+    ag = A.init_agent(cfg, jax.random.PRNGKey(5))
+    pol = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="trip")
+    f = save_policy(tmp_path / "trip.npz", pol)
+    back = load_policy(f)
+    assert back.observation == "trip"
+    cyc = phev_ems.load_cycle("nedc")
+    s1 = phev_ems.simulate(veh, cyc, pol, 0.6).summary
+    s2 = phev_ems.simulate(veh, cyc, back, 0.6).summary
+    assert s2["cost_cny"] == pytest.approx(s1["cost_cny"], rel=1e-9)
+    # The trip observation matters to the policy: the same networks read as "paper" would not
+    # even load (7 inputs), and a file whose header lost its observation is rejected.
+    with np.load(f) as d:
+        arrays = {k: d[k] for k in d.files}
+    meta = json.loads(str(arrays["meta"]))
+    assert meta["observation"] == "trip"
+    del meta["observation"]
+    np.savez(tmp_path / "noobs.npz", **{**arrays, "meta": np.asarray(json.dumps(meta))})
+    with pytest.raises(phev_ems.InputError, match="shapes"):
+        load_policy(tmp_path / "noobs.npz")
+    # Paper policies keep loading as paper.
+    ag3 = A.init_agent(A.configure(A.Config(), observation="paper"), jax.random.PRNGKey(5))
+    f3 = save_policy(tmp_path / "paper.npz", PolicyStrategy(ag3.actor, A.first_critic(ag3.critics)))
+    assert load_policy(f3).observation == "paper"
+
+
+def test_nstep_target_by_hand_with_distinct_target_networks():
+    """n-step returns from a buffer of 2 interleaved environments: the sampled reward is
+    r_0 + g r_1 + g^2 r_2 of one environment's consecutive steps (cut at its episode end), the
+    bootstrap uses the TARGET networks at the last step's next observation, discounted by g^n
+    (g^j when the episode ended after j steps)."""
+    cfg = replace(A.Config(), algo="pdqn-td3", policy_noise=0.0, bound="inverting",
+                  action_modes=2, gamma=0.5, n_step=3, n_envs=2)
+    ag = _tiny_agent(cfg)
+    # Target networks different from the online ones: actor bias shifted, critic 2 scaled.
+    actor_t = [dict(l) for l in ag.actor]
+    actor_t[-1] = dict(w=ag.actor[-1]["w"], b=jnp.array([0.1, 0.3]))
+    critics_t = jax.tree_util.tree_map(lambda a: a, ag.critics)
+    critics_t[0] = dict(w=ag.critics[0]["w"] * jnp.array([1.0, 0.8])[:, None, None],
+                        b=ag.critics[0]["b"] + 0.05)
+    ag = ag._replace(actor_target=actor_t, critics_target=critics_t)
+    buf = A.init_buffer(A.configure(cfg, buffer_size=12, observation="paper"))
+    # 4 vectorized steps of 2 environments; environment 1's episode ends at its 2nd step.
+    rew = np.array([[1.0, 10.0], [2.0, 20.0], [3.0, 30.0], [4.0, 40.0]])
+    done = np.array([[0, 0], [0, 1], [0, 0], [0, 0]], float)
+    obs = lambda s, e: np.array([0.1 * s, 0.05 * e, 0.3 + 0.01 * s], np.float32)  # noqa: E731
+    nxt = lambda s, e: np.array([0.1 * s + 0.02, 0.05 * e, 0.25 + 0.02 * s], np.float32)  # noqa: E731
+    for s in range(4):
+        buf = A.buffer_add_many(
+            buf, jnp.asarray(np.stack([obs(s, 0), obs(s, 1)])), jnp.array([s % 2, 1]),
+            jnp.zeros((2, 2)), jnp.asarray(rew[s], jnp.float32),
+            jnp.asarray(np.stack([nxt(s, 0), nxt(s, 1)])), jnp.asarray(done[s], jnp.float32))
+    batch, disc = A.buffer_sample_nstep(buf, jax.random.PRNGKey(1), 64, 3, 2, 0.5)
+    y = np.asarray(A.td_target(cfg, ag, batch, jax.random.PRNGKey(0), disc))
+
+    def q_target_max(o):
+        """max_k min_i Q'_i(o, k, x'(o)) with the hand-set tiny networks' formulas."""
+        h = max(float(np.sum(o)), 0.0)
+        x = np.clip(h * np.array([1.0, -1.0]) + np.array([0.1, 0.3]), -1, 1)   # target actor
+        s_in = float(np.sum(o) + np.sum(x))
+        # critic 1's target: first layer weights x1.0, critic 2's x0.8, both biases +0.05
+        h1 = max(s_in + 0.05, 0.0)
+        h2 = max(0.8 * 0.5 * s_in + 0.05, 0.0)
+        q1 = np.array([h1, 2 * h1 + 0.5])
+        q2 = np.array([h2, 2 * h2 + 0.5])
+        return float(np.max(np.minimum(q1, q2)))
+
+    seen = set()
+    for b in range(64):
+        o = np.asarray(batch.obs[b])
+        s, e = int(round(o[0] / 0.1)), int(round(o[1] / 0.05))
+        seen.add((s, e))
+        assert s <= 1                       # only starts with 2 stored successors
+        if e == 0:                          # steps s, s+1, s+2, no episode end
+            ret = rew[s, 0] + 0.5 * rew[s + 1, 0] + 0.25 * rew[s + 2, 0]
+            last, g = s + 2, 0.125
+        elif s == 0:                        # env 1: its episode ends at step 1
+            ret, last, g = rew[0, 1] + 0.5 * rew[1, 1], 1, 0.25
+        else:                               # env 1 from its ending step: one step only
+            ret, last, g = rew[1, 1], 1, 0.5
+        d = done[last, e]
+        expect = ret + g * (1 - d) * q_target_max(nxt(last, e))
+        assert float(disc[b]) == pytest.approx(g)
+        assert_allclose(np.asarray(batch.next_obs[b]), nxt(last, e), rtol=1e-6)
+        assert y[b] == pytest.approx(expect, rel=1e-5)
+    assert seen == {(0, 0), (1, 0), (0, 1), (1, 1)}
+    # The online networks give a different bootstrap: the test sees which networks are used.
+    ag_online = ag._replace(actor_target=ag.actor, critics_target=ag.critics)
+    y_online = np.asarray(A.td_target(cfg, ag_online, batch, jax.random.PRNGKey(0), disc))
+    assert not np.allclose(y, y_online)
+
+
+@pytest.mark.parametrize("bound", ["inverting", "tanh"])
+def test_actor_grad_own_moves_each_parameter_by_its_own_heads(bound):
+    """actor_grad="own": with Q_k = a x_1 + const for all three heads (EV, series, clutch), the
+    clutched parameter x_1 gets the gradient of the clutch head only (1/3 of P-DQN's sum over
+    heads), and x_0 none; the loss value is the same."""
+    a = 2.0
+    critic = [dict(w=jnp.array([[0.0], [0.0], [0.0], [0.0], [a]]), b=jnp.array([10.0])),
+              dict(w=jnp.array([[1.0, 1.0, 1.0]]), b=jnp.array([-10.0, -10.0, -10.0]))]
+    critics = jax.tree_util.tree_map(lambda c: c[None], critic)
+    obs = jnp.zeros((4, 3))
+    actor = [dict(w=jnp.zeros((3, 2)), b=jnp.array([0.0, 0.0]))]
+    out = {}
+    for how in ("all", "own"):
+        cfg = replace(A.Config(), bound=bound, actor_grad=how)
+        loss, g = A.actor_loss_and_grad(actor, critics, cfg, obs)
+        out[how] = (float(loss), np.asarray(g[0]["b"]))
+    assert out["own"][0] == pytest.approx(out["all"][0])
+    scale = 0.5 if bound == "inverting" else 1.0          # inverting at p = 0; tanh'(0) = 1
+    assert out["all"][1][1] == pytest.approx(-3 * a * scale)
+    assert out["own"][1][1] == pytest.approx(-a * scale)
+    assert out["own"][1][0] == 0.0 and out["all"][1][0] == 0.0
+
+
+def test_cli_train_observation_flag_reaches_config_and_policy(tmp_path):
+    """`phev-ems train --observation paper` trains the paper observation (the default is trip)
+    and the run's policy file says so; simulate --policy then needs no flag."""
+    import json
+
+    from phev_ems.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "--observation", "paper", "--cycle", "nedc", "--repeat", "1",
+                 "--steps", "100", "--out", str(out), "--json"]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["env"]["observation"] == "paper" and cfg["total_steps"] == 100
+    assert load_policy(out / "policy.npz").observation == "paper"
+    assert A.Config().env.observation == "trip" and E.EnvConfig().observation == "paper"
+    assert main(["simulate", "--strategy", "pdqn-td3", "--policy", str(out / "policy.npz"),
+                 "--cycle", "nedc", "--soc0", "0.5", "--json"]) == 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from .cli_args import int_list, number, positive_int, seed_list
-from .defaults import ALGOS, EVAL_SOC0, OBSERVATIONS, TRAIN_SEEDS, TRAIN_STEPS
+from .defaults import ALGOS, COMPARE_STEPS, EVAL_SOC0, OBSERVATIONS, TRAIN_SEEDS, TRAIN_STEPS
 
 
 def _cmd_dp_study(args) -> int:
@@ -80,7 +80,7 @@ def add_commands(sub):
     c.add_argument("--out", default="results")
     c.add_argument("--policy", default=None, help="trained run folder or policy file (skip training)")
     c.add_argument("--seeds", default=",".join(map(str, TRAIN_SEEDS)))
-    c.add_argument("--steps", type=positive_int, default=TRAIN_STEPS)
+    c.add_argument("--steps", type=positive_int, default=COMPARE_STEPS)
     c.add_argument("--quick", action="store_true", help="tiny budgets (pipeline test)")
     c.set_defaults(func=_cmd_compare)
 

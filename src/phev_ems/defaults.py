@@ -50,6 +50,10 @@ OBSERVATIONS = ("paper", "trip")
 on the previous step (:func:`phev_ems.rl.env.observe_trip`); never the future speed trace."""
 TRAIN_STEPS = 172_800
 """Default training budget per seed [environment steps, all environments together]: 32 episodes
-of 3 x WLTC, the paper's ~1.7e5 (docs/pdqn_td3.md, "Sample efficiency")."""
+of 3 x WLTC, the paper's ~1.7e5 (docs/pdqn_td3.md, "Sample efficiency"): ``Config`` and
+``phev-ems train``."""
+COMPARE_STEPS = 518_400
+"""Training budget per seed of ``phev-ems compare`` [environment steps]: 96 episodes of
+3 x WLTC (docs/results)."""
 TRAIN_SEEDS = (0, 1, 2, 3, 4)
 """Seeds of ``phev-ems compare``."""

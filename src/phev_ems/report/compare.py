@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import __version__
 from ..cycles import load_cycle
-from ..defaults import EVAL_SOC0, EXPERIMENTS, PAPER_SOC_LOW, TRAIN_SEEDS, TRAIN_STEPS
+from ..defaults import COMPARE_STEPS, EVAL_SOC0, EXPERIMENTS, PAPER_SOC_LOW, TRAIN_SEEDS
 from ..dp import DPConfig, solve_dp
 from ..dp.study import dp_study
 from ..simulation import simulate
@@ -42,7 +42,7 @@ class CompareConfig:
     policy: str | None = None
     """A trained run folder (with seed_*/policy.npz) or one policy file; None: train."""
     seeds: tuple = TRAIN_SEEDS
-    steps: int = TRAIN_STEPS
+    steps: int = COMPARE_STEPS
     quick: bool = False
     """Tiny budgets (short training, coarse DP): the same pipeline, for tests."""
     progress: bool = True
