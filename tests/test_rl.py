@@ -431,9 +431,14 @@ def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh):
     from obs.engine_on) takes the same actions: the same SOC trace and cost, engine starts
     included."""
     cyc = phev_ems.load_cycle("nedc")
-    cfg = A.configure(A.Config(), observation="trip", hidden=16)
-    ag = A.init_agent(cfg, jax.random.PRNGKey(11))
-    pol = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="trip")
+    cfg = A.configure(A.Config(), observation="trip")
+    # Hand-set one-layer networks: series (x_0 = 0.5) when the engine was off before the step,
+    # EV when it was on (the engine input, index 6, decides), so the engine starts every other
+    # step, and only if obs.engine_on reaches the policy as the environment shows it.
+    actor = [dict(w=jnp.zeros((7, 2)), b=jnp.array([0.5, 0.0]))]
+    w = jnp.zeros((9, 3)).at[6].set(jnp.array([1.0, -1.0, 0.0]))
+    critic = [dict(w=w, b=jnp.array([0.0, 0.5, -10.0]))]
+    pol = PolicyStrategy(actor, critic, observation="trip")
     p = E.make_env_params(veh, cyc, E.EnvConfig(observation="trip"))
 
     def run(carry, _):
@@ -448,7 +453,7 @@ def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh):
     assert_allclose(np.asarray(soc), np.asarray(res.trajectory["soc_next"]), atol=1e-5)
     assert float(np.sum(cost)) == pytest.approx(res.summary["cost_cny"], rel=1e-4)
     starts = int(np.sum(np.diff(np.concatenate([[0], np.asarray(on).astype(int)])) == 1))
-    assert starts > 1 and starts == res.summary["engine_starts"]   # the engine starts, stops
+    assert starts > 0.3 * p.n_steps and starts == res.summary["engine_starts"]
 
 
 def test_trip_electricity_weight_by_hand(veh):
