@@ -6,7 +6,14 @@ import os
 import sys
 
 from .cli_args import experiment_list, int_list, number, positive_int, seed_list
-from .defaults import ALGOS, EVAL_SOC0, EXPERIMENTS, TRAIN_SEEDS, TRAIN_STEPS
+from .defaults import (
+    ALGOS,
+    EVAL_SOC0,
+    EXPERIMENTS,
+    OBSERVATIONS,
+    TRAIN_SEEDS,
+    TRAIN_STEPS,
+)
 from .errors import InputError
 
 
@@ -60,8 +67,12 @@ def _cmd_train(args) -> int:
     out = args.out or f"runs/{args.algo}"
     check_out_dir(out)
     seeds = seed_list(args.seeds)
+    extra = {} if args.observation is None else dict(observation=args.observation)
+    if args.steps is not None:
+        extra["total_steps"] = args.steps
     cfg = configure(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
-                    total_steps=args.steps).validate()
+                    **extra).validate()
+    out = args.out or f"runs/{args.algo}"
     veh = load_vehicle(args.vehicle)
     summary = train(cfg, seeds, out, veh=veh, resume=args.resume, progress=not args.json,
                     overwrite=args.overwrite, vehicle_file=args.vehicle)
@@ -182,7 +193,8 @@ def add_commands(sub):
     t.add_argument("--cycle", default="wltc", help="training cycle: built-in name or CSV file")
     t.add_argument("--repeat", type=positive_int, default=3, help="back-to-back cycles per "
                    "episode")
-    t.add_argument("--steps", type=positive_int, default=TRAIN_STEPS, help=STEPS_HELP)
+    t.add_argument("--steps", type=positive_int, default=None,
+                   help=f"{STEPS_HELP} (default: the Config's, {TRAIN_STEPS:,})")
     t.add_argument("--seeds", default="0", help="comma-separated seeds, trained one after "
                    "the other")
     t.add_argument("--vehicle", default=None, help="vehicle TOML file (default: the built-in "
@@ -195,6 +207,10 @@ def add_commands(sub):
                    "holds an earlier run (its checkpoints are lost)")
     t.add_argument("--json", action="store_true", help="print the summary as JSON (no "
                    "progress bar)")
+    t.add_argument("--observation", default=None, choices=OBSERVATIONS,
+                   help="agent observation: trip (with trip distance, distance so far, battery "
+                        "energy per remaining km, engine on before the step) or paper (speed, "
+                        "demand torque, SOC); default: the Config's (trip)")
     t.set_defaults(func=_cmd_train)
 
     d = sub.add_parser("dp-study", help="DP cost and time over SOC and torque grids")
