@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +14,7 @@ from .cycles import DriveCycle
 from .defaults import POWER_TOL_W, TORQUE_TOL_NM
 from .errors import InputError
 from .powertrain import MODE_NAMES, end_soc_credit_cny, step, wheel_demand
+from .runfolder import write_json
 from .strategies import Observation, Strategy, get_strategy
 from .units import G_PER_KG, J_PER_KWH
 from .vehicle import Vehicle
@@ -119,7 +119,7 @@ class SimResult:
         """Write summary.json, trajectory.csv and (optionally) PNG plots into ``out_dir``."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        _atomic_write(out / "summary.json", json.dumps(self.summary, indent=2) + "\n")
+        write_json(out / "summary.json", self.summary)
         cols = list(self.trajectory)
         data = np.column_stack([np.asarray(self.trajectory[c], float) for c in cols])
         header = ",".join(cols)

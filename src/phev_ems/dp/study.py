@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from ..cycles import DriveCycle
+from ..runfolder import dumps
 from ..vehicle import Vehicle
 from .problem import DPConfig
 from .solver import solve_dp
@@ -72,7 +72,7 @@ def write_study(rows: list[dict], out: str | Path, meta: dict) -> Path:
     p.mkdir(parents=True, exist_ok=True)
     f = p / "dp_study.json"
     tmp = f.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(dict(meta, rows=rows), indent=2) + "\n")
+    tmp.write_text(dumps(dict(meta, rows=rows)))
     tmp.replace(f)
     (p / "dp_study.md").write_text(format_study(rows, meta.get("title", "")) + "\n")
     return f

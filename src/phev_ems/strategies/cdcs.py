@@ -1,4 +1,4 @@
-"""Rule-based charge-depleting / charge-sustaining strategy (paper Section 5.3)."""
+"""Rule-based charge-depleting / charge-sustaining strategy (paper Section 4)."""
 
 from __future__ import annotations
 
