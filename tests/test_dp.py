@@ -206,3 +206,9 @@ def test_cli_simulate_dp_json(capsys):
                  "--soc-points", "41", "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
     assert {"dp_cost_cny", "dp_replay_error_pct", "cost_cny"} <= set(s)
+
+
+def test_dp_grid_too_large_for_memory_is_refused_up_front(veh):
+    with pytest.raises(phev_ems.InputError, match="GiB"):
+        solve_dp(veh, phev_ems.load_cycle("nedc"), 0.5,
+                 config=DPConfig(soc_points=100001, torque_points=10001))

@@ -268,6 +268,24 @@ def _backward(veh, cfg: DPConfig, table: ControlTable, grid, dt, window, term, o
     return jax.block_until_ready(value), bound, bounded
 
 
+def _check_memory(n_steps: int, cfg: DPConfig):
+    """Refuse, before any work, a grid whose tables would not fit in this machine's memory: the
+    control tables (8 per step x control), the cost-to-go (step x 2 engine states x SOC) and the
+    working set of one step (~40 arrays of SOC x control) [bytes, float32]."""
+    import os
+
+    u, s = 2 * cfg.torque_points, cfg.soc_points
+    need = 4 * (8 * n_steps * u + 2 * (n_steps + 1) * s + 40 * s * u)
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > 0.7 * total:
+        raise InputError(f"DP grid {cfg.soc_points} SOC x {cfg.torque_points} torque points on "
+                         f"{n_steps} steps needs about {need / 2**30:.1f} GiB, more than this "
+                         f"machine can give ({total / 2**30:.1f} GiB); use fewer grid points")
+
+
 def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int | None = None,
              torque_points: int | None = None, config: DPConfig | None = None,
              progress: bool = False) -> DPSolution:
@@ -285,6 +303,7 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     term = cfg.validate(soc0)
     t_start = time.perf_counter()
     ca = cycle_arrays(vehicle, cycle)
+    _check_memory(ca.speed_mps.size, cfg)
     dt = ca.dt_s
     torque, clutch = control_grid(vehicle, cfg.torque_points)
     grid = jnp.linspace(cfg.soc_low, cfg.soc_high, cfg.soc_points, dtype=jnp.float32)
