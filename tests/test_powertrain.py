@@ -115,7 +115,8 @@ def test_no_limit_exceeded_for_random_actions(jstep, limits, ref, soc, w, td, te
     # Clutched: the engine turns with the wheels; outside [1200, 6000] rpm it cannot run.
     w_coupled = w * I_ENGINE
     cl = kc > 0.5
-    assert_allclose(d["engine_speed_rad_per_s"][cl], w_coupled[cl], rtol=1e-5)
+    # (atol: XLA flushes subnormal speeds such as 1e-45 rad/s to zero)
+    assert_allclose(d["engine_speed_rad_per_s"][cl], w_coupled[cl], rtol=1e-5, atol=1e-30)
     outside = cl & ((w_coupled < ENGINE_MIN_ENGAGE * (1 - 1e-5))
                     | (w_coupled > ENGINE_MAX_SPEED * (1 + 1e-5)))
     assert np.all(t_app[outside] == 0.0)

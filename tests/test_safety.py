@@ -87,8 +87,10 @@ def test_disk_full_leaves_no_temporary_file(tmp_path, monkeypatch):
 def test_checksum_detects_a_changed_array(tmp_path):
     from phev_ems.rl.policy import PolicyStrategy, load_policy, save_policy
 
-    ag = A.init_agent(A.Config(), __import__("jax").random.PRNGKey(0))
-    good = save_policy(tmp_path / "p.npz", PolicyStrategy(ag.actor, A.first_critic(ag.critics)))
+    cfg = A.Config()
+    ag = A.init_agent(cfg, __import__("jax").random.PRNGKey(0))
+    good = save_policy(tmp_path / "p.npz", PolicyStrategy(ag.actor, A.first_critic(ag.critics),
+                                                          observation=cfg.env.observation))
     with np.load(good) as d:
         arrays = {k: d[k] for k in d.files}
     arrays["actor/0/b"] = arrays["actor/0/b"] + 1.0

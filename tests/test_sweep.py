@@ -35,6 +35,7 @@ cycle = "nedc"
 repeat = 1
 steps = 1180
 chunk_steps = 590
+n_envs = 1
 learning_starts = 256
 buffer_size = 5000
 epsilon_decay_steps = 1000
@@ -83,7 +84,7 @@ def test_good_spec(tmp_path):
     assert len(spec.trials()) == 4
     base, g = (v.config for v in spec.variants)
     assert base == apply_overrides(Config(), dict(
-        cycle="nedc", repeat=1, total_steps=1180, chunk_steps=590, learning_starts=256,
+        cycle="nedc", repeat=1, total_steps=1180, chunk_steps=590, n_envs=1, learning_starts=256,
         buffer_size=5000, epsilon_decay_steps=1000))
     assert g == replace(base, total_steps=1770) and spec.variants[1].changes == {"steps": 1770}
     assert [k for k, *_ in spec.cases()] == ["1xnedc@0.8", "1xnedc@0.3"]
