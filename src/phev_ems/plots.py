@@ -111,14 +111,14 @@ def plot_result(result, out_dir: str | Path) -> list[Path]:
     plot_speed_soc(a1, a2, traj)
     a1.set_title(title)
     a2.grid(alpha=0.3)
-    paths.append(_save(fig, out / "speed_soc.png"))
+    paths.append(save_png(fig, out / "speed_soc.png"))
 
     fig, ax = subplots(figsize=(8, 6))
     draw_engine_map(ax, veh)
     scatter_engine_points(ax, traj)
     ax.set_title(f"Engine working points, BSFC [g/kWh]: {title}")
     ax.legend(loc="lower right", fontsize=8)
-    paths.append(_save(fig, out / "engine_points.png"))
+    paths.append(save_png(fig, out / "engine_points.png"))
 
     fig, ax = subplots(figsize=(8, 6))
     draw_motor_map(ax, veh)
@@ -126,11 +126,12 @@ def plot_result(result, out_dir: str | Path) -> list[Path]:
                c="tab:red", alpha=0.4, label="working points")
     ax.set_title(f"Drive motor working points, efficiency: {title}")
     ax.legend(loc="upper right", fontsize=8)
-    paths.append(_save(fig, out / "motor_points.png"))
+    paths.append(save_png(fig, out / "motor_points.png"))
     return paths
 
 
-def _save(fig, path: Path) -> Path:
+def save_png(fig, path: Path) -> Path:
+    """Lay out and write a figure as PNG atomically (no temporary file left on failure)."""
     fig.tight_layout()
     tmp = path.with_name(path.stem + ".tmp.png")
     try:

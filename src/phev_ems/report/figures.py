@@ -9,6 +9,7 @@ import numpy as np
 from ..plots import (
     draw_engine_map,
     draw_motor_map,
+    save_png,
     scatter_engine_points,
     soc_trace,
     subplots,
@@ -23,9 +24,7 @@ sustains charge near DP's floor and would otherwise hide under DP's line."""
 
 
 def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return path
+    return save_png(fig, path)
 
 
 def soc_figure(trajs: dict, title: str, path: Path) -> Path:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..plots import subplots
+from ..plots import save_png, subplots
 
 
 def read_metrics(path: Path) -> dict[str, np.ndarray]:
@@ -70,12 +70,4 @@ def plot_learning_curve(run_dir: Path, seed_dirs: list[str], out_name="learning_
         ax.legend(fontsize=8)
     axes[0].set_title("Training return")
     axes[1].set_title("Deterministic evaluation on the training cycle")
-    fig.tight_layout()
-    path = run_dir / out_name
-    tmp = path.with_name(path.stem + ".tmp.png")
-    try:
-        fig.savefig(tmp, dpi=110)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return save_png(fig, run_dir / out_name)
