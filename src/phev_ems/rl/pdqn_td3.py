@@ -471,6 +471,12 @@ def reset_staggered(params: E.EnvParams, key, n_envs: int):
     return states, obs
 
 
+def _no_update(agent):
+    """Before learning starts: the agent as it is, NaN losses."""
+    nan = jnp.float32(jnp.nan)
+    return agent, dict(critic=nan, actor=nan, q=nan)
+
+
 def train_chunk(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
     """``n_steps`` of act / step / store / update, as one ``lax.scan``. Returns the new state and
     per-step metrics (reward, done, the episode's cost and return at its end, losses)."""
@@ -489,11 +495,7 @@ def train_chunk(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
         def learn(agent):
             return update(cfg, agent, buffer_sample(buf, k_smp, cfg.batch_size), k_upd)
 
-        def wait(agent):
-            nan = jnp.float32(jnp.nan)
-            return agent, dict(critic=nan, actor=nan, q=nan)
-
-        agent, losses = jax.lax.cond(buf.size >= cfg.learning_starts, learn, wait, ts.agent)
+        agent, losses = jax.lax.cond(buf.size >= cfg.learning_starts, learn, _no_update, ts.agent)
         out = dict(reward=r, done=done, episode_cost=ep_cost, episode_return=ep_return,
                    infeasible=info["infeasible"], **{f"loss_{n}": v for n, v in losses.items()})
         return TrainState(agent, buf, es, obs2, key, ts.step + 1), out
@@ -572,11 +574,7 @@ def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: i
                                          jax.random.split(k_upd, cfg.updates_per_step))
             return agent, jax.tree_util.tree_map(jnp.nanmean, losses)
 
-        def wait(agent):
-            nan = jnp.float32(jnp.nan)
-            return agent, dict(critic=nan, actor=nan, q=nan)
-
-        agent, losses = jax.lax.cond(buf.size >= cfg.learning_starts, learn, wait, ts.agent)
+        agent, losses = jax.lax.cond(buf.size >= cfg.learning_starts, learn, _no_update, ts.agent)
         out = dict(reward=r, done=done, episode_cost=ep_cost, episode_return=ep_return,
                    infeasible=info["infeasible"], **{f"loss_{n}": v for n, v in losses.items()})
         return TrainState(agent, buf, es, obs2, key, ts.step + m), out
