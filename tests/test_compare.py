@@ -44,14 +44,15 @@ def test_summary_json_has_every_key(quick_run):
     for label, by_soc in runs.items():
         assert set(by_soc) == {"0.8", "0.3"}
         for soc0, row in by_soc.items():
-            assert set(row) == {"dp", "dp_paper", "cdcs", "ecms", "pdqn-td3"}
+            assert set(row) == {"dp", "dp_paper", "cdcs", "ecms", "ecms-trip", "pdqn-td3"}
             assert set(row["pdqn-td3"]) == {"0", "1"}
-            for s in [row["dp"], row["cdcs"], row["ecms"], *row["pdqn-td3"].values()]:
+            for s in [row["dp"], row["cdcs"], row["ecms"], row["ecms-trip"],
+                      *row["pdqn-td3"].values()]:
                 assert set(SUMMARY_KEYS) <= set(s)
             assert {"dp_cost_cny", "dp_replay_error_pct"} <= set(row["dp"])
             # One problem for every strategy: all comparable, and DP is the cheapest on the
             # corrected cost it minimizes and on the raw cost (the paper's DP on its own).
-            for s in [row["cdcs"], row["ecms"], *row["pdqn-td3"].values()]:
+            for s in [row["cdcs"], row["ecms"], row["ecms-trip"], *row["pdqn-td3"].values()]:
                 assert s["comparable_with_dp"] is True, (label, soc0, s)
                 assert row["dp"]["cost_corrected_cny"] <= s["cost_corrected_cny"] + 1e-6
                 assert row["dp_paper"]["cost_cny"] <= s["cost_cny"] + 1e-6

@@ -107,7 +107,8 @@ def test_start_cost_zero_gives_the_model_without_starts(veh):
 
 def _rivals(seed: int):
     rng = np.random.default_rng(seed)
-    rivals = ["cdcs", "ecms", "ev-only", CDCS(soc_cs=0.31), EVOnly(soc_floor=0.305)]
+    rivals = ["cdcs", "ecms", "ecms-trip", "ev-only", CDCS(soc_cs=0.31),
+              EVOnly(soc_floor=0.305)]
     for _ in range(3):
         rivals.append(CDCS(soc_cs=float(rng.uniform(0.31, 0.5)),
                            hysteresis=float(rng.uniform(0.01, 0.05)),

@@ -186,3 +186,67 @@ def test_cli_simulate_ecms_json(capsys):
     s = json.loads(capsys.readouterr().out)
     assert s["strategy"] == "ecms" and s["cycle"] == "nedc" and s["shortfall_s"] == 0
     assert np.isfinite(s["cost_cny"]) and s["cost_cny"] > 0
+
+
+# ----------------------------------------------------------------------------- ecms-trip
+
+
+def test_ecms_trip_registered_and_rejects_bad_parameters():
+    s = get_strategy("ecms-trip")
+    assert s.name == "ecms-trip" and "ecms-trip" in available()
+    assert (s.lambda0, s.k_soc, s.soc_end, s.min_on_s) == (2.0, 20.0, 0.31, 20.0)
+    for kwargs, fragment in ((dict(soc_end=1.0), "soc_end"), (dict(min_on_s=-1.0), "min_on_s"),
+                             (dict(k_soc=float("nan")), "k_soc")):
+        with pytest.raises(InputError, match=f"ecms-trip: {fragment}"):
+            get_strategy("ecms-trip").__class__(**kwargs)
+
+
+@pytest.fixture(scope="module")
+def wltc3():
+    return phev_ems.load_cycle("wltc", repeat=3)
+
+
+def test_ecms_trip_blends_over_the_trip(veh, wltc3):
+    """From a full battery ECMS depletes first and then sustains; ECMS-trip follows its SOC
+    reference, spending the battery over the whole trip, reaches about soc_end at the trip's end,
+    and is cheaper (corrected cost) than ECMS."""
+    trip = simulate(veh, wltc3, "ecms-trip", 0.8)
+    ecms = simulate(veh, wltc3, "ecms", 0.8)
+    dist = np.cumsum(np.asarray(trip.trajectory["speed_mps"], float)) * wltc3.dt_s
+    soc = np.asarray(trip.trajectory["soc"], float)
+    ref = 0.8 - (0.8 - 0.31) * dist / dist[-1]
+    assert np.max(np.abs(soc - ref)) < 0.06
+    half = np.searchsorted(dist, dist[-1] / 2)
+    assert soc[half] > np.asarray(ecms.trajectory["soc"])[half] + 0.1
+    assert abs(trip.summary["soc_end"] - 0.31) < 0.03
+    assert trip.summary["cost_corrected_cny"] < ecms.summary["cost_corrected_cny"]
+    assert trip.summary["shortfall_s"] == 0
+
+
+def test_ecms_trip_keeps_a_started_engine_on(veh, wltc3):
+    """min_on_s: a started engine runs >= min_on_s (while it can), so far fewer starts than the
+    myopic ECMS in charge sustaining."""
+    s = simulate(veh, wltc3, "ecms-trip", 0.3)
+    on = np.asarray(s.trajectory["engine_torque_nm"]) > 0
+    edges = np.flatnonzero(np.diff(np.r_[0, on.astype(int), 0]))
+    runs = (edges[1::2] - edges[::2]) * wltc3.dt_s
+    assert np.mean(runs[:-1] >= 20.0) > 0.9
+    assert s.summary["engine_starts"] < 0.5 * simulate(veh, wltc3, "ecms", 0.3).summary[
+        "engine_starts"]
+
+
+def test_ecms_trip_is_causal(veh, wltc):
+    """Two trips of the same distance with the same first half: the same actions on it (only
+    the trip's distance and the trace so far are used, never the future trace)."""
+    v = np.asarray(wltc.speed_mps, float) * 3.6
+    n = int(np.flatnonzero(v[v.size // 2:] == 0)[0]) + v.size // 2   # a stop near the middle
+    assert v[-1] == 0
+    t = np.arange(v.size) * wltc.dt_s
+    a = cycle_from_arrays("a", t, v)
+    b = cycle_from_arrays("b", t, np.r_[v[:n], v[n:][::-1]])
+    assert abs(a.distance_m - b.distance_m) < 1e-6 * a.distance_m
+    ta = simulate(veh, a, "ecms-trip", 0.6).trajectory
+    tb = simulate(veh, b, "ecms-trip", 0.6).trajectory
+    for key in ("engine_torque_nm", "clutch", "soc"):
+        np.testing.assert_array_equal(np.asarray(ta[key])[:n - 1], np.asarray(tb[key])[:n - 1])
+    assert not np.array_equal(np.asarray(ta["engine_torque_nm"]), np.asarray(tb["engine_torque_nm"]))

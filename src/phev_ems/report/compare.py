@@ -27,7 +27,7 @@ from ..strategies import get_strategy
 from ..vehicle import Vehicle, load_vehicle
 from . import figures, report, tables
 
-BASELINES = ("cdcs", "ecms")
+BASELINES = ("cdcs", "ecms", "ecms-trip")
 """The causal baselines, simulated with their default parameters on every row."""
 CALIBRATED_VEHICLE = "byd_dmi_paper_calibrated"
 """The built-in vehicle with the paper's time-proportional extra (docs/model.md)."""
@@ -195,6 +195,7 @@ def run_compare(cfg: CompareConfig) -> dict:
         quick=cfg.quick, version=__version__, vehicle=veh.name, seeds=sorted(policies),
         steps=cfg.steps if not cfg.policy else None, policy=cfg.policy,
         training=_training_meta(cfg), dp=asdict(dp_cfg.resolved(veh)), ecms=ecms_params(),
+        ecms_trip=ecms_params("ecms-trip"),
         start_fuel_g=float(veh.engine.start_fuel_g),
         end_soc_worth_cny_per_kwh=float(veh.cost.end_soc_worth_cny_per_kwh),
         python=platform.python_version(), machine=platform.machine(), timings=timings,
@@ -235,8 +236,11 @@ def _training_meta(cfg: CompareConfig) -> dict:
                 soc0_high=t.env.soc0_high)
 
 
-def ecms_params() -> dict:
-    """The ECMS baseline's parameters (its defaults, as simulated here)."""
-    e = get_strategy("ecms")
-    return dict(lambda0=float(e.lambda0), k_soc=float(e.k_soc), soc_target=float(e.soc_target),
-                torque_points=int(e.torque_points))
+def ecms_params(name: str = "ecms") -> dict:
+    """An ECMS baseline's parameters (its defaults, as simulated here)."""
+    e = get_strategy(name)
+    out = dict(lambda0=float(e.lambda0), k_soc=float(e.k_soc), soc_target=float(e.soc_target),
+               torque_points=int(e.torque_points))
+    if name == "ecms-trip":
+        out.update(soc_end=float(e.soc_end), min_on_s=float(e.min_on_s))
+    return out

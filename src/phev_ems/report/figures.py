@@ -16,9 +16,11 @@ from ..plots import (
 )
 from ..units import KMH_PER_MPS, rad_per_s_to_rpm
 
-COLORS = {"dp": "tab:green", "pdqn-td3": "tab:blue", "cdcs": "tab:red", "ecms": "tab:purple"}
-LABELS = {"dp": "DP", "pdqn-td3": "PDQN-TD3", "cdcs": "CD-CS", "ecms": "ECMS"}
-STYLES = {"ecms": "--"}
+COLORS = {"dp": "tab:green", "pdqn-td3": "tab:blue", "cdcs": "tab:red", "ecms": "tab:purple",
+          "ecms-trip": "tab:orange"}
+LABELS = {"dp": "DP", "pdqn-td3": "PDQN-TD3", "cdcs": "CD-CS", "ecms": "ECMS",
+          "ecms-trip": "ECMS-trip"}
+STYLES = {"ecms": "--", "ecms-trip": ":"}
 """Line style per strategy in the SOC figure (solid when not listed): ECMS is dashed, since it
 sustains charge near DP's floor and would otherwise hide under DP's line."""
 

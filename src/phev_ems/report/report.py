@@ -9,6 +9,7 @@ from .tables import gap, stat
 
 def _what_was_run(meta: dict, summary: dict) -> list[str]:
     t, dp, e = meta["training"], meta["dp"], meta["ecms"]
+    et = meta["ecms_trip"]
     trained = (f"trained policies from the run folder {t['policy']}" if "policy" in t else
                f"{t['steps']} training steps each on {t['repeat']}x{t['cycle']} with SOC0 ~ "
                f"U({t['soc0_low']}, {t['soc0_high']})")
@@ -26,6 +27,11 @@ def _what_was_run(meta: dict, summary: dict) -> list[str]:
         f"{e['soc_target']:g} with a linear SOC feedback of {e['k_soc']:g} per unit SOC; per step "
         f"the least equivalent cost over DP's control grid ({2 * e['torque_points']} controls), a "
         'start paid when a control starts the engine; docs/model.md "ECMS baseline".',
+        f"* ECMS-trip (the trip-aware agent's causal rival): the same controls, with a SOC "
+        f"reference falling linearly with the distance driven from SOC0 to {et['soc_end']:g} at "
+        f"the trip's end, equivalence factor {et['lambda0']:.1f} on it with a feedback of "
+        f"{et['k_soc']:g} per unit SOC below it, and a started engine kept on >= "
+        f"{et['min_on_s']:g} s; it knows the trip's distance, never the speed trace.",
         f"* DP: {dp['soc_points']} SOC x {dp['torque_points']} torque x 2 clutch controls x 2 "
         f"engine states, SOC in [{dp['soc_low']:g}, {dp['soc_high']:g}] (the window the battery "
         f"holds for every strategy), terminal {dp['terminal']}, objective {dp['objective']}.",
@@ -55,8 +61,10 @@ def discussion(summary: dict) -> list[str]:
         row = summary[wl][str(s)]
         key = "cost_corrected_cny"
         dp, cd, ec = row["dp"][key], row["cdcs"][key], row["ecms"][key]
+        et = row["ecms-trip"][key]
         pq, _ = stat(row, "pdqn-td3", key)
-        ranked = sorted([("DP", dp), ("PDQN-TD3", pq), ("CD-CS", cd), ("ECMS", ec)],
+        ranked = sorted([("DP", dp), ("PDQN-TD3", pq), ("CD-CS", cd), ("ECMS", ec),
+                         ("ECMS-trip", et)],
                         key=lambda x: x[1])
         clutch = (row["cdcs"]["clutch_engaged_pct"], stat(row, "pdqn-td3",
                                                           "clutch_engaged_pct")[0],
@@ -65,7 +73,8 @@ def discussion(summary: dict) -> list[str]:
             f"* {wl}, SOC0 {s} (corrected costs): " + " < ".join(n for n, _ in ranked)
             + f". PDQN-TD3 is {gap(pq, dp):.1f} % above DP (paper "
             f"{paper.TABLE3[s]['pdqn-td3'][2]} %), CD-CS {gap(cd, dp):.1f} % (paper "
-            f"{paper.TABLE3[s]['cdcs'][2]} %), ECMS {gap(ec, dp):.1f} % (not in the paper). "
+            f"{paper.TABLE3[s]['cdcs'][2]} %), ECMS {gap(ec, dp):.1f} %, ECMS-trip "
+            f"{gap(et, dp):.1f} % (neither in the paper). "
             f"Clutch engaged: CD-CS {clutch[0]:.1f} %, PDQN-TD3 {clutch[1]:.1f} %, DP "
             f"{clutch[2]:.1f} %.")
     out += ["", "**The absolute difference to the paper.** Our costs are about 30 % below the "

@@ -14,9 +14,9 @@ from ..dp.study import format_study
 from . import paper
 
 NAMES = {"dp": "DP", "dp_paper": "DP, paper's problem", "pdqn-td3": "PDQN-TD3", "cdcs": "CD-CS",
-         "ecms": "ECMS"}
-BASELINES = ("cdcs", "ecms")
-TABLE3_ORDER = ("pdqn-td3", "cdcs", "ecms", "dp", "dp_paper")
+         "ecms": "ECMS", "ecms-trip": "ECMS-trip"}
+BASELINES = ("cdcs", "ecms", "ecms-trip")
+TABLE3_ORDER = ("pdqn-td3", "cdcs", "ecms", "ecms-trip", "dp", "dp_paper")
 NC = "†"
 """Mark on a gap whose run (for PDQN-TD3: any seed) is not comparable with DP."""
 
@@ -125,8 +125,9 @@ def table4(summary: dict, wl: str) -> list[str]:
 
 def table5(summary: dict, wl: str) -> list[str]:
     lines = ["### Table 5: generalization without retraining (corrected cost CNY, gap to DP %)", "",
-             "| cycle | SOC0 | PDQN-TD3 | CD-CS | ECMS | DP | PDQN gap % | CD-CS gap % | "
-             "ECMS gap % | paper PDQN / CD-CS / DP (eq. 26) |", "|" + "---|" * 10]
+             "| cycle | SOC0 | PDQN-TD3 | CD-CS | ECMS | ECMS-trip | DP | PDQN gap % | "
+             "CD-CS gap % | ECMS gap % | ECMS-trip gap % | paper PDQN / CD-CS / DP (eq. 26) |",
+             "|" + "---|" * 12]
     for label in (k for k in summary if k != wl):
         for soc0 in EVAL_SOC0:
             row = summary[label][str(soc0)]
@@ -136,9 +137,11 @@ def table5(summary: dict, wl: str) -> list[str]:
             g = {n: gaps(row, n).mean() for n in ("pdqn-td3", *BASELINES)}
             lines.append(
                 f"| {label} | {soc0} | {m:.2f} +- {s:.2f} | {row['cdcs']['cost_corrected_cny']:.2f}"
-                f" | {row['ecms']['cost_corrected_cny']:.2f} | {row['dp']['cost_corrected_cny']:.2f}"
+                f" | {row['ecms']['cost_corrected_cny']:.2f}"
+                f" | {row['ecms-trip']['cost_corrected_cny']:.2f} | {row['dp']['cost_corrected_cny']:.2f}"
                 f" | {g['pdqn-td3']:.1f}{mark(row, 'pdqn-td3')} | {g['cdcs']:.1f}"
-                f"{mark(row, 'cdcs')} | {g['ecms']:.1f}{mark(row, 'ecms')} | {ptxt} |")
+                f"{mark(row, 'cdcs')} | {g['ecms']:.1f}{mark(row, 'ecms')} | "
+                f"{g['ecms-trip']:.1f}{mark(row, 'ecms-trip')} | {ptxt} |")
     return lines + [""]
 
 
@@ -151,7 +154,7 @@ def starts_table(summary: dict, no_starts: dict, start_fuel_g: float) -> list[st
     for label in summary:
         for soc0 in EVAL_SOC0:
             a, b = no_starts[label][str(soc0)], summary[label][str(soc0)]
-            for name in ("dp", "ecms", "cdcs", "pdqn-td3"):
+            for name in ("dp", "ecms", "ecms-trip", "cdcs", "pdqn-td3"):
                 cell = []
                 for key, fmt in (("cost_corrected_cny", ".2f"), ("fuel_l", ".3f"),
                                  ("engine_starts_per_100km", ".1f"),

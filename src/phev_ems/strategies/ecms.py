@@ -14,6 +14,8 @@ are excluded.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,15 +80,18 @@ class ECMS(Strategy):
     def __post_init__(self):
         tp = self.torque_points
         if isinstance(tp, bool) or not isinstance(tp, (int, np.integer)) or tp < 2:
-            raise InputError(f"ecms: torque_points must be an integer >= 2, got {tp!r}")
+            raise InputError(f"{self.name}: torque_points must be an integer >= 2, got {tp!r}")
         checks = (("lambda0", lambda v: v >= 0.0, ">= 0"),
                   ("k_soc", lambda v: v >= 0.0, ">= 0"),
                   ("soc_target", lambda v: (v > 0.0) & (v < 1.0), "in (0, 1)"))
+        if hasattr(self, "soc_end"):
+            checks += (("soc_end", lambda v: (v > 0.0) & (v < 1.0), "in (0, 1)"),
+                       ("min_on_s", lambda v: v >= 0.0, ">= 0"))
         for label, ok, what in checks:
             raw = getattr(self, label)
             v = _number(label, raw)
             if v is not None and not (np.all(np.isfinite(v)) and np.all(ok(v))):
-                raise InputError(f"ecms: {label} must be a finite number {what}, got {raw!r}")
+                raise InputError(f"{self.name}: {label} must be a finite number {what}, got {raw!r}")
 
     def prepare(self, veh, obs: Observation):
         torque, clutch = control_grid(veh, self.torque_points)
@@ -98,14 +103,21 @@ class ECMS(Strategy):
         return jnp.maximum(self.lambda0 + self.k_soc * (self.soc_target - soc), 0.0)
 
     def act(self, veh, state, obs: Observation):
-        table = obs.prep
+        return state, self.choose(veh, obs.prep, obs, self.equivalence_factor(obs.soc))
+
+    def choose(self, veh, table, obs: Observation, lam, keep_on=False) -> Action:
+        """The admissible control of least ``J`` with the electricity weight ``lam`` [-];
+        ``keep_on``: a running engine is not stopped if a control with it running is
+        admissible."""
         torque, clutch = control_grid(veh, self.torque_points)
         a = at_soc(veh, table, obs.soc, obs.dt_s)
-        j = table.fuel_cny + self.equivalence_factor(obs.soc) * a.electricity_cny
+        j = table.fuel_cny + lam * a.electricity_cny
         # A control that starts the engine pays the start (the model's own start cost).
         was_on = jnp.asarray(False if obs.engine_on is None else obs.engine_on, bool)
         j = j + jnp.where(table.engine_on & ~was_on, start_cost_cny(veh), 0.0)
         score = jnp.where(a.feasible, jnp.minimum(j, BIG / 2), BIG)
+        hold = jnp.asarray(keep_on, bool) & was_on & jnp.any(a.feasible & table.engine_on)
+        score = jnp.where(hold & ~table.engine_on, BIG, score)
         u = jnp.argmin(score)
         # Nothing admissible. (a) SOC started below soc_min: the least J among the controls the
         # battery serves as requested (charging ones), which climbs back to the floor.
@@ -116,4 +128,70 @@ class ECMS(Strategy):
         lack = table.shortfall_nm * obs.wheel_speed_rad_per_s + jnp.abs(a.batt.shortfall_w)
         u_lack = jnp.argmin(jnp.where(table.engine_ok, lack, jnp.inf))
         u = jnp.where(score[u] < BIG, u, jnp.where(jnp.any(served), u_served, u_lack))
-        return state, Action(jnp.asarray(torque)[u], jnp.asarray(clutch)[u])
+        return Action(jnp.asarray(torque)[u], jnp.asarray(clutch)[u])
+
+
+class TripPrep(NamedTuple):
+    """What :class:`ECMSTrip` prepares per step: the control table and the trip's progress."""
+
+    table: object
+    progress: jnp.ndarray   # distance driven before the step / the trip's distance [-]
+
+
+@register_strategy("ecms-trip")
+class ECMSTrip(ECMS):
+    """Adaptive ECMS on the trip's distance: the causal rival of the trip-aware agent.
+
+    The SOC reference falls linearly with the distance driven, from the trip's SOC0 to
+    ``soc_end`` at the trip's end; the equivalence factor is fed back on SOC minus it:
+
+        SOC_ref(d) = SOC0 - (SOC0 - soc_end) d / D,
+        lambda = lambda0 + k_soc (SOC_ref(d) - SOC),  clipped at 0,
+
+    with ``d`` the distance driven so far and ``D`` the trip's distance [m] (what a navigation
+    system knows; never the future speed trace). So the battery is spent over the whole trip
+    (blended), as DP does, instead of first depleted and then sustained. Everything else is
+    :class:`ECMS`'s (same controls, exclusions and fallbacks).
+
+    Parameters (beyond :class:`ECMS`'s ``torque_points``)
+    ----------
+    lambda0 : float, default 2.0 [-]
+        Weight on the electricity cost on the reference: the charge-sustaining weight of
+        :class:`ECMS`. (1.5, about DP's marginal worth of battery energy, let SOC sag to the
+        floor when SOC0 is low: 13.8 % mean gap to DP over the ten cases of 3xWLTC, 5xNEDC,
+        3xCLTC, 2xUDDS, 2xHWFET from 0.8 and 0.3, against 6.5 % with 2.0.)
+    k_soc : float, default 20.0 [1/SOC]
+        Feedback gain: 0.05 SOC below the reference adds 1.0 to the weight.
+    soc_end : float, default 0.31 [-]
+        SOC the reference reaches at the trip's end (just above the 0.3 floor).
+    min_on_s : float, default 20.0 [s]
+        A started engine keeps running at least this long (while a control with it running is
+        admissible). Paying a start only when it happens, :class:`ECMS` stops and restarts the
+        engine every few seconds; a stop penalty instead (a restart's cost charged to a control
+        that stops the engine) keeps it running for ever, since one more second at low torque
+        always costs less than a start.
+    """
+
+    lambda0: float = 2.0
+    k_soc: float = 20.0
+    soc_target: float = 0.31
+    soc_end: float = 0.31
+    min_on_s: float = 20.0
+
+    def init_state(self):
+        # (SOC0, set on the first step [-]; time the engine has run since its start [s])
+        return jnp.float32(-1.0), jnp.float32(0.0)
+
+    def prepare(self, veh, obs: Observation):
+        dist = jnp.concatenate([jnp.zeros(1), jnp.cumsum(obs.speed_mps * obs.dt_s)[:-1]])
+        total = jnp.maximum(jnp.sum(obs.speed_mps * obs.dt_s), 1.0)
+        return TripPrep(super().prepare(veh, obs), dist / total)
+
+    def act(self, veh, state, obs: Observation):
+        soc0, on_s = state
+        soc0 = jnp.where(soc0 < 0, obs.soc, soc0)
+        ref = soc0 - (soc0 - self.soc_end) * obs.prep.progress
+        lam = jnp.maximum(self.lambda0 + self.k_soc * (ref - obs.soc), 0.0)
+        act = self.choose(veh, obs.prep.table, obs, lam, keep_on=on_s < self.min_on_s)
+        on_s = jnp.where(act.engine_torque_nm > 0, on_s + obs.dt_s, 0.0)
+        return (soc0, on_s.astype(jnp.float32)), act
