@@ -777,3 +777,65 @@ def test_cli_train_observation_flag_reaches_config_and_policy(tmp_path):
     assert A.Config().env.observation == "trip" and E.EnvConfig().observation == "paper"
     assert main(["simulate", "--strategy", "pdqn-td3", "--policy", str(out / "policy.npz"),
                  "--cycle", "nedc", "--soc0", "0.5", "--json"]) == 0
+
+
+def _fixed_action_rollout(veh, cyc, soc0, reserve: bool, k=0, x=(0.0, 0.0)):
+    """SOC and undelivered demand [W] per step of an agent that always asks for the same 3-action
+    (k, x) (0: EV), with the agent's reserve rule (the environment's step) or without it (the
+    raw decode)."""
+    p = E.make_env_params(veh, cyc)
+    k, x = X.to_env_action(3, jnp.asarray(k), jnp.asarray(x, jnp.float32))
+
+    def body(s, _):
+        t = s.t
+        w, td = p.wheel_speed_rad_per_s[t], p.demand_torque_nm[t]
+        if reserve:
+            torque, clutch, _ = X.decode_with_reserve(veh, s.soc, w, td, k, x, p.dt_s)
+        else:
+            torque, clutch, _ = X.decode_action(veh, w, k, x)
+        out = phev_ems.powertrain.step(veh, s.soc, w, td, torque, clutch, p.dt_s, s.engine_on)
+        lack = out.mech.shortfall_nm * w + jnp.maximum(out.batt.shortfall_w, 0.0)
+        return s._replace(t=t + 1, soc=out.batt.soc_next, engine_on=out.mech.engine_on), (
+            s.soc, lack)
+
+    s0, _ = E.reset(p, jax.random.PRNGKey(0), soc0)
+    _, (soc, lack) = jax.lax.scan(body, s0, None, length=p.n_steps)
+    return np.asarray(soc), np.asarray(lack)
+
+
+def test_reserve_rule_follows_the_trace_where_the_floor_alone_would_not(veh):
+    """An agent that always asks for the clutch engaged at its lowest torque, from SOC 0.32 on
+    2xHWFET: with the raw decode it meets the floor and then misses demand (42 s here: clutched,
+    the motor needs battery power the floor does not give and the engine's torque is not
+    enough); the reserve rule (what the environment and the trained policy apply) keeps a reserve
+    above the floor and the car follows the trace on every step. The same agent asking for EV
+    follows it either way (the step's own projection)."""
+    cyc = phev_ems.load_cycle("hwfet", repeat=2)
+    floor = veh.battery.soc_min
+    clutched = dict(k=2, x=(0.0, -1.0))
+    soc, lack = _fixed_action_rollout(veh, cyc, 0.32, False, **clutched)
+    assert np.sum(lack > 100.0) > 10 and soc.min() >= floor - 1e-6
+    soc, lack = _fixed_action_rollout(veh, cyc, 0.32, True, **clutched)
+    assert np.sum(lack > 100.0) == 0
+    assert soc.min() >= floor - 1e-6 and soc.min() > floor + 0.5 * X.RESERVE_SOC
+    for reserve in (False, True):
+        soc, lack = _fixed_action_rollout(veh, phev_ems.load_cycle("wltc", repeat=3), 0.32,
+                                          reserve)
+        assert np.sum(lack > 100.0) == 0 and soc.min() >= floor - 1e-6
+        assert soc.min() > floor + 0.5 * X.RESERVE_SOC if reserve else soc.min() < floor + 1e-3
+
+
+def test_reserve_rule_leaves_actions_above_the_band_unchanged(veh):
+    w = jnp.linspace(0.0, 120.0, 50, dtype=jnp.float32)
+    td = jnp.linspace(-500.0, 2500.0, 50, dtype=jnp.float32)
+    torque, clutch = jnp.zeros(50), jnp.zeros(50)
+    for soc in (veh.battery.soc_min + X.RESERVE_SOC + 1e-3, 0.6):
+        t2, k2 = phev_ems.powertrain.hold_reserve(veh, jnp.float32(soc), w, td, torque, clutch,
+                                                  1.0, X.RESERVE_SOC)
+        assert np.array_equal(np.asarray(t2), np.zeros(50)) and np.array_equal(np.asarray(k2),
+                                                                               np.zeros(50))
+    # In the band, EV with traction becomes a running engine; braking and standstill stay EV.
+    t2, _ = phev_ems.powertrain.hold_reserve(veh, jnp.float32(veh.battery.soc_min + 0.002), w, td,
+                                             torque, clutch, 1.0, X.RESERVE_SOC)
+    traction = (np.asarray(w) > 1.0) & (np.asarray(td) > 50.0)
+    assert np.all(np.asarray(t2)[traction] > 0) and np.all(np.asarray(t2)[np.asarray(td) < 0] == 0)

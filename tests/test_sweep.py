@@ -216,8 +216,8 @@ def test_process_backend_writes_every_trial(process_run):
         assert r["node"] == socket.gethostname() and r["wall_s"] > 0
         for key in ("1xnedc@0.8", "1xnedc@0.3"):
             e, b = r["eval"][key], base[key]
-            assert e["gap_dp_pct"] == pytest.approx((e["cost_cny"] - b["dp"]) / b["dp"] * 100)
-            assert e["beats_cdcs"] is (e["cost_cny"] < b["cdcs"] and e["shortfall_s"] == 0)
+            assert e["gap_dp_pct"] == pytest.approx((e["cost_corrected_cny"] - b["dp"]) / b["dp"] * 100)
+            assert e["beats_cdcs"] is (e["cost_corrected_cny"] < b["cdcs"] and e["shortfall_s"] == 0)
             assert e["comparable_with_dp"] is (e["shortfall_s"] == 0 and e["soc_min"] >= 0.2995)
         assert (out / "trials" / r["variant"] / f"seed_{r['seed']}" / "best_policy.npz").is_file()
     md = (out / "summary.md").read_text()

@@ -39,7 +39,7 @@ from pathlib import Path
 
 from .errors import InputError
 from .overrides import apply_overrides, as_flat_dict, get_value
-from .sweep_report import trial_dir, write_json
+from .sweep_report import COST_KEY, trial_dir, write_json
 
 SWEEP_KEYS = ("seeds", "eval", "eval_soc0", "vehicle", "dp_soc_points", "dp_torque_points",
               "description")
@@ -48,7 +48,8 @@ VARIANT_KEYS = ("name", "extends", "description")
 ALIASES = {"steps": "total_steps"}
 EVAL_KEYS = ("cost_cny", "cost_corrected_cny", "fuel_l", "electricity_kwh", "soc_end", "soc_min",
              "shortfall_s", "clutch_engaged_pct")
-"""Summary keys kept per evaluation run (those the simulator reports); gaps use cost_cny."""
+"""Summary keys kept per evaluation run (those the simulator reports); gaps use
+cost_corrected_cny (sweep_report.COST_KEY)."""
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 _CASE = re.compile(r"^(?:(\d+)x)?(.+)$")
 
@@ -255,7 +256,8 @@ def run_trial(job: dict) -> dict:
 
 
 def baselines(spec: Spec, veh, out: Path, progress: bool = True) -> dict:
-    """{case: {"dp": cost, "cdcs": cost}} [CNY], cached in out/dp.json (one DP per case)."""
+    """{case: {"dp": cost, "cdcs": cost}} [CNY, corrected cost], cached in out/dp.json (one DP
+    per case; a cached entry of another cost or DP config is recomputed)."""
     from .cycles import load_cycle
     from .dp import DPConfig, solve_dp
     from .simulation import simulate
@@ -264,14 +266,14 @@ def baselines(spec: Spec, veh, out: Path, progress: bool = True) -> dict:
     cache = json.loads(path.read_text()) if path.is_file() else {}
     dp_cfg = replace(DPConfig(), **dict(spec.dp))
     for key, cycle, repeat, soc0 in spec.cases():
-        if key in cache:
+        if cache.get(key, {}).get("cost") == COST_KEY and cache[key]["dp_config"] == dict(spec.dp):
             continue
         if progress:
             print(f"DP and CD-CS on {key}", flush=True)
         cyc = load_cycle(cycle, repeat)
-        cache[key] = dict(dp=solve_dp(veh, cyc, soc0, config=dp_cfg).result.summary["cost_cny"],
-                          cdcs=simulate(veh, cyc, "cdcs", soc0).summary["cost_cny"],
-                          dp_config=dict(spec.dp))
+        cache[key] = dict(dp=solve_dp(veh, cyc, soc0, config=dp_cfg).result.summary[COST_KEY],
+                          cdcs=simulate(veh, cyc, "cdcs", soc0).summary[COST_KEY],
+                          dp_config=dict(spec.dp), cost=COST_KEY)
         write_json(path, cache)
     return cache
 

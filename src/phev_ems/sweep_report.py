@@ -1,6 +1,7 @@
 """Summaries of a sweep (``summary.json``, ``summary.md``) and the reproduction-study table.
 
-Gaps are relative cost differences in percent: ``gap_dp_pct = (cost - DP) / DP * 100``, likewise
+Gaps are relative differences of the SOC-corrected cost (``cost_corrected_cny``, the objective
+DP minimizes; docs/model.md section 14) in percent: ``gap_dp_pct = (cost - DP) / DP * 100``, likewise
 ``gap_cdcs_pct`` against the rule-based CD-CS baseline (negative: cheaper than CD-CS). A run
 ``comparable_with_dp`` met the demand and kept SOC in DP's window (report.compare.comparable); a
 seed ``beats_cdcs`` when it is cheaper than CD-CS with the demand met.
@@ -12,6 +13,9 @@ import json
 from pathlib import Path
 
 import numpy as np
+
+COST_KEY = "cost_corrected_cny"
+"""The cost every gap of a sweep is computed on (DP's objective: no strategy can beat DP on it)."""
 
 
 def write_json(path: Path, obj):
@@ -32,8 +36,8 @@ def trial_line(rec: dict) -> str:
         return f"{head}: interrupted after chunk {rec['chunks']}"
     if "error" in rec:
         return f"{head}: FAILED ({rec['error']}); run again with --resume"
-    costs = ", ".join(f"{k} {e['cost_cny']:.2f}" for k, e in rec["eval"].items())
-    return f"{head}: {rec['wall_s']:.0f} s, cost {costs} CNY"
+    costs = ", ".join(f"{k} {e[COST_KEY]:.2f}" for k, e in rec["eval"].items())
+    return f"{head}: {rec['wall_s']:.0f} s, corrected cost {costs} CNY"
 
 
 def _with_gaps(rec: dict, base: dict) -> dict:
@@ -42,10 +46,10 @@ def _with_gaps(rec: dict, base: dict) -> dict:
     ev = {}
     for key, e in rec["eval"].items():
         dp, cd = base[key]["dp"], base[key]["cdcs"]
-        ev[key] = dict(e, gap_dp_pct=(e["cost_cny"] - dp) / dp * 100,
-                       gap_cdcs_pct=(e["cost_cny"] - cd) / cd * 100,
+        c = e[COST_KEY]
+        ev[key] = dict(e, gap_dp_pct=(c - dp) / dp * 100, gap_cdcs_pct=(c - cd) / cd * 100,
                        comparable_with_dp=comparable(e),
-                       beats_cdcs=bool(e["cost_cny"] < cd and e["shortfall_s"] == 0))
+                       beats_cdcs=bool(c < cd and e["shortfall_s"] == 0))
     return dict(rec, eval=ev)
 
 
@@ -68,7 +72,7 @@ def stats(recs: list[dict], variant: str, case: str) -> dict:
     """Mean and std over the variant's finished seeds on one case; seeds beating CD-CS."""
     rs = [r for r in recs if r["variant"] == variant]
     e = [r["eval"][case] for r in rs]
-    return dict(n=len(rs), cost=[x["cost_cny"] for x in e], gap_dp=[x["gap_dp_pct"] for x in e],
+    return dict(n=len(rs), cost=[x[COST_KEY] for x in e], gap_dp=[x["gap_dp_pct"] for x in e],
                 gap_cdcs=[x["gap_cdcs_pct"] for x in e],
                 n_comparable=sum(x["comparable_with_dp"] for x in e),
                 beats=[r["seed"] for r in rs if r["eval"][case]["beats_cdcs"]])
@@ -83,8 +87,8 @@ def summary_md(spec, recs: list[dict], base: dict) -> str:
               "deterministically. Mean +- std over seeds.", ""]
     for key, *_ in spec.cases():
         dp, cd = base[key]["dp"], base[key]["cdcs"]
-        lines += [f"## {key}: DP {dp:.2f} CNY, CD-CS {cd:.2f} CNY", "",
-                  "| variant | seeds done | cost CNY | gap to DP % | gap to CD-CS % | "
+        lines += [f"## {key}: DP {dp:.2f} CNY, CD-CS {cd:.2f} CNY (corrected cost)", "",
+                  "| variant | seeds done | corrected cost CNY | gap to DP % | gap to CD-CS % | "
                   "seeds cheaper than CD-CS | comparable with DP |", "|---|---|---|---|---|---|---|"]
         for v in spec.variants:
             s = stats(recs, v.name, key)
@@ -103,7 +107,7 @@ def write_summary(spec, out: Path, base: dict) -> dict:
     """Write summary.json (one record per finished trial) and summary.md; return the former."""
     recs = collect(spec, out, base)
     doc = dict(spec=spec.name, n_trials=len(spec.trials()), n_finished=len(recs),
-               baselines={k: dict(dp_cost_cny=b["dp"], cdcs_cost_cny=b["cdcs"])
+               baselines={k: dict(dp_cost_corrected_cny=b["dp"], cdcs_cost_corrected_cny=b["cdcs"])
                           for k, b in base.items()},
                trials=recs)
     write_json(out / "summary.json", doc)

@@ -20,6 +20,7 @@ from .step import (
                    Mechanics,
                    StepOut,
                    engine_limits,
+                   hold_reserve,
                    mechanics,
                    regen_allowed,
                    step,
@@ -28,6 +29,6 @@ from .step import (
 
 __all__ = [
     "wheel_demand", "mechanics", "battery", "power_limits", "stored_energy_kwh", "end_soc_credit_cny", "step", "step_cost_cny",
-    "engine_limits", "regen_allowed", "Mechanics", "StepOut", "BatteryStep", "MODE_NAMES", "EV",
+    "engine_limits", "hold_reserve", "regen_allowed", "Mechanics", "StepOut", "BatteryStep", "MODE_NAMES", "EV",
     "SERIES", "PARALLEL", "ENGINE_DIRECT", "REGEN", "MECH_BRAKE",
 ]

@@ -210,7 +210,7 @@ def _evaluate(veh: Vehicle, soc, wheel, demand, engine_torque_nm, clutch, dt_s):
     return StepOut(mech, batt, cost, feasible, jnp.zeros_like(feasible)), met, lack_w
 
 
-def _fallback(veh: Vehicle, soc, wheel, m: Mechanics, dt_s):
+def _fallback(veh: Vehicle, soc, wheel, m: Mechanics, dt_s, p_max_w=None):
     """The correction of an action that leaves demand undelivered: (engine torque [N m], clutch).
 
     The engine's output is raised by what is missing, in the action's own clutch state: clutch
@@ -219,10 +219,11 @@ def _fallback(veh: Vehicle, soc, wheel, m: Mechanics, dt_s):
     :func:`~phev_ems.powertrain.battery.power_limits`); clutched, or where the motor alone cannot
     deliver the wheel torque, the engine torque is raised by the motor power the battery cannot
     serve and the torque the motor cannot deliver, up to T_max. 1 % + 100 W of margin keep the
-    corrected request inside the battery limit.
+    corrected request inside the battery limit. ``p_max_w`` [W] replaces the battery's discharge
+    limit (:func:`hold_reserve`: 0, the engine covers all it can).
     """
     tr, b = veh.transmission, veh.battery
-    _, p_max = power_limits(veh, soc, dt_s)
+    p_max = power_limits(veh, soc, dt_s)[1] if p_max_w is None else p_max_w
     allowed = p_max * 0.99 - 100.0 - b.aux_power_w          # motor power the battery can serve
     need_gen = jnp.maximum(m.motor_power_w - allowed, 0.0)   # from the generator, clutch open
     t_series = jnp.where(need_gen > 0, veh.engine.series_torque_by_power_nm(need_gen),
@@ -234,6 +235,30 @@ def _fallback(veh: Vehicle, soc, wheel, m: Mechanics, dt_s):
                              + m.shortfall_nm / (tr.engine_to_wheel_ratio * tr.efficiency), t_max)
     clutched = can_engage & ((m.clutch > 0.5) | (m.shortfall_nm > TORQUE_TOL_NM))
     return jnp.where(clutched, t_clutched, t_series), clutched.astype(jnp.float32)
+
+
+def hold_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm,
+                 clutch, dt_s, reserve_soc):
+    """A charge reserve above the floor: (engine torque [N m], clutch) to apply.
+
+    Below ``soc_min + reserve_soc`` [-], an action whose motor draws power for traction is
+    replaced by :func:`_fallback`'s correction with no battery power allowed: the engine (the
+    generator with the clutch open, the engine torque clutched) covers all of the motor's power
+    and the auxiliaries that it can, the battery only the rest. So the battery keeps a reserve
+    for the moments the engine alone cannot follow the trace; a strategy that meets the floor
+    with the clutch open at a demand beyond the generator's power would otherwise miss demand.
+    Actions above the band, or not drawing for traction, are returned unchanged. A rule of a
+    strategy's action (the trained agent's, :mod:`phev_ems.rl.actions`), not of the physics: the
+    returned action is what the simulator applies and records.
+    """
+    w = jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
+    d = jnp.asarray(demand_torque_nm, jnp.float32)
+    m = mechanics(veh, w, d, engine_torque_nm, clutch, regen_allowed(veh, soc))
+    t_f, k_f = _fallback(veh, soc, w, m, dt_s, p_max_w=0.0)
+    use = (soc < veh.battery.soc_min + reserve_soc) & (m.motor_power_w > 0) & (
+        m.battery_power_w > 0)
+    return (jnp.where(use, t_f, engine_torque_nm),
+            jnp.where(use, k_f, jnp.asarray(clutch, jnp.float32)))
 
 
 def _pick(use, a, b):

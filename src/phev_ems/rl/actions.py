@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..powertrain import engine_limits
+from ..powertrain import engine_limits, hold_reserve
 from ..vehicle import Vehicle
 
 N_DISCRETE = 2
@@ -28,6 +28,21 @@ SERIES_MIN_POWER_W = 20_000.0
 kWh is 236 g at 40 kW, 256 g at 20 kW, 284 g at 10 kW and 360 g at 5 kW: below ~20 kW, running
 the engine part of the time at an efficient power and driving EV otherwise is always cheaper, so
 that part of the range only adds a poor local optimum next to the engine-off band."""
+
+RESERVE_SOC = 0.01
+"""The agent's charge reserve above the usable floor [-] (:func:`decode_with_reserve`): 0.01 of
+the built-in 12.9 kWh battery is ~130 Wh, some 10 s of the power the generator cannot give at
+the largest demands of the built-in cycles."""
+
+
+def decode_with_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s):
+    """:func:`decode_action`, then the reserve rule of
+    :func:`~phev_ems.powertrain.hold_reserve` (RESERVE_SOC above ``soc_min``): the action the
+    environment and the trained policy apply. Returns (engine torque [N m], clutch, projected)."""
+    torque, clutch, projected = decode_action(veh, wheel_speed_rad_per_s, k, x)
+    torque, clutch = hold_reserve(veh, soc, wheel_speed_rad_per_s, demand_torque_nm, torque,
+                                  clutch, dt_s, RESERVE_SOC)
+    return torque, clutch, projected
 
 
 def decode_action(veh: Vehicle, wheel_speed_rad_per_s, k, x):

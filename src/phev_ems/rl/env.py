@@ -33,7 +33,7 @@ from ..powertrain import mechanics, step_cost_cny
 from ..powertrain import step as pt_step
 from ..simulation import check_soc0, cycle_arrays
 from ..vehicle import Vehicle
-from .actions import decode_action
+from .actions import decode_action, decode_with_reserve  # noqa: F401
 
 SPEED_SCALE_MPS = 40.0
 """Observation scaling of the speed [m/s] (144 km/h -> 1)."""
@@ -309,7 +309,7 @@ def step(p: EnvParams, s: EnvState, k, x):
     t = s.t
     w = p.wheel_speed_rad_per_s[t]
     td = p.demand_torque_nm[t]
-    torque, clutch, projected = decode_action(veh, w, k, x)
+    torque, clutch, projected = decode_with_reserve(veh, s.soc, w, td, k, x, p.dt_s)
     out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s, s.engine_on)
     soc_next = out.batt.soc_next
     infeasible = projected | ~out.feasible

@@ -12,12 +12,13 @@ import numpy as np
 from ..errors import InputError
 from ..runfolder import save_npz, verify_npz
 from ..strategies.base import Action, Observation, Strategy, strategy_dataclass
-from .actions import MODE_PARAMS, PARAM_DIM, decode_action, to_env_action
+from .actions import MODE_PARAMS, PARAM_DIM, decode_with_reserve, to_env_action
 from .env import OBSERVATIONS, obs_dim, observe, observe_trip
 from .pdqn_td3 import BOUNDS, actor_apply, critic_apply, n_modes
 
-FORMAT = "phev-ems-pdqn-policy-v2"
-"""v2: clutch engaged always runs the engine (10-100 % of T_max); v1 files decode differently."""
+FORMAT = "phev-ems-pdqn-policy-v3"
+"""v3: the charge reserve of actions.decode_with_reserve; v2: clutch engaged always runs the engine
+(10-100 % of T_max). Files of other versions decode differently."""
 
 
 @strategy_dataclass
@@ -50,7 +51,8 @@ class PolicyStrategy(Strategy):
         x = actor_apply(self.actor, o, self.bound)
         k = jnp.argmax(critic_apply(self.critic, o, x, self.multipass), axis=-1)
         k, x = to_env_action(n_modes(self.critic), k, x)
-        torque, clutch, _ = decode_action(veh, obs.wheel_speed_rad_per_s, k, x)
+        torque, clutch, _ = decode_with_reserve(veh, obs.soc, obs.wheel_speed_rad_per_s,
+                                                obs.demand_torque_nm, k, x, obs.dt_s)
         return state, Action(torque, clutch)
 
 
