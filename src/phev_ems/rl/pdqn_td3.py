@@ -12,167 +12,31 @@ updates (paper Sections 3-4, Algorithm 1, Table 2). Readable top to bottom; pure
   -sum_k Q_1(s, k, x(s)) (mean over the batch) and the targets move by soft updates (tau).
 * ``algo="pdqn"``: one critic, no smoothing, delay 1. ``algo="mp-dqn"``: multi-pass Q, so that
   Q_k sees only x_k (the other parameter zeroed), with twin critics as pdqn-td3.
+
+The settings are :class:`~phev_ems.rl.config.Config` (re-exported here), the replay buffer is
+:mod:`phev_ems.rl.buffer`, the action decoding :mod:`phev_ems.rl.actions`.
 """
 
 from __future__ import annotations
 
-import difflib
-from dataclasses import dataclass, field, fields, replace
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 
-from ..defaults import ALGOS, TRAIN_STEPS
-from ..errors import InputError
 from . import env as E
 from .actions import MODE_PARAMS, PARAM_DIM, to_env_action
-
-OBS_DIM = 3
-"""Observation length of the paper's observation (Config.obs_dim gives the configured one)."""
-
-
-def _agent_env() -> E.EnvConfig:
-    """The agent's training environment: the paper's episodes, with the ECMS-style reward weight
-    2.0, the trip observation, the trip-based weight (trip_gain 5) and the steeper weight below
-    the SOC floor (floor_gain 10); docs/pdqn_td3.md, "Sample efficiency"."""
-    return E.EnvConfig(equivalence_factor=2.0, observation="trip", trip_gain=5.0,
-                       floor_gain=10.0)
-
-
-@dataclass(frozen=True)
-class Config:
-    """Training configuration (saved as config.json next to every run)."""
-
-    algo: str = "pdqn-td3"
-    """pdqn-td3 (twin critics, smoothing, delay), pdqn (single critic) or mp-dqn (multi-pass)."""
-    total_steps: int = TRAIN_STEPS
-    """Environment steps (all environments together); rounded up to whole chunks. The paper
-    trains ~1.7e5: 32 episodes of 3 x WLTC (docs/pdqn_td3.md, "Sample efficiency")."""
-    seed: int = 0
-    """Seed of all randomness (network init, exploration, SOC0 draws, minibatches)."""
-    env: E.EnvConfig = field(default_factory=_agent_env)
-    """The training environment (cycle, SOC0 randomization, reward). Its ``equivalence_factor``
-    is 2.0 here, the charge-sustaining equivalence factor of the ECMS baseline (docs/model.md);
-    1.0 is the paper's reward. Also the trip observation and trip-based reward weight
-    (``observation``, ``trip_gain``, ``floor_gain``)."""
-    gamma: float = 0.5
-    """Discount factor (Table 2: 0.99). With the reward's equivalence factor carrying the value
-    of battery energy, a short horizon suffices and gives far less noisy TD targets
-    (docs/pdqn_td3.md has the measurements)."""
-    tau: float = 0.001
-    """Soft target update rate (Table 2)."""
-    actor_lr: float = 1e-4
-    """Actor learning rate, Adam (Table 2)."""
-    critic_lr: float = 1e-3
-    """Critic learning rate, Adam (Table 2)."""
-    buffer_size: int = 200_000
-    """Replay buffer capacity in transitions (Table 2)."""
-    batch_size: int = 128
-    """Minibatch size (Table 2)."""
-    hidden: int = 64
-    """Width of both hidden layers of actor and critics (Table 2: 64 x 64)."""
-    learning_starts: int = 512
-    """Transitions collected with uniform random actions before updates start (Table 2)."""
-    policy_noise: float = 0.2
-    """sigma of the target-policy smoothing noise (not in the paper; TD3's default)."""
-    noise_clip: float = 0.5
-    """c, the clip of the smoothing noise (TD3's default)."""
-    policy_delay: int = 2
-    """d, critic updates per actor and target update (TD3's default)."""
-    exploration_noise: float = 0.1
-    """Standard deviation of the Gaussian noise on the parameters while acting (paper: 0.02,
-    which explored too little here; see docs/pdqn_td3.md)."""
-    epsilon_start: float = 1.0
-    """Initial epsilon of the epsilon-greedy choice of the discrete action (paper)."""
-    epsilon_end: float = 0.02
-    """Final epsilon, reached linearly after epsilon_decay_steps."""
-    epsilon_decay_steps: int = 60_000
-    """Steps of the linear epsilon decay (not in the paper)."""
-    lr_final_fraction: float = 1.0
-    """Both learning rates decay linearly to this fraction of their start over the run
-    (1.0: constant, as in the paper)."""
-    chunk_steps: int = 5400
-    """Environment steps per compiled chunk; checkpoints, evaluation and progress per chunk."""
-    bound: str = "inverting"
-    """How the actor keeps x in [-1, 1]: tanh, or inverting gradients (both named by the issue;
-    see actor_loss_and_grad)."""
-    action_modes: int = 3
-    """The agent's discrete actions: 2, the paper's (the clutch; clutch open means EV or series
-    through the engine-off band of x_0); 3, EV, series and clutch engaged, so that the critics,
-    not the actor's gradient, choose between EV and series (see to_env_action)."""
-    n_envs: int = 4
-    """Environments stepped in parallel (vmap), started at evenly spaced points of the cycle;
-    each chunk still has chunk_steps environment steps in all."""
-    updates_per_step: int = 2
-    """Gradient updates per (vectorized) step of the n_envs environments (default: 2 per 4
-    environment steps, an update-to-data ratio of 0.5)."""
-    actor_grad: str = "own"
-    """Which critic heads move which parameter in the actor update: ``all`` (P-DQN: every
-    parameter by the gradient of sum_k Q_k) or ``own`` (each parameter only by the heads of the
-    discrete actions that use it, MODE_PARAMS; see actor_loss_and_grad)."""
-    n_step: int = 1
-    """Steps of the return in the TD target (1: the paper's one-step target; see
-    buffer_sample_nstep)."""
-
-    def validate(self):
-        if self.algo not in ALGOS:
-            raise InputError(f"unknown algo '{self.algo}' (available: {', '.join(ALGOS)})")
-        for name in ("total_steps", "buffer_size", "batch_size", "hidden", "chunk_steps",
-                     "policy_delay", "n_envs", "updates_per_step", "n_step"):
-            if int(getattr(self, name)) < 1:
-                raise InputError(f"{name} must be >= 1")
-        self.env.validate()
-        if self.actor_grad not in ("all", "own"):
-            raise InputError(f"actor_grad must be all or own, got {self.actor_grad!r}")
-        if self.buffer_size % self.n_envs:
-            raise InputError(f"buffer_size ({self.buffer_size}) must be a multiple of n_envs "
-                             f"({self.n_envs})")
-        if self.chunk_steps % self.n_envs:
-            raise InputError(f"chunk_steps ({self.chunk_steps}) must be a multiple of n_envs "
-                             f"({self.n_envs})")
-        if self.bound not in BOUNDS:
-            raise InputError(f"unknown bound '{self.bound}' (available: {', '.join(BOUNDS)})")
-        if self.action_modes not in MODE_PARAMS:
-            raise InputError(f"action_modes must be 2 or 3, got {self.action_modes}")
-        return self
-
-    @property
-    def obs_dim(self) -> int:
-        """Length of the observation of ``env.observation``."""
-        return E.obs_dim(self.env.observation)
-
-    @property
-    def twin(self) -> bool:
-        return self.algo in ("pdqn-td3", "mp-dqn")
-
-    @property
-    def multipass(self) -> bool:
-        return self.algo == "mp-dqn"
-
-    @property
-    def smoothing(self) -> bool:
-        return self.algo in ("pdqn-td3", "mp-dqn")
-
-    @property
-    def delay(self) -> int:
-        return self.policy_delay if self.algo in ("pdqn-td3", "mp-dqn") else 1
-
-
-def configure(cfg: Config, **overrides) -> Config:
-    """``cfg`` with fields replaced by name, whether they belong to the agent (``gamma``) or to
-    its environment (``cycle``, ``soc0_low``, ...). An unknown name is an InputError."""
-    agent_keys = {f.name for f in fields(Config)} - {"env"}
-    env_keys = {f.name for f in fields(E.EnvConfig)}
-    unknown = sorted(set(overrides) - agent_keys - env_keys)
-    if unknown:
-        near = difflib.get_close_matches(unknown[0], sorted(agent_keys | env_keys), n=1)
-        hint = f" (did you mean '{near[0]}'?)" if near else ""
-        raise InputError(f"unknown training setting '{unknown[0]}'{hint}")
-    env = replace(cfg.env, **{k: v for k, v in overrides.items() if k in env_keys})
-    return replace(cfg, env=env, **{k: v for k, v in overrides.items() if k in agent_keys})
-
+from .buffer import (  # noqa: F401  (re-exported: the agent's buffer)
+    Batch,
+    Buffer,
+    buffer_add,
+    buffer_add_many,
+    buffer_sample,
+    buffer_sample_nstep,
+    init_buffer,
+)
+from .config import BOUNDS, OBS_DIM, Config, configure  # noqa: F401  (re-exported)
 
 # --------------------------------------------------------------------------- networks
 
@@ -192,9 +56,6 @@ def mlp(params, x):
     for layer in params[:-1]:
         x = jax.nn.relu(x @ layer["w"] + layer["b"])
     return x @ params[-1]["w"] + params[-1]["b"]
-
-
-BOUNDS = ("tanh", "inverting")
 
 
 def actor_apply(params, obs, bound: str = "tanh"):
@@ -261,15 +122,6 @@ def init_agent(cfg: Config, key) -> Agent:
     copy = lambda t: jax.tree_util.tree_map(jnp.array, t)  # noqa: E731  (distinct buffers)
     return Agent(actor, critics, copy(actor), copy(critics), a_opt.init(actor),
                  c_opt.init(critics), jnp.asarray(0, jnp.int32))
-
-
-class Batch(NamedTuple):
-    obs: jax.Array      # (B, obs_dim)
-    k: jax.Array        # (B,) int32
-    x: jax.Array        # (B, 2) parameters as acted
-    reward: jax.Array   # (B,)
-    next_obs: jax.Array
-    done: jax.Array     # (B,) 1.0 at the episode's last step
 
 
 def td_target(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
@@ -400,41 +252,6 @@ def explore(cfg: Config, agent: Agent, obs, step, key):
     return k.astype(jnp.int32), x
 
 
-# --------------------------------------------------------------------------- replay buffer
-
-
-class Buffer(NamedTuple):
-    obs: jax.Array
-    k: jax.Array
-    x: jax.Array
-    reward: jax.Array
-    next_obs: jax.Array
-    done: jax.Array
-    ptr: jax.Array
-    size: jax.Array
-
-
-def init_buffer(cfg: Config) -> Buffer:
-    n = cfg.buffer_size
-    z = lambda *s: jnp.zeros((n, *s), jnp.float32)  # noqa: E731
-    return Buffer(z(cfg.obs_dim), jnp.zeros((n,), jnp.int32), z(PARAM_DIM), z(), z(cfg.obs_dim),
-                  z(),
-                  jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
-
-
-def buffer_add(b: Buffer, obs, k, x, r, next_obs, done) -> Buffer:
-    i = b.ptr
-    n = b.obs.shape[0]
-    return Buffer(b.obs.at[i].set(obs), b.k.at[i].set(k), b.x.at[i].set(x),
-                  b.reward.at[i].set(r), b.next_obs.at[i].set(next_obs),
-                  b.done.at[i].set(done), (i + 1) % n, jnp.minimum(b.size + 1, n))
-
-
-def buffer_sample(b: Buffer, key, batch_size: int) -> Batch:
-    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(b.size, 1))
-    return Batch(b.obs[idx], b.k[idx], b.x[idx], b.reward[idx], b.next_obs[idx], b.done[idx])
-
-
 # --------------------------------------------------------------------------- training chunk
 
 
@@ -501,41 +318,6 @@ def train_chunk(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
         return TrainState(agent, buf, es, obs2, key, ts.step + 1), out
 
     return jax.lax.scan(body, ts, None, length=n_steps)
-
-
-def buffer_sample_nstep(b: Buffer, key, batch_size: int, n: int, n_envs: int, gamma: float):
-    """A minibatch of n-step transitions from a buffer filled by :func:`buffer_add_many` with
-    ``n_envs`` environments (so environment e's consecutive steps lie ``n_envs`` slots apart).
-
-    From a uniformly drawn stored step, the reward is ``sum_j gamma^j r_j`` over its ``n`` steps
-    (fewer if the episode ends: the sum stops after the step with done), ``next_obs`` and
-    ``done`` are those of the last summed step, and the returned discount is ``gamma^(steps
-    summed)``. Only steps whose ``n - 1`` successors are already stored are drawn."""
-    cap = b.obs.shape[0]
-    span = (n - 1) * n_envs
-    j = jax.random.randint(key, (batch_size,), 0, jnp.maximum(b.size - span, 1))
-    start = (b.ptr - b.size + j) % cap
-    idx = (start[:, None] + n_envs * jnp.arange(n)[None, :]) % cap          # (B, n)
-    r, d = b.reward[idx], b.done[idx]
-    alive = jnp.cumprod(jnp.concatenate([jnp.ones_like(d[:, :1]), 1.0 - d[:, :-1]], axis=1),
-                        axis=1)                                            # step j summed
-    g = gamma ** jnp.arange(n, dtype=jnp.float32)
-    ret = jnp.sum(alive * g * r, axis=1)
-    last = jnp.sum(alive, axis=1).astype(jnp.int32) - 1
-    rows = jnp.arange(batch_size)
-    end = idx[rows, last]
-    batch = Batch(b.obs[start], b.k[start], b.x[start], ret, b.next_obs[end], b.done[end])
-    return batch, gamma ** (last + 1).astype(jnp.float32)
-
-
-def buffer_add_many(b: Buffer, obs, k, x, r, next_obs, done) -> Buffer:
-    """Add a batch of transitions (leading axis) at the ring buffer's pointer."""
-    m = obs.shape[0]
-    n = b.obs.shape[0]
-    i = (b.ptr + jnp.arange(m)) % n
-    return Buffer(b.obs.at[i].set(obs), b.k.at[i].set(k), b.x.at[i].set(x),
-                  b.reward.at[i].set(r), b.next_obs.at[i].set(next_obs),
-                  b.done.at[i].set(done), (b.ptr + m) % n, jnp.minimum(b.size + m, n))
 
 
 def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
