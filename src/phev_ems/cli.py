@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_cmd_cycles)
 
     s = sub.add_parser("simulate", help="run one strategy over a drive cycle")
-    s.add_argument("--strategy", default="cdcs", help="cdcs, ecms, ev-only, dp, pdqn-td3 (with "
+    s.add_argument("--strategy", default="cdcs", help="cdcs, ecms, ecms-trip, ev-only, dp, pdqn-td3 (with "
                    "--policy), or your own: FILE.py:NAME or package.module:NAME")
     s.add_argument("--cycle", default="wltc", help="built-in name (phev-ems cycles) or CSV file "
                    "(time_s,speed_kmh[,grade_pct], uniform step)")
