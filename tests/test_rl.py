@@ -501,21 +501,23 @@ def test_trip_observation_distances_exact_on_nedc(veh):
     assert paper.params.equivalence_factor == 1.0
 
 
-def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh):
+@pytest.mark.parametrize("min_on_s", [0.0, 20.0])
+def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh, min_on_s):
     """A trip policy driven through the environment (greedy actions from the environment's
     observations) and through simulate() (observations from PolicyStrategy.act, the engine state
     from obs.engine_on) takes the same actions: the same SOC trace and cost, engine starts
-    included."""
+    included; with a minimum on-time (min_on_s 20) both hold the engine on for 20 s after each
+    start."""
     cyc = phev_ems.load_cycle("nedc")
-    cfg = A.configure(A.Config(), observation="trip")
+    cfg = A.configure(A.Config(), observation="trip", min_on_s=min_on_s)
     # Hand-set one-layer networks: series (x_0 = 0.5) when the engine was off before the step,
     # EV when it was on (the engine input, index 6, decides), so the engine starts every other
     # step, and only if obs.engine_on reaches the policy as the environment shows it.
     actor = [dict(w=jnp.zeros((7, 2)), b=jnp.array([0.5, 0.0]))]
     w = jnp.zeros((9, 3)).at[6].set(jnp.array([1.0, -1.0, 0.0]))
     critic = [dict(w=w, b=jnp.array([0.0, 0.5, -10.0]))]
-    pol = PolicyStrategy(actor, critic, observation="trip")
-    p = E.make_env_params(veh, cyc, E.EnvConfig(observation="trip"))
+    pol = PolicyStrategy(actor, critic, observation="trip", min_on_s=min_on_s)
+    p = E.make_env_params(veh, cyc, cfg.env)
 
     def run(carry, _):
         s, o = carry
@@ -529,7 +531,14 @@ def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh):
     assert_allclose(np.asarray(soc), np.asarray(res.trajectory["soc_next"]), atol=1e-5)
     assert float(np.sum(cost)) == pytest.approx(res.summary["cost_cny"], rel=1e-4)
     starts = int(np.sum(np.diff(np.concatenate([[0], np.asarray(on).astype(int)])) == 1))
-    assert starts > 0.3 * p.n_steps and starts == res.summary["engine_starts"]
+    assert starts == res.summary["engine_starts"]
+    if min_on_s == 0:
+        assert starts > 0.3 * p.n_steps
+    else:   # runs of 20 s (a start, then held 19 more steps), one step off, the next start
+        on_steps = np.asarray(res.trajectory["engine_torque_nm"]) > 0
+        edges = np.flatnonzero(np.diff(np.r_[0, on_steps.astype(int), 0]))
+        runs = edges[1::2] - edges[::2]
+        assert np.all(runs[:-1] == 20) and abs(starts - p.n_steps / 21) <= 2
 
 
 def test_trip_electricity_weight_by_hand(veh):

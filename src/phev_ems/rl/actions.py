@@ -35,14 +35,36 @@ the built-in 12.9 kWh battery is ~130 Wh, some 10 s of the power the generator c
 the largest demands of the built-in cycles."""
 
 
-def decode_with_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s):
-    """:func:`decode_action`, then the reserve rule of
-    :func:`~phev_ems.powertrain.hold_reserve` (RESERVE_SOC above ``soc_min``): the action the
-    environment and the trained policy apply. Returns (engine torque [N m], clutch, projected)."""
+def decode_with_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s,
+                        keep_on=False):
+    """:func:`decode_action`, then (``keep_on`` True: the engine must keep running, see
+    :func:`keep_running`) an engine-off request replaced by series at its lowest power, then
+    the reserve rule of :func:`~phev_ems.powertrain.hold_reserve` (RESERVE_SOC above
+    ``soc_min``): the action the environment and the trained policy apply. Returns (engine
+    torque [N m], clutch, projected)."""
     torque, clutch, projected = decode_action(veh, wheel_speed_rad_per_s, k, x)
+    lowest = series_torque_nm(veh, 0.0)
+    torque = jnp.where(jnp.asarray(keep_on, bool) & (torque <= 0.0), lowest, torque)
     torque, clutch = hold_reserve(veh, soc, wheel_speed_rad_per_s, demand_torque_nm, torque,
                                   clutch, dt_s, RESERVE_SOC)
     return torque, clutch, projected
+
+
+def keep_running(engine_on, engine_on_s, min_on_s):
+    """Whether a running engine must keep running: it ran on the previous step and has run for
+    less than ``min_on_s`` [s] since its start (``engine_on_s`` [s]). A minimum on-time: a
+    short-horizon agent that pays each start only when it happens stops and restarts the engine
+    every few seconds (as the myopic ECMS does); ``min_on_s = 0`` never holds."""
+    return jnp.asarray(engine_on, bool) & (engine_on_s < min_on_s)
+
+
+def series_torque_nm(veh: Vehicle, level):
+    """Engine torque [N m] of series operation at ``level`` in [0, 1] of the generator's range
+    [SERIES_MIN_POWER_W, P_max] on the optimal line."""
+    series = veh.engine.series_torque_by_power_nm
+    p_max = series.x0 + series.dx * (series.values.shape[0] - 1)
+    p_min = jnp.minimum(SERIES_MIN_POWER_W, p_max)
+    return series(p_min + level * (p_max - p_min))
 
 
 def decode_action(veh: Vehicle, wheel_speed_rad_per_s, k, x):
@@ -71,11 +93,7 @@ def decode_action(veh: Vehicle, wheel_speed_rad_per_s, k, x):
     xk = jnp.take_along_axis(x, clutch[..., None], axis=-1)[..., 0] if x.ndim > 1 else x[clutch]
     frac = (jnp.clip(xk, -1.0, 1.0) + 1.0) * 0.5
     level = jnp.clip((frac - ENGINE_OFF_FRACTION) / (1.0 - ENGINE_OFF_FRACTION), 0.0, 1.0)
-    series = veh.engine.series_torque_by_power_nm
-    p_max = series.x0 + series.dx * (series.values.shape[0] - 1)
-    p_min = jnp.minimum(SERIES_MIN_POWER_W, p_max)
-    t_series = jnp.where(frac >= ENGINE_OFF_FRACTION, series(p_min + level * (p_max - p_min)),
-                         0.0)
+    t_series = jnp.where(frac >= ENGINE_OFF_FRACTION, series_torque_nm(veh, level), 0.0)
     t_clutched = (ENGINE_OFF_FRACTION + (1.0 - ENGINE_OFF_FRACTION) * frac) * t_max_c
     torque = jnp.where(clutch == 1, t_clutched, t_series)
     return torque, clutch.astype(jnp.float32), projected

@@ -33,7 +33,7 @@ from ..powertrain import mechanics, step_cost_cny
 from ..powertrain import step as pt_step
 from ..simulation import check_soc0, cycle_arrays
 from ..vehicle import Vehicle
-from .actions import decode_action, decode_with_reserve  # noqa: F401
+from .actions import decode_action, decode_with_reserve, keep_running  # noqa: F401
 
 SPEED_SCALE_MPS = 40.0
 """Observation scaling of the speed [m/s] (144 km/h -> 1)."""
@@ -86,6 +86,8 @@ class EnvParams:
     """Extra electricity weight per unit of SOC below equivalence_soc_low (0: none)."""
     observation: str = field(default="paper", metadata=dict(static=True))
     """``paper`` or ``trip`` (OBSERVATIONS)."""
+    min_on_s: float = 0.0
+    """Minimum engine on-time [s] (actions.keep_running; 0: none)."""
 
     @property
     def n_steps(self) -> int:
@@ -98,6 +100,7 @@ class EnvState(NamedTuple):
     ep_cost: jax.Array    # cost so far in this episode [CNY]
     ep_return: jax.Array  # reward so far in this episode
     engine_on: jax.Array = False  # the engine ran on the previous step (a start costs fuel)
+    engine_on_s: jax.Array = 0.0  # time the engine has run since its last start [s]
 
 
 @dataclass(frozen=True)
@@ -136,6 +139,11 @@ class EnvConfig:
     floor_gain: float = 0.0
     """Extra electricity weight per unit of SOC below equivalence_soc_low
     (:func:`trip_electricity_weight`); 0: none."""
+    min_on_s: float = 0.0
+    """Minimum on-time of a started engine [s]: while the engine has run less than this since
+    its start, a request that stops it runs series at the lowest series power instead
+    (:func:`~phev_ems.rl.actions.keep_running`); 0: none (the agent may stop it on any step).
+    The trained policy applies the same rule."""
 
     def validate(self) -> "EnvConfig":
         lo, hi = check_soc0(self.soc0_low), check_soc0(self.soc0_high)
@@ -155,7 +163,7 @@ class EnvConfig:
         if self.observation not in OBSERVATIONS:
             raise InputError(f"unknown observation '{self.observation}' (available: "
                              f"{', '.join(OBSERVATIONS)})")
-        for name in ("trip_gain", "floor_gain"):
+        for name in ("trip_gain", "floor_gain", "min_on_s"):
             g = float(getattr(self, name))
             if not (np.isfinite(g) and g >= 0.0):
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -177,7 +185,7 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
                      f(ca.demand_torque_nm), f(base), float(s.soc0_low), float(s.soc0_high),
                      float(s.reward_scale), ef, float(s.equivalence_soc_low),
                      float(s.equivalence_soc_high), float(ca.dt_s), vehicle, f(dist),
-                     float(s.trip_gain), float(s.floor_gain), s.observation)
+                     float(s.trip_gain), float(s.floor_gain), s.observation, float(s.min_on_s))
 
 
 def trip_distance_m(speed_mps, dt_s):
@@ -289,7 +297,7 @@ def reset(p: EnvParams, key, soc0=None):
         soc0 = jax.random.uniform(key, (), jnp.float32, p.soc0_low, p.soc0_high)
     soc0 = jnp.asarray(soc0, jnp.float32)
     s = EnvState(jnp.asarray(0, jnp.int32), soc0, jnp.float32(0.0), jnp.float32(0.0),
-                 jnp.asarray(False))
+                 jnp.asarray(False), jnp.float32(0.0))
     return s, _obs_at(p, s.t, soc0, s.engine_on)
 
 
@@ -309,7 +317,8 @@ def step(p: EnvParams, s: EnvState, k, x):
     t = s.t
     w = p.wheel_speed_rad_per_s[t]
     td = p.demand_torque_nm[t]
-    torque, clutch, projected = decode_with_reserve(veh, s.soc, w, td, k, x, p.dt_s)
+    hold = keep_running(s.engine_on, s.engine_on_s, p.min_on_s)
+    torque, clutch, projected = decode_with_reserve(veh, s.soc, w, td, k, x, p.dt_s, hold)
     out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s, s.engine_on)
     soc_next = out.batt.soc_next
     infeasible = projected | ~out.feasible
@@ -321,8 +330,9 @@ def step(p: EnvParams, s: EnvState, k, x):
     reward = -(priced - p.baseline_cost_cny[t] + penalty) * p.reward_scale
     t_next = t + 1
     done = t_next >= p.n_steps
+    on_s = jnp.where(out.mech.engine_on, s.engine_on_s + p.dt_s, 0.0).astype(jnp.float32)
     ns = EnvState(t_next, soc_next, s.ep_cost + out.cost_cny, s.ep_return + reward,
-                  out.mech.engine_on)
+                  out.mech.engine_on, on_s)
     info = dict(cost_cny=out.cost_cny, infeasible=infeasible, soc=soc_next,
                 engine_torque_nm=out.mech.engine_torque_nm, clutch=out.mech.clutch)
     return ns, _obs_at(p, t_next, soc_next, ns.engine_on), reward, done, info
@@ -393,7 +403,8 @@ class DMiEnv(gym.Env):
     ``cycle="wltc"``, ``repeat=3``, ``soc0=None`` (fixed SOC0) or ``soc0_range=(0.3, 0.8)``,
     ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=10``,
     ``equivalence_factor=1.0``, ``equivalence_soc=(0.31, 0.8)``, ``trip_gain=0.0`` and
-    ``floor_gain=0.0`` (the electricity weight), ``observation="paper"`` or ``"trip"``.
+    ``floor_gain=0.0`` (the electricity weight), ``observation="paper"`` or ``"trip"``,
+    ``min_on_s=0.0`` (minimum engine on-time [s]).
 
     ## Version History
     v0: initial version.
@@ -403,7 +414,7 @@ class DMiEnv(gym.Env):
 
     def __init__(self, cycle="wltc", repeat=3, soc0=None, soc0_range=(0.3, 0.8), vehicle=None,
                  reward_scale=10.0, equivalence_factor=1.0, equivalence_soc=(0.31, 0.8),
-                 observation="paper", trip_gain=0.0, floor_gain=0.0):
+                 observation="paper", trip_gain=0.0, floor_gain=0.0, min_on_s=0.0):
         from ..cycles import load_cycle
         from ..vehicle import load_vehicle
 
@@ -415,7 +426,7 @@ class DMiEnv(gym.Env):
                              equivalence_factor=equivalence_factor,
                              equivalence_soc_low=equivalence_soc[0],
                              equivalence_soc_high=equivalence_soc[1], observation=observation,
-                             trip_gain=trip_gain, floor_gain=floor_gain)
+                             trip_gain=trip_gain, floor_gain=floor_gain, min_on_s=min_on_s)
         self.params = make_env_params(veh, cyc, settings)
         lo, hi = (OBS_LOW, OBS_HIGH) if observation == "paper" else (TRIP_OBS_LOW, TRIP_OBS_HIGH)
         self.observation_space = spaces.Box(low=lo, high=hi, dtype=np.float32)

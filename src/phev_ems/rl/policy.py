@@ -12,7 +12,7 @@ import numpy as np
 from ..errors import InputError
 from ..runfolder import save_npz, verify_npz
 from ..strategies.base import Action, Observation, Strategy, strategy_dataclass
-from .actions import MODE_PARAMS, PARAM_DIM, decode_with_reserve, to_env_action
+from .actions import MODE_PARAMS, PARAM_DIM, decode_with_reserve, keep_running, to_env_action
 from .env import OBSERVATIONS, obs_dim, observe, observe_trip
 from .pdqn_td3 import BOUNDS, actor_apply, critic_apply, n_modes
 
@@ -32,6 +32,11 @@ class PolicyStrategy(Strategy):
     bound: str = field(default="inverting", metadata=dict(static=True))
     observation: str = field(default="paper", metadata=dict(static=True))
     """The environment observation the networks were trained on (env.OBSERVATIONS)."""
+    min_on_s: float = field(default=0.0, metadata=dict(static=True))
+    """The minimum engine on-time the policy was trained with [s] (EnvConfig.min_on_s)."""
+
+    def init_state(self):
+        return jnp.float32(0.0)   # time the engine has run since its last start [s]
 
     def prepare(self, veh, obs: Observation):
         """``trip``: the distance driven before each step and the trip's total [m], from the
@@ -51,9 +56,12 @@ class PolicyStrategy(Strategy):
         x = actor_apply(self.actor, o, self.bound)
         k = jnp.argmax(critic_apply(self.critic, o, x, self.multipass), axis=-1)
         k, x = to_env_action(n_modes(self.critic), k, x)
+        on = jnp.asarray(False if obs.engine_on is None else obs.engine_on, bool)
+        on_s = jnp.where(on, state, 0.0)
         torque, clutch, _ = decode_with_reserve(veh, obs.soc, obs.wheel_speed_rad_per_s,
-                                                obs.demand_torque_nm, k, x, obs.dt_s)
-        return state, Action(torque, clutch)
+                                                obs.demand_torque_nm, k, x, obs.dt_s,
+                                                keep_running(on, on_s, self.min_on_s))
+        return (on_s + obs.dt_s).astype(jnp.float32), Action(torque, clutch)
 
 
 def _flatten(prefix, layers):
@@ -78,7 +86,7 @@ def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     info = dict(format=FORMAT, algo=policy.name, bound=policy.bound,
-                observation=policy.observation, **(meta or {}))
+                observation=policy.observation, min_on_s=float(policy.min_on_s), **(meta or {}))
     actor, critic = policy.actor, policy.critic
     arrays = {**_flatten("actor", actor), **_flatten("critic", critic)}
     save_npz(path, info, arrays)
@@ -128,5 +136,8 @@ def load_policy(path) -> PolicyStrategy:
     bound = meta.get("bound", "tanh")
     if bound not in BOUNDS:
         raise InputError(f"{path}: unknown actor bound {bound!r} in the policy file")
+    min_on_s = meta.get("min_on_s", 0.0)
+    if not (isinstance(min_on_s, (int, float)) and min_on_s >= 0):
+        raise InputError(f"{path}: bad min_on_s {min_on_s!r} in the policy file")
     return PolicyStrategy(actor, critic, multipass=algo == "mp-dqn", name=algo, bound=bound,
-                          observation=observation)
+                          observation=observation, min_on_s=float(min_on_s))

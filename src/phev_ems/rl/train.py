@@ -159,7 +159,7 @@ def env_params_of(cfg: Config, veh: Vehicle, cycle) -> E.EnvParams:
 def policy_of(cfg: Config, ts: TrainState) -> PolicyStrategy:
     return PolicyStrategy(ts.agent.actor, first_critic(ts.agent.critics),
                           multipass=cfg.multipass, name=cfg.algo, bound=cfg.bound,
-                          observation=cfg.env.observation)
+                          observation=cfg.env.observation, min_on_s=float(cfg.env.min_on_s))
 
 
 def _metrics_row(cfg: Config, m: dict, step: int, sps: float, last_cost: float, ev: dict) -> dict:
