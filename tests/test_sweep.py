@@ -245,6 +245,17 @@ def test_existing_folder_refused_and_resume_reruns_only_missing(process_run, tmp
     changed = load_spec(_spec(tmp_path, TINY + "gamma = 0.8\n", "t2.toml"))
     with pytest.raises(InputError, match="spec differs"):
         run_sweep(changed, out, backend="process", resume=True)
+    # A spec that only adds a variant resumes: only the new variant's trials run.
+    added = _spec(tmp_path, name="t3.toml")
+    added.write_text(added.read_text() + '\n[[variant]]\nname = "added"\nextends = "base"\n'
+                     'gamma = 0.8\n')
+    capsys.readouterr()
+    doc3 = run_sweep(load_spec(added), out, backend="process", max_concurrent=1, resume=True)
+    text = capsys.readouterr().out
+    assert "2 of 6 trials to run" in text and "added seed 0" in text and "added seed 1" in text
+    assert all(p.stat().st_mtime_ns == t for p, t in kept.items() if "longer" not in str(p)
+               or "seed_1" not in str(p))
+    assert doc3["n_finished"] == 6
 
 
 def test_interrupted_trial_resumes_to_the_same_result(process_run, tmp_path):

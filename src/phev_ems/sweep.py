@@ -279,14 +279,26 @@ def baselines(spec: Spec, veh, out: Path, progress: bool = True) -> dict:
 
 
 def _check_out(spec: Spec, out: Path, resume: bool):
+    """A new sweep needs a fresh folder. ``--resume`` accepts the spec the folder was started
+    with, or one that only adds variants: every variant already there must have the same
+    config, and the seeds, evaluation cases, vehicle and DP settings must not change (so the
+    finished trials stay valid: only the added ones run)."""
     saved = out / "spec.json"
     if not resume and (saved.exists() or (out / "trials").exists()):
         raise InputError(f"{out} already holds a sweep; pass --resume to continue it, or choose "
                          "another --out")
-    if resume and saved.is_file() and json.loads(saved.read_text()) != json.loads(
-            json.dumps(spec.as_dict())):
-        raise InputError(f"the spec differs from the one {out} was started with "
-                         f"({saved}); use another --out")
+    if not (resume and saved.is_file()):
+        return
+    old, new = json.loads(saved.read_text()), json.loads(json.dumps(spec.as_dict()))
+    if old == new:
+        return
+    same_frame = all(old.get(k) == new.get(k) for k in ("seeds", "eval", "eval_soc0", "vehicle",
+                                                        "dp"))
+    now = {v["name"]: v["config"] for v in new["variants"]}
+    kept = all(v["name"] in now and now[v["name"]] == v["config"] for v in old["variants"])
+    if not (same_frame and kept):
+        raise InputError(f"the spec differs from the one {out} was started with ({saved}) in "
+                         "more than added variants; use another --out")
 
 
 def run_sweep(spec: Spec, out, backend: str = "auto", address: str | None = None,
