@@ -678,7 +678,13 @@ def test_trip_policy_file_records_observation(veh, tmp_path):
     # Paper policies keep loading as paper.
     ag3 = A.init_agent(A.configure(A.Config(), observation="paper"), jax.random.PRNGKey(5))
     f3 = save_policy(tmp_path / "paper.npz", PolicyStrategy(ag3.actor, A.first_critic(ag3.critics)))
-    assert load_policy(f3).observation == "paper"
+    assert load_policy(f3).observation == "paper" and load_policy(f3).min_on_s == 0.0
+    # The minimum on-time travels with the file too, and changes what the policy does.
+    held = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="trip", min_on_s=30.0)
+    f4 = save_policy(tmp_path / "held.npz", held)
+    assert load_policy(f4).min_on_s == 30.0
+    s4 = phev_ems.simulate(veh, cyc, load_policy(f4), 0.6).summary
+    assert s4["engine_on_run_median_s"] >= 30 or s4["engine_starts"] <= 1
 
 
 def test_nstep_target_by_hand_with_distinct_target_networks():

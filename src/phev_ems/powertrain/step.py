@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..defaults import DIRECT_DRIVE_TOL_NM, POWER_TOL_W, TORQUE_TOL_NM
 from ..units import G_PER_KG, J_PER_KWH
@@ -88,6 +89,15 @@ def regen_allowed(veh: Vehicle, soc):
     return jnp.asarray(soc) < veh.battery.soc_max
 
 
+def _peak(values):
+    """The largest value of a map, computed once while tracing when the map is concrete (a static
+    vehicle): left in the program, XLA constant-folds the reduction over the whole map on every
+    compilation, > 1 s each time ("Constant folding an instruction is taking > 1s")."""
+    if isinstance(values, jax.core.Tracer):
+        return jnp.max(values)
+    return jnp.float32(np.max(np.asarray(values)))
+
+
 def _generator_point(veh: Vehicle, engine_speed, engine_torque, k_c):
     """Generator speed [rad/s], torque [N m] and electric output [W], eqs. (10)-(11) in
     power-consistent form: omega_g = i_g omega_e, T_g = T_e eta / i_g (clutch open only)."""
@@ -113,7 +123,7 @@ def _motor_and_brake(veh: Vehicle, wheel, demand, engine_torque, k_c, gen_power,
     p_room = jnp.maximum(b.max_charge_current_a * b.nominal_voltage_v + b.aux_power_w - gen_power,
                          0.0)
     # With the map's best efficiency the electric power T w eta(T) can never exceed the room.
-    t_batt = p_room / (jnp.maximum(m_speed, 1e-3) * jnp.max(mot.efficiency.values))
+    t_batt = p_room / (jnp.maximum(m_speed, 1e-3) * _peak(mot.efficiency.values))
     t_gen_env = jnp.where(regen_ok, jnp.minimum(t_env, t_batt), 0.0)
     drive = t_mb > 0
     t_m_drive = jnp.minimum(t_mb / (tr.motor_to_wheel_ratio * tr.efficiency), t_env)
