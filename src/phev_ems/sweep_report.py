@@ -136,7 +136,7 @@ def reproduction_md(spec, recs: list[dict], base: dict) -> str:
     socs = [k.split("@")[1] for k in keys]
     head = ["variant", "change (on top of the row it extends)"]
     for s in socs:
-        head += [f"cost SOC0 {s} CNY", f"gap to DP SOC0 {s} %"]
+        head += [f"corrected cost SOC0 {s} CNY", f"gap to DP SOC0 {s} %"]
     head += [f"seeds cheaper than CD-CS at every SOC0 (of {len(spec.seeds)})",
              "what this change bought: mean gap change, pp (" + " / ".join(socs) + ")"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
