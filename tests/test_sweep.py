@@ -182,8 +182,14 @@ def test_reproduction_spec_chain():
     assert v["defaults"].config == Config(), "the chain must end at today's defaults"
     assert v["defaults-fixed-soc0"].config == apply_overrides(
         Config(), dict(soc0_low=0.8, soc0_high=0.8))
-    for prev, cur in zip(spec.variants, spec.variants[1:]):
-        assert cur.extends == prev.name and len(cur.changes) <= 2, cur.name
+    # One departure per row, each on the row above, but for the side branch measured and not
+    # kept (a row nothing extends), which the next row skips.
+    names = [x.name for x in spec.variants]
+    side = {"actor-grad-own"}
+    for i, cur in enumerate(spec.variants[1:], 1):
+        above = [n for n in names[:i] if n not in side]
+        assert cur.extends == above[-1] and len(cur.changes) <= 2, cur.name
+    assert side <= set(names) and all(x.extends not in side for x in spec.variants)
     assert spec.seeds == (0, 1, 2, 3, 4) and spec.eval_soc0 == (0.8, 0.3)
     assert spec.eval_cycles == (("wltc", 3),)
 

@@ -62,10 +62,13 @@ class Config:
     """Width of both hidden layers of actor and critics (Table 2: 64 x 64)."""
     learning_starts: int = 512
     """Transitions collected with uniform random actions before updates start (Table 2)."""
-    policy_noise: float = 0.2
-    """sigma of the target-policy smoothing noise (not in the paper; TD3's default)."""
-    noise_clip: float = 0.5
-    """c, the clip of the smoothing noise (TD3's default)."""
+    policy_noise: float = 0.05
+    """sigma of the target-policy smoothing noise (not in the paper; TD3's default is 0.2). The
+    cost changes sharply with the engine torque near its optimum, and smoothing the target over
+    +-0.5 of the parameters' [-1, 1] range blurred it: 0.05 (clip 0.1) gave 9.9 / 8.1 % against
+    12.6 / 9.3 % on seeds 0, 1 (docs/pdqn_td3.md, "On the final model")."""
+    noise_clip: float = 0.1
+    """c, the clip of the smoothing noise (TD3's default 0.5; here 2 sigma)."""
     policy_delay: int = 2
     """d, critic updates per actor and target update (TD3's default)."""
     exploration_noise: float = 0.1
@@ -95,10 +98,12 @@ class Config:
     updates_per_step: int = 2
     """Gradient updates per (vectorized) step of the n_envs environments (default: 2 per 4
     environment steps, an update-to-data ratio of 0.5)."""
-    actor_grad: str = "own"
+    actor_grad: str = "all"
     """Which critic heads move which parameter in the actor update: ``all`` (P-DQN: every
     parameter by the gradient of sum_k Q_k) or ``own`` (each parameter only by the heads of the
-    discrete actions that use it, MODE_PARAMS; see actor_loss_and_grad)."""
+    discrete actions that use it, MODE_PARAMS; see actor_loss_and_grad). ``own`` was the
+    default until the reproduction study measured it on the final environment: 13.0 / 9.8 %
+    against 10.9 / 7.2 % with ``all`` (5 seeds, docs/results/reproduction.md)."""
     n_step: int = 1
     """Steps of the return in the TD target (1: the paper's one-step target; see
     buffer_sample_nstep)."""
