@@ -127,7 +127,8 @@ def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, dp_cfg: DPConfig, ti
         label = cyc.label
         summary[label], no_starts[label], calib[label] = {}, {}, {}
         for soc0 in SOC0S:
-            _say(f"{label} SOC0 {soc0}: DP, CD-CS, ECMS, PDQN-TD3 x {len(policies)}", cfg)
+            _say(f"{label} SOC0 {soc0}: DP, CD-CS, ECMS, ECMS-trip, PDQN-TD3 x {len(policies)}",
+                 cfg)
             t0 = time.perf_counter()
             row, tr = _case(veh, cyc, soc0, policies, dp_cfg, paper_dp=True)
             dp_times.append(time.perf_counter() - t0)

@@ -43,7 +43,7 @@ def make_report(meta: dict, tables: str, fig: dict, summary: dict) -> str:
     if meta["quick"]:
         head.append("**QUICK RUN: tiny training and DP budgets (a pipeline test); the numbers "
                     "below are not results.**\n")
-    head += ["# phev-ems: energy management of a DM-i PHEV, DP vs PDQN-TD3 vs CD-CS vs ECMS", ""]
+    head += ["# phev-ems: energy management of a DM-i PHEV, DP vs PDQN-TD3 vs CD-CS vs ECMS vs ECMS-trip", ""]
     head += _what_was_run(meta, summary)
     head += ["## Results", "", tables, "", "## Figures", "",
              f"![training return]({fig['return']})", "", f"![cycles]({fig['cycles']})", ""]
