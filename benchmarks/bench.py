@@ -70,7 +70,7 @@ def _dp_rows(veh, cyc, quick: bool) -> list:
     grids = [(61, 121, 1.0)] + ([] if quick else [(121, 121, 2.0), (241, 121, 4.0),
                                                   (601, 121, 10.0)])
     for ns, nt, target in grids:
-        cfg = DPConfig(soc_points=ns, torque_points=nt)
+        cfg = DPConfig(soc_points=ns, torque_points=nt, refine_above_pct=None)
         solve_dp(veh, cyc, 0.8, config=cfg)
         t = _best_of(lambda: solve_dp(veh, cyc, 0.8, config=cfg).value_cny, 2)
         rows.append((f"dp_{ns}x{nt}_s", t, "s", f"<= {target:g}", t <= target))

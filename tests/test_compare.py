@@ -103,15 +103,17 @@ def test_ecms_rows(quick_run):
 def test_tables_and_report(quick_run):
     text = (quick_run / "tables.md").read_text()
     rows = text.splitlines()
-    for soc0 in ("0.8", "0.3"):   # Table 3: ECMS right after CD-CS, then the two DP rows
+    for soc0 in ("0.8", "0.3"):   # Table 3: ECMS and ECMS-trip after CD-CS, then the DP rows
         i = rows.index(next(r for r in rows if r.startswith(f"| {soc0} | CD-CS |")))
         assert rows[i + 1].startswith(f"| {soc0} | ECMS |"), rows[i + 1]
-        assert rows[i + 2].startswith(f"| {soc0} | DP |"), rows[i + 2]
-        assert rows[i + 3].startswith(f"| {soc0} | DP, paper's problem |"), rows[i + 3]
+        assert rows[i + 2].startswith(f"| {soc0} | ECMS-trip |"), rows[i + 2]
+        assert rows[i + 3].startswith(f"| {soc0} | DP |"), rows[i + 3]
+        assert rows[i + 4].startswith(f"| {soc0} | DP, paper's problem |"), rows[i + 4]
     assert "Runs not comparable with DP: 0." in text
     assert "| SOC0 | PDQN-TD3 | CD-CS | ECMS | DP |" in text                       # Table 4
-    assert "| cycle | SOC0 | PDQN-TD3 | CD-CS | ECMS | DP |" in text               # Table 5
+    assert "| cycle | SOC0 | PDQN-TD3 | CD-CS | ECMS | ECMS-trip | DP |" in text   # Table 5
     assert "Improvement of PDQN-TD3 over ECMS (corrected cost)" in text
+    assert "Improvement of PDQN-TD3 over ECMS-trip (corrected cost)" in text
     for title in ("Engine starts: start cost 0 and 1 g per start",
                   "The absolute difference to the paper", "ECMS simulation of a whole cycle"):
         assert title in text

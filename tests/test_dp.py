@@ -229,3 +229,22 @@ def test_dp_grid_too_large_for_memory_is_refused_up_front(veh):
         solve_dp(veh, phev_ems.load_cycle("nedc"), 0.5,
                  config=DPConfig(soc_points=100001, torque_points=10001))
 
+
+
+def test_dp_refines_its_grid_when_its_replay_disagrees(veh):
+    """The grid self-check: on a short aggressive generated cycle 241 SOC points leave a large
+    replay error (the replayed cost far from DP's backward value), and a causal strategy beats
+    that DP; with the check (default) DP solves again on 481 points, agrees with its replay, and
+    is no dearer than ECMS-trip. On 3xWLTC the default grid already agrees (no refinement)."""
+    seed = 2
+    cyc = _generated_cycle(seed)
+    soc0 = float(np.random.default_rng(seed).uniform(0.3, 0.9))
+    coarse = solve_dp(veh, cyc, soc0, config=DPConfig(refine_above_pct=None))
+    assert coarse.soc_grid.size == 241 and coarse.result.summary["dp_replay_error_pct"] > 10
+    rival = phev_ems.simulate(veh, cyc, "ecms-trip", soc0).summary["cost_corrected_cny"]
+    assert rival < coarse.result.summary["cost_corrected_cny"]
+    fine = solve_dp(veh, cyc, soc0)
+    assert fine.soc_grid.size == 481 and fine.result.summary["dp_replay_error_pct"] < 1.0
+    assert fine.result.summary["cost_corrected_cny"] <= rival
+    with pytest.raises(phev_ems.InputError, match="refine_above_pct"):
+        solve_dp(veh, cyc, soc0, config=DPConfig(refine_above_pct=0.0))

@@ -48,6 +48,12 @@ class DPConfig:
     """Cost-to-go interpolation: ``linear`` (as in dpm) or ``quadratic`` (linear plus a clipped
     local quadratic correction, see :func:`phev_ems.dp.interp.interp_value`; 4x smaller replay
     error at 61 points)."""
+    refine_above_pct: float | None = 1.0
+    """Self-check of the grid: when the replayed cost differs from DP's own backward value by
+    more than this [%], DP is solved again with twice the SOC resolution (2 n - 1 points), up to
+    MAX_REFINED_SOC_POINTS. On short aggressive cycles 241 points can be far too coarse (a
+    12 km generated cycle: 46 % replay error at 241, 0.1 % at 481), and a coarse DP is then beaten
+    by causal strategies. None: solve on the given grid only (the grid study)."""
 
     def window(self, veh: Vehicle) -> tuple[float, float]:
         """The SOC window held on every step (lo, hi) [-]."""
@@ -81,6 +87,10 @@ class DPConfig:
         if not self.soc_low <= soc0 <= self.soc_high:
             raise InputError(f"soc0 = {soc0:g} is outside the DP SOC window "
                              f"[{self.soc_low:g}, {self.soc_high:g}]")
+        r = self.refine_above_pct
+        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float))
+                              or not r > 0 or r != r or r == float("inf")):
+            raise InputError(f"DP refine_above_pct must be a positive number or None, got {r!r}")
         if self.interpolation not in ("linear", "quadratic"):
             raise InputError(f"unknown DP interpolation '{self.interpolation}' (linear, quadratic)")
         lo, hi = self.terminal_interval(soc0)

@@ -286,6 +286,10 @@ def _check_memory(n_steps: int, cfg: DPConfig):
                          f"machine can give ({total / 2**30:.1f} GiB); use fewer grid points")
 
 
+MAX_REFINED_SOC_POINTS = 961
+"""Finest SOC grid the self-check of DPConfig.refine_above_pct goes to (241 -> 481 -> 961)."""
+
+
 def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int | None = None,
              torque_points: int | None = None, config: DPConfig | None = None,
              progress: bool = False) -> DPSolution:
@@ -300,6 +304,20 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
         cfg = replace(cfg, soc_points=soc_points or cfg.soc_points,
                       torque_points=torque_points or cfg.torque_points)
     soc0 = check_soc0(soc0)
+    sol = _solve(vehicle, cycle, soc0, cfg, progress)
+    limit = cfg.refine_above_pct
+    while (limit is not None and sol.result.summary["dp_replay_error_pct"] > limit
+           and 2 * cfg.soc_points - 1 <= MAX_REFINED_SOC_POINTS):
+        cfg = replace(cfg, soc_points=2 * cfg.soc_points - 1)
+        try:
+            sol = _solve(vehicle, cycle, soc0, cfg, progress)
+        except InputError:          # the finer grid would not fit in memory: keep this one
+            break
+    return sol
+
+
+def _solve(vehicle, cycle, soc0, cfg: DPConfig, progress) -> DPSolution:
+    """DP on one grid (``cfg`` resolved)."""
     term = cfg.validate(soc0)
     t_start = time.perf_counter()
     ca = cycle_arrays(vehicle, cycle)

@@ -32,7 +32,7 @@ def dp_study(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_grids=SOC_GRI
         bar = tqdm(total=len(pairs), desc="DP grid study", unit="grid")
     for ns, nt in pairs:
         cfg = DPConfig(soc_points=ns, torque_points=nt, terminal=terminal,
-                       interpolation=interpolation)
+                       interpolation=interpolation, refine_above_pct=None)  # this grid only
         solve_dp(vehicle, cycle, soc0, config=cfg)  # compile for these shapes
         sol = solve_dp(vehicle, cycle, soc0, config=cfg)
         s = sol.result.summary

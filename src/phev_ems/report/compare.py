@@ -180,7 +180,8 @@ def run_compare(cfg: CompareConfig) -> dict:
     veh = load_vehicle(cfg.vehicle)
     timings: dict = {}
     policies, run_dir = _policies(cfg, veh, timings)
-    dp_cfg = DPConfig(soc_points=31, torque_points=31) if cfg.quick else DPConfig()
+    dp_cfg = (DPConfig(soc_points=31, torque_points=31, refine_above_pct=None) if cfg.quick
+              else DPConfig())
     summary, no_starts, calib, trajs = _runs(cfg, veh, policies, dp_cfg, timings)
     _timings(veh, policies, cfg, timings)
     _say("DP grid study", cfg)
