@@ -854,3 +854,27 @@ def test_reserve_rule_leaves_actions_above_the_band_unchanged(veh):
                                              torque, clutch, 1.0, X.RESERVE_SOC)
     traction = (np.asarray(w) > 1.0) & (np.asarray(td) > 50.0)
     assert np.all(np.asarray(t2)[traction] > 0) and np.all(np.asarray(t2)[np.asarray(td) < 0] == 0)
+
+
+def test_trips_of_varying_length_start_inside_the_cycle(veh):
+    """trip_start_max > 0: each reset draws its start step from the cycle's first part and the
+    trip observation is that of the trip from there (its distance the rest of the cycle, none
+    driven yet); the reward's trip weight uses the same trip. 0 (default): the whole cycle."""
+    cyc = phev_ems.load_cycle("wltc", repeat=3)
+    p = E.make_env_params(veh, cyc, E.EnvConfig(observation="trip", trip_start_max=0.8))
+    starts = []
+    for i in range(20):
+        s, o = E.reset(p, jax.random.PRNGKey(i))
+        t0 = int(s.t)
+        starts.append(t0)
+        assert 0 <= t0 <= 0.8 * p.n_steps and float(s.d0) == float(p.distance_m[t0])
+        assert float(o[3]) == pytest.approx((float(p.distance_m[-1]) - float(s.d0)) / 1e5, rel=1e-5)
+        assert float(o[4]) == 0.0
+        s2, o2, *_ = E.step(p, s, 0, jnp.asarray([-1.0, 0.0], jnp.float32))
+        assert int(s2.t) == t0 + 1 and float(s2.d0) == float(s.d0)
+    assert len(set(starts)) > 15 and max(starts) > 0.4 * p.n_steps
+    s, o = E.reset(E.make_env_params(veh, cyc, E.EnvConfig(observation="trip")),
+                   jax.random.PRNGKey(0))
+    assert int(s.t) == 0 and float(s.d0) == 0.0
+    with pytest.raises(phev_ems.InputError, match="trip_start_max"):
+        E.make_env_params(veh, cyc, E.EnvConfig(trip_start_max=1.0))

@@ -88,6 +88,8 @@ class EnvParams:
     """``paper`` or ``trip`` (OBSERVATIONS)."""
     min_on_s: float = 0.0
     """Minimum engine on-time [s] (actions.keep_running; 0: none)."""
+    trip_start_max: float = 0.0
+    """Episodes start at a step drawn from the first ``trip_start_max`` of the cycle (0: step 0)."""
 
     @property
     def n_steps(self) -> int:
@@ -101,6 +103,7 @@ class EnvState(NamedTuple):
     ep_return: jax.Array  # reward so far in this episode
     engine_on: jax.Array = False  # the engine ran on the previous step (a start costs fuel)
     engine_on_s: jax.Array = 0.0  # time the engine has run since its last start [s]
+    d0: jax.Array = 0.0           # distance of the cycle before the trip's start [m]
 
 
 @dataclass(frozen=True)
@@ -144,6 +147,11 @@ class EnvConfig:
     its start, a request that stops it runs series at the lowest series power instead
     (:func:`~phev_ems.rl.actions.keep_running`); 0: none (the agent may stop it on any step).
     The trained policy applies the same rule."""
+    trip_start_max: float = 0.0
+    """Trips of varying length: each episode starts at a step drawn uniformly from the first
+    ``trip_start_max`` (a fraction in [0, 1)) of the cycle and runs to its end, and the trip
+    observation and reward see the trip from there (its distance is the rest of the cycle). 0:
+    every episode is the whole cycle (the paper's)."""
 
     def validate(self) -> "EnvConfig":
         lo, hi = check_soc0(self.soc0_low), check_soc0(self.soc0_high)
@@ -163,6 +171,8 @@ class EnvConfig:
         if self.observation not in OBSERVATIONS:
             raise InputError(f"unknown observation '{self.observation}' (available: "
                              f"{', '.join(OBSERVATIONS)})")
+        if not 0.0 <= float(self.trip_start_max) < 1.0:
+            raise InputError(f"trip_start_max must be in [0, 1), got {self.trip_start_max}")
         for name in ("trip_gain", "floor_gain", "min_on_s"):
             g = float(getattr(self, name))
             if not (np.isfinite(g) and g >= 0.0):
@@ -185,7 +195,8 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
                      f(ca.demand_torque_nm), f(base), float(s.soc0_low), float(s.soc0_high),
                      float(s.reward_scale), ef, float(s.equivalence_soc_low),
                      float(s.equivalence_soc_high), float(ca.dt_s), vehicle, f(dist),
-                     float(s.trip_gain), float(s.floor_gain), s.observation, float(s.min_on_s))
+                     float(s.trip_gain), float(s.floor_gain), s.observation, float(s.min_on_s),
+                     float(s.trip_start_max))
 
 
 def trip_distance_m(speed_mps, dt_s):
@@ -213,7 +224,7 @@ def electricity_weight(p: EnvParams, soc):
     return 1.0 + (p.equivalence_factor - 1.0) * jnp.maximum(u, 0.0)
 
 
-def trip_electricity_weight(p: EnvParams, soc, t):
+def trip_electricity_weight(p: EnvParams, soc, t, d0=0.0):
     """The reward's electricity weight: with ``trip_gain > 0`` an adaptive ECMS on the trip's
     distance, ``max(1, ef - trip_gain e)`` with ``e`` the battery energy above
     equivalence_soc_low per remaining km [kWh/km] (:func:`battery_energy_per_km`; negative
@@ -230,7 +241,7 @@ def trip_electricity_weight(p: EnvParams, soc, t):
     below = p.floor_gain * jnp.maximum(p.equivalence_soc_low - soc, 0.0)
     if p.distance_m is None:
         return w_soc + below
-    e = battery_energy_per_km(p.vehicle, soc, p.distance_m[t], p.distance_m[-1],
+    e = battery_energy_per_km(p.vehicle, soc, p.distance_m[t] - d0, p.distance_m[-1] - d0,
                               p.equivalence_soc_low)
     w_trip = jnp.maximum(p.equivalence_factor - p.trip_gain * e, 1.0)
     return jnp.where(p.trip_gain > 0, w_trip, w_soc) + below
@@ -275,11 +286,11 @@ def obs_dim(observation: str) -> int:
     return {"paper": 3, "trip": 7}[observation]
 
 
-def _obs_at(p: EnvParams, t, soc, engine_on=False):
+def _obs_at(p: EnvParams, t, soc, engine_on=False, d0=0.0):
     i = jnp.minimum(t, p.n_steps - 1)
     if p.observation == "trip":
         return observe_trip(p.vehicle, p.speed_mps[i], p.demand_torque_nm[i], soc,
-                            p.distance_m[t], p.distance_m[-1], engine_on)
+                            p.distance_m[t] - d0, p.distance_m[-1] - d0, engine_on)
     return observe(p.speed_mps[i], p.demand_torque_nm[i], soc)
 
 
@@ -296,9 +307,14 @@ def reset(p: EnvParams, key, soc0=None):
     if soc0 is None:
         soc0 = jax.random.uniform(key, (), jnp.float32, p.soc0_low, p.soc0_high)
     soc0 = jnp.asarray(soc0, jnp.float32)
-    s = EnvState(jnp.asarray(0, jnp.int32), soc0, jnp.float32(0.0), jnp.float32(0.0),
-                 jnp.asarray(False), jnp.float32(0.0))
-    return s, _obs_at(p, s.t, soc0, s.engine_on)
+    # Trips of varying length (trip_start_max > 0): a start step from the cycle's first part.
+    last = jnp.floor(p.trip_start_max * p.n_steps).astype(jnp.int32)
+    t0 = jax.random.randint(jax.random.fold_in(key, 1), (), 0, last + 1)
+    t0 = jnp.where(p.trip_start_max > 0, t0, 0).astype(jnp.int32)
+    d0 = p.distance_m[t0] if p.distance_m is not None else jnp.float32(0.0)
+    s = EnvState(t0, soc0, jnp.float32(0.0), jnp.float32(0.0), jnp.asarray(False),
+                 jnp.float32(0.0), jnp.asarray(d0, jnp.float32))
+    return s, _obs_at(p, s.t, soc0, s.engine_on, s.d0)
 
 
 def step(p: EnvParams, s: EnvState, k, x):
@@ -326,16 +342,16 @@ def step(p: EnvParams, s: EnvState, k, x):
     penalty = (jnp.where(infeasible, P_INFEASIBLE, 0.0) + jnp.where(unmet, P_SHORTFALL, 0.0)
                + soc_penalty(soc_next))
     elec = step_cost_cny(veh, 0.0, out.batt.power_w, p.dt_s)
-    priced = out.cost_cny + (trip_electricity_weight(p, s.soc, t) - 1.0) * elec
+    priced = out.cost_cny + (trip_electricity_weight(p, s.soc, t, s.d0) - 1.0) * elec
     reward = -(priced - p.baseline_cost_cny[t] + penalty) * p.reward_scale
     t_next = t + 1
     done = t_next >= p.n_steps
     on_s = jnp.where(out.mech.engine_on, s.engine_on_s + p.dt_s, 0.0).astype(jnp.float32)
     ns = EnvState(t_next, soc_next, s.ep_cost + out.cost_cny, s.ep_return + reward,
-                  out.mech.engine_on, on_s)
+                  out.mech.engine_on, on_s, s.d0)
     info = dict(cost_cny=out.cost_cny, infeasible=infeasible, soc=soc_next,
                 engine_torque_nm=out.mech.engine_torque_nm, clutch=out.mech.clutch)
-    return ns, _obs_at(p, t_next, soc_next, ns.engine_on), reward, done, info
+    return ns, _obs_at(p, t_next, soc_next, ns.engine_on, ns.d0), reward, done, info
 
 
 # --------------------------------------------------------------------------- Gymnasium wrapper

@@ -279,12 +279,14 @@ def reset_staggered(params: E.EnvParams, key, n_envs: int):
     """``n_envs`` environments (leading axis), each with its own SOC0 draw, environment i
     started at step ``i * n_steps // n_envs`` of the cycle with the engine off (so that together
     they cover the whole cycle from the first chunk on); after their first episode all start at
-    step 0."""
+    step 0 (or, with trips of varying length, at their own drawn start; the first trips then
+    start at the staggered step too)."""
     states, _ = jax.vmap(lambda k: E.reset(params, k))(jax.random.split(key, n_envs))
     t0 = jnp.arange(n_envs, dtype=jnp.int32) * params.n_steps // n_envs
-    states = states._replace(t=t0)
-    obs = jax.vmap(lambda t, soc, on: E._obs_at(params, t, soc, on))(t0, states.soc,
-                                                                       states.engine_on)
+    d0 = jnp.where(params.trip_start_max > 0, params.distance_m[t0], 0.0).astype(jnp.float32)
+    states = states._replace(t=t0, d0=d0)
+    obs = jax.vmap(lambda t, soc, on, d: E._obs_at(params, t, soc, on, d))(
+        t0, states.soc, states.engine_on, states.d0)
     return states, obs
 
 
