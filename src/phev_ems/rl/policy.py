@@ -11,7 +11,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..runfolder import save_npz, verify_npz
-from ..strategies.base import Action, Observation, Strategy, strategy_dataclass
+from ..strategies.base import (Action, Observation, Strategy, strategy_dataclass,
+                               trip_distances_m)
 from .actions import MODE_PARAMS, PARAM_DIM, decode_with_reserve, keep_running, to_env_action
 from .env import OBSERVATIONS, obs_dim, observe, observe_trip
 from .pdqn_td3 import BOUNDS, actor_apply, critic_apply, n_modes
@@ -43,9 +44,8 @@ class PolicyStrategy(Strategy):
         whole cycle's step-mean speeds (what a navigation system knows of the trip)."""
         if self.observation != "trip":
             return None
-        step_m = obs.speed_mps * obs.dt_s
-        done_m = jnp.cumsum(step_m) - step_m
-        return dict(distance_m=done_m, trip_m=jnp.broadcast_to(jnp.sum(step_m), done_m.shape))
+        done_m, trip_m = trip_distances_m(obs)
+        return dict(distance_m=done_m, trip_m=trip_m)
 
     def act(self, veh, state, obs: Observation):
         if self.observation == "trip":

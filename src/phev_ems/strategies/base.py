@@ -43,6 +43,15 @@ class Observation(NamedTuple):
     engine_on: Any = None               # the engine ran on the previous step (off at t = 0)
 
 
+def trip_distances_m(obs: Observation):
+    """(distance driven before each step, the trip's distance) [m] from a whole-cycle observation
+    (``prepare``'s): the step-mean speeds times the step, what a navigation system knows of the
+    trip (never the future speed trace)."""
+    step_m = obs.speed_mps * obs.dt_s
+    done_m = jnp.cumsum(step_m) - step_m
+    return done_m, jnp.broadcast_to(jnp.sum(step_m), done_m.shape)
+
+
 class Action(NamedTuple):
     """Control of one step: engine torque [N m] (0 = engine off) and clutch (1 = engaged)."""
 

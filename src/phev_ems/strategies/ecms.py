@@ -25,7 +25,7 @@ from ..defaults import POWER_TOL_W, TORQUE_POINTS
 from ..errors import InputError
 from ..powertrain.controls import at_soc, control_grid, tabulate
 from ..powertrain.step import start_cost_cny
-from .base import Action, Observation, Strategy, static
+from .base import Action, Observation, Strategy, static, trip_distances_m
 from .registry import register_strategy
 
 
@@ -81,17 +81,17 @@ class ECMS(Strategy):
         tp = self.torque_points
         if isinstance(tp, bool) or not isinstance(tp, (int, np.integer)) or tp < 2:
             raise InputError(f"{self.name}: torque_points must be an integer >= 2, got {tp!r}")
-        checks = (("lambda0", lambda v: v >= 0.0, ">= 0"),
-                  ("k_soc", lambda v: v >= 0.0, ">= 0"),
-                  ("soc_target", lambda v: (v > 0.0) & (v < 1.0), "in (0, 1)"))
-        if hasattr(self, "soc_end"):
-            checks += (("soc_end", lambda v: (v > 0.0) & (v < 1.0), "in (0, 1)"),
-                       ("min_on_s", lambda v: v >= 0.0, ">= 0"))
-        for label, ok, what in checks:
+        for label, ok, what in self._checks():
             raw = getattr(self, label)
             v = _number(label, raw)
             if v is not None and not (np.all(np.isfinite(v)) and np.all(ok(v))):
                 raise InputError(f"{self.name}: {label} must be a finite number {what}, got {raw!r}")
+
+    def _checks(self):
+        """(parameter, test, what it must be) of every numeric parameter."""
+        return (("lambda0", lambda v: v >= 0.0, ">= 0"),
+                ("k_soc", lambda v: v >= 0.0, ">= 0"),
+                ("soc_target", lambda v: (v > 0.0) & (v < 1.0), "in (0, 1)"))
 
     def prepare(self, veh, obs: Observation):
         torque, clutch = control_grid(veh, self.torque_points)
@@ -178,14 +178,17 @@ class ECMSTrip(ECMS):
     soc_end: float = 0.31
     min_on_s: float = 20.0
 
+    def _checks(self):
+        return super()._checks() + (("soc_end", lambda v: (v > 0.0) & (v < 1.0), "in (0, 1)"),
+                                    ("min_on_s", lambda v: v >= 0.0, ">= 0"))
+
     def init_state(self):
         # (SOC0, set on the first step [-]; time the engine has run since its start [s])
         return jnp.float32(-1.0), jnp.float32(0.0)
 
     def prepare(self, veh, obs: Observation):
-        dist = jnp.concatenate([jnp.zeros(1), jnp.cumsum(obs.speed_mps * obs.dt_s)[:-1]])
-        total = jnp.maximum(jnp.sum(obs.speed_mps * obs.dt_s), 1.0)
-        return TripPrep(super().prepare(veh, obs), dist / total)
+        done_m, trip_m = trip_distances_m(obs)
+        return TripPrep(super().prepare(veh, obs), done_m / jnp.maximum(trip_m, 1.0))
 
     def act(self, veh, state, obs: Observation):
         soc0, on_s = state
