@@ -249,6 +249,29 @@ def test_replay_reproduces_cdcs(run, veh, wltc3):
     assert_allclose(rep.summary["fuel_l"], ref_res.summary["fuel_l"], rtol=1e-6)
 
 
+def test_batch_rollout_equals_single_rollouts(veh):
+    """The batched simulation (one step over all vehicles, its correction only where one of them
+    needs it) gives each vehicle the numbers of its own rollout, including the projected steps
+    near the SOC floor on a motorway cycle."""
+    from phev_ems.simulation import _rollout_jit, batch_rollout, cycle_arrays
+
+    ca = cycle_arrays(veh, phev_ems.load_cycle("hwfet", repeat=2))
+    arrays = [np.asarray(a, np.float32) for a in
+              (ca.speed_mps, ca.accel_mps2, ca.wheel_speed_rad_per_s, ca.demand_torque_nm)]
+    socs = np.array([0.3, 0.5, 0.8], np.float32)
+    cdcs = phev_ems.get_strategy("cdcs")
+    batch = batch_rollout(veh, cdcs, *arrays, socs, ca.dt_s)
+    projected = 0
+    for i, soc0 in enumerate(socs):
+        one = _rollout_jit(veh, cdcs, *arrays, soc0, ca.dt_s)
+        for key in ("cost_cny", "soc", "fuel_rate_g_per_s", "engine_torque_nm", "clutch"):
+            assert_allclose(np.asarray(batch[key][i]), np.asarray(one[key]), rtol=1e-5,
+                            atol=1e-6, err_msg=key)
+        assert np.array_equal(np.asarray(batch["projected"][i]), np.asarray(one["projected"]))
+        projected += int(np.sum(one["projected"]))
+    assert projected > 0    # the correction was exercised
+
+
 def test_replay_input_checks():
     with pytest.raises(InputError):
         ActionSequence.from_arrays(np.zeros(3), np.zeros(4))

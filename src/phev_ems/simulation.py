@@ -63,27 +63,49 @@ def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0,
     :func:`~phev_ems.powertrain.step` over all steps at once (identical numbers, fewer ops in the
     loop).
     """
+    return _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched=False)
+
+
+def _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched):
+    """:func:`rollout`, or with ``batched`` a batch of SOC0 (shape (B,)) stepped together: the
+    strategy is vmapped, the step evaluates the whole batch at once (so its correction runs only
+    on the steps where some vehicle of the batch needs it); outputs are (B, n_steps)."""
+    def act(state, obs):
+        return strategy.act(veh, state, obs)
 
     def body(carry, x):
         soc, on, state = carry
         t, v, a, w, td, prep = x
-        state, act = strategy.act(veh, state, Observation(t, v, a, w, td, soc, prep, dt_s, on))
-        out = step(veh, soc, w, td, act.engine_torque_nm, act.clutch, dt_s, on)
-        return (out.batt.soc_next, out.mech.engine_on, state), (soc, on, act.engine_torque_nm,
-                                                                 act.clutch)
+        if batched:
+            state, a_ = jax.vmap(lambda st, s_, o_: act(st, Observation(t, v, a, w, td, s_, prep,
+                                                                          dt_s, o_)))(state, soc, on)
+        else:
+            state, a_ = act(state, Observation(t, v, a, w, td, soc, prep, dt_s, on))
+        out = step(veh, soc, w, td, a_.engine_torque_nm, a_.clutch, dt_s, on)
+        return (out.batt.soc_next, out.mech.engine_on, state), (soc, on, a_.engine_torque_nm,
+                                                                 a_.clutch)
 
     n = speed.shape[0]
     ts = jnp.arange(n)
     prep = strategy.prepare(veh, Observation(ts, speed, accel, wheel, demand, None, None, dt_s))
     xs = (ts, speed, accel, wheel, demand, prep)
     # The engine is off at the start of a trip: a first start is charged like any other.
-    carry0 = (jnp.asarray(soc0, jnp.float32), jnp.asarray(False), strategy.init_state())
+    soc0 = jnp.asarray(soc0, jnp.float32)
+    state0 = strategy.init_state()
+    if batched:
+        state0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, soc0.shape + jnp.shape(x)),
+                                        state0)
+    carry0 = (soc0, jnp.zeros(soc0.shape, bool), state0)
     _, (soc, was_on, torque_req, clutch) = jax.lax.scan(body, carry0, xs, unroll=UNROLL)
+    if batched:     # (n, B) -> (B, n), the per-step inputs broadcast over the batch
+        soc, was_on, torque_req, clutch = (x.T for x in (soc, was_on, torque_req, clutch))
+        wheel, demand = wheel[None, :], demand[None, :]
+    torque_req = jnp.asarray(torque_req, jnp.float32)
     out = step(veh, soc, wheel, demand, torque_req, clutch, dt_s, was_on)
     m, b = out.mech, out.batt
     return dict(
         engine_speed_rad_per_s=m.engine_speed_rad_per_s, engine_torque_nm=m.engine_torque_nm,
-        engine_torque_request_nm=jnp.asarray(torque_req, jnp.float32),
+        engine_torque_request_nm=jnp.broadcast_to(torque_req, soc.shape),
         clutch=m.clutch, generator_speed_rad_per_s=m.generator_speed_rad_per_s,
         generator_torque_nm=m.generator_torque_nm, generator_power_w=m.generator_power_w,
         motor_speed_rad_per_s=m.motor_speed_rad_per_s, motor_torque_nm=m.motor_torque_nm,
@@ -99,9 +121,15 @@ def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0,
 UNROLL = 1
 
 _rollout_jit = jax.jit(rollout, static_argnums=0)
-batch_rollout = jax.jit(jax.vmap(rollout, in_axes=(None, None, None, None, None, None, 0, None)),
-                        static_argnums=0)
-""":func:`rollout` vmapped over a batch of initial SOC values."""
+
+
+def _batch(veh, strategy, speed, accel, wheel, demand, soc0s, dt_s):
+    return _scan(veh, strategy, speed, accel, wheel, demand, soc0s, dt_s, batched=True)
+
+
+batch_rollout = jax.jit(_batch, static_argnums=0)
+""":func:`rollout` over a batch of initial SOC values (shape (B,)): a dict of (B, n_steps)
+arrays, the same numbers as B separate rollouts."""
 
 
 @dataclass

@@ -291,7 +291,7 @@ def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
     is missing, if that misses less. ``projected`` marks such steps and ``feasible`` (the request
     was feasible as given) is then False. An action that meets the demand is applied unchanged.
     (One correction, not a search: a second candidate evaluated on every step makes XLA split
-    the simulation loop and run it ten times slower.)
+    the simulation loop and run it ten times slower; and evaluated only when needed.)
 
     ``engine_was_on``: the engine's state before the step; a start (off -> on) adds
     :func:`start_cost_cny` to the cost (True, the default, charges no start).
@@ -299,10 +299,17 @@ def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
     w = jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
     d = jnp.asarray(demand_torque_nm, jnp.float32)
     req, met, lack = _evaluate(veh, soc, w, d, engine_torque_nm, clutch, dt_s)
-    t_f, k_f = _fallback(veh, soc, w, req.mech, dt_s)
-    alt, _, lack_f = _evaluate(veh, soc, w, d, t_f, k_f, dt_s)
-    use = ~met & (lack_f < lack)
-    out = _pick(use, alt, req)
+
+    def corrected():
+        t_f, k_f = _fallback(veh, soc, w, req.mech, dt_s)
+        alt, _, lack_f = _evaluate(veh, soc, w, d, t_f, k_f, dt_s)
+        use = ~met & (lack_f < lack)
+        return _pick(use, alt, req), use
+
+    # The correction only where some action misses demand (a few % of steps): skipped in a
+    # sequential simulation, where it is most of the step's work; under vmap both branches run.
+    none = jnp.zeros_like(met)
+    out, use = jax.lax.cond(jnp.all(met), lambda: (_pick(none, req, req), none), corrected)
     out = out._replace(mech=out.mech._replace(engine_ok=req.mech.engine_ok))  # of the request
     started = out.mech.engine_on & ~jnp.asarray(engine_was_on, bool)
     cost = out.cost_cny + jnp.where(started, start_cost_cny(veh), 0.0)
