@@ -14,6 +14,18 @@ import pytest
 
 import phev_ems
 
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compile_cache(tmp_path_factory):
+    """The CLI's persistent compilation cache in a folder of this test session (not the user's
+    ~/.cache); a module may point JAX_COMPILATION_CACHE_DIR elsewhere (test_sweep.py)."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("PHEV_EMS_JAX_CACHE", str(tmp_path_factory.mktemp("jax_cache")))
+    yield
+    mp.undo()
+
+
 RPM = 2.0 * math.pi / 60.0
 DATA = resources.files("phev_ems") / "data"
 

@@ -65,7 +65,7 @@ def _spec(tmp_path, text=TINY, name="tiny.toml"):
 def jax_cache(tmp_path_factory):
     """A persistent JAX compilation cache shared by the worker processes of this module (each
     fresh worker would otherwise compile the training chunk again); numbers are unchanged."""
-    env = dict(JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
+    env = dict(PHEV_EMS_JAX_CACHE=str(tmp_path_factory.mktemp("jax_cache")),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     old = {k: os.environ.get(k) for k in env}
@@ -192,6 +192,40 @@ def test_reproduction_spec_chain():
     assert side <= set(names) and all(x.extends not in side for x in spec.variants)
     assert spec.seeds == (0, 1, 2, 3, 4) and spec.eval_soc0 == (0.8, 0.3)
     assert spec.eval_cycles == (("wltc", 3),)
+
+
+def test_resume_reads_an_option_added_since_at_its_off_value(tmp_path):
+    """A folder started before an option existed (its spec.json lacks the key) resumes when the
+    option is at its off value (the dataclass field's default), even where the agent's Config
+    sets it otherwise; a variant that sets it on is a changed variant and is refused."""
+    from phev_ems.sweep import _check_out
+
+    off = load_spec(_spec(tmp_path, TINY.replace("steps = 1180\n",
+                                                 "steps = 1180\ntrip_start_max = 0.0\n")))
+    old = off.as_dict()
+    for v in old["variants"]:
+        del v["config"]["env.trip_start_max"]
+    (tmp_path / "spec.json").write_text(json.dumps(old))
+    _check_out(off, tmp_path, resume=True)
+    on = load_spec(_spec(tmp_path, TINY + "trip_start_max = 0.5\n", "t2.toml"))
+    with pytest.raises(InputError, match="more than added variants"):
+        _check_out(on, tmp_path, resume=True)
+
+
+def test_compile_cache_dir_choice(monkeypatch, tmp_path):
+    """PHEV_EMS_JAX_CACHE wins, then JAX's own variable, then ~/.cache; ``off`` turns it off."""
+    from phev_ems.runner import compile_cache_dir
+
+    monkeypatch.delenv("PHEV_EMS_JAX_CACHE", raising=False)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert compile_cache_dir() == tmp_path / "phev-ems" / "jax"
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "j"))
+    assert compile_cache_dir() == tmp_path / "j"
+    monkeypatch.setenv("PHEV_EMS_JAX_CACHE", str(tmp_path / "p"))
+    assert compile_cache_dir() == tmp_path / "p"
+    monkeypatch.setenv("PHEV_EMS_JAX_CACHE", "off")
+    assert compile_cache_dir() is None
 
 
 # --------------------------------------------------------------------------- running

@@ -146,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from .runner import enable_compile_cache
+
+    enable_compile_cache()
     try:
         return args.func(args)
     except InputError as exc:

@@ -60,6 +60,48 @@ def node_name() -> str:
     return socket.gethostname()
 
 
+CACHE_ENV = "PHEV_EMS_JAX_CACHE"
+"""Environment variable: the folder of the persistent JAX compilation cache, or ``off``."""
+
+
+def compile_cache_dir() -> Path | None:
+    """Where compiled programs are kept between processes and runs: ``$PHEV_EMS_JAX_CACHE``, or
+    JAX's own ``$JAX_COMPILATION_CACHE_DIR``, or ``~/.cache/phev-ems/jax`` (XDG_CACHE_HOME
+    respected); None when ``PHEV_EMS_JAX_CACHE=off``."""
+    value = os.environ.get(CACHE_ENV) or os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if value and value.lower() == "off":
+        return None
+    if value:
+        return Path(value)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "phev-ems" / "jax"
+
+
+def enable_compile_cache() -> None:
+    """Turn on JAX's persistent compilation cache (:func:`compile_cache_dir`) in this process:
+    the second seed, worker or run loads a compiled program instead of compiling it again
+    (~15 s per training process). Results are the same: the cache holds the same executables."""
+    where = compile_cache_dir()
+    if where is None:
+        return
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return      # a read-only home: compile as without the cache
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(where))
+
+
+def background_worker_init() -> None:
+    """Initializer of a worker process that should only use the CPU others leave idle: the
+    lowest scheduling priority (nice 19), and the compilation cache."""
+    try:
+        os.nice(19)
+    except (AttributeError, OSError):
+        pass
+    enable_compile_cache()
+
+
 def run_jobs(fn: Callable, jobs: list, backend: str = "auto", address: str | None = None,
              max_concurrent: int | None = None, on_result: Callable | None = None) -> list:
     """``[fn(job) for job in jobs]``, run in parallel on ``backend``; ``on_result(i, result)`` is
@@ -78,7 +120,8 @@ def run_jobs(fn: Callable, jobs: list, backend: str = "auto", address: str | Non
         for i, job in enumerate(jobs):
             done(i, fn(job))
     elif backend == "process":
-        with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn"),
+                                 initializer=enable_compile_cache) as pool:
             futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
             for fut in as_completed(futures):
                 done(futures[fut], fut.result())

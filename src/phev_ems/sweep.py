@@ -295,7 +295,17 @@ def _check_out(spec: Spec, out: Path, resume: bool):
     same_frame = all(old.get(k) == new.get(k) for k in ("seeds", "eval", "eval_soc0", "vehicle",
                                                         "dp"))
     now = {v["name"]: v["config"] for v in new["variants"]}
-    kept = all(v["name"] in now and now[v["name"]] == v["config"] for v in old["variants"])
+    # An option added to the code since the sweep started reads as its off value in old trials
+    # (its dataclass field's default: options are added off, bit-identical to the old code).
+    from .rl.env import EnvConfig
+    from .rl.pdqn_td3 import Config
+
+    default = {**as_flat_dict(Config()),
+               **{f"env.{k}": v for k, v in as_flat_dict(EnvConfig()).items()}}
+    kept = all(v["name"] in now and now[v["name"]] == {**{k: default[k] for k in now[v["name"]]
+                                                          if k not in v["config"]},
+                                                       **v["config"]}
+               for v in old["variants"])
     if not (same_frame and kept):
         raise InputError(f"the spec differs from the one {out} was started with ({saved}) in "
                          "more than added variants; use another --out")

@@ -63,7 +63,7 @@ def _say(msg: str, cfg: CompareConfig):
         print(msg, flush=True)
 
 
-def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict):
+def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict, parallel: int):
     """{seed: PolicyStrategy} and the training run folder (None for a single policy file)."""
     from ..rl.policy import load_policy
     from ..rl.train import train
@@ -79,7 +79,6 @@ def _policies(cfg: CompareConfig, veh: Vehicle, timings: dict):
     _say(f"training {tcfg.algo}: {len(cfg.seeds)} seeds x {tcfg.total_steps} steps on "
          f"{tcfg.env.repeat}x{tcfg.env.cycle}", cfg)
     t0 = time.perf_counter()
-    parallel = cfg.max_concurrent or (1 if cfg.quick else os.cpu_count() or 1)
     train(tcfg, cfg.seeds, run, veh=veh, progress=cfg.progress, max_concurrent=parallel,
           overwrite=True)
     timings["training_s"] = time.perf_counter() - t0
@@ -92,52 +91,128 @@ def comparable(summary: dict, soc_low: float = PAPER_SOC_LOW) -> bool:
     return summary["shortfall_s"] == 0 and summary["soc_min"] >= soc_low - 5e-4
 
 
-def _case(veh: Vehicle, cyc, soc0: float, policies: dict, dp_cfg: DPConfig, paper_dp: bool):
-    """Every strategy on one (cycle, SOC0): {name: summary} (PDQN-TD3: {seed: summary}), and the
-    trajectories of DP, the baselines and the best seed."""
-    dp = solve_dp(veh, cyc, soc0, config=dp_cfg).result
-    base = {b: simulate(veh, cyc, b, soc0) for b in BASELINES}
-    pol = {seed: simulate(veh, cyc, p, soc0) for seed, p in policies.items()}
-    row = {"dp": dp.summary, **{b: r.summary for b, r in base.items()},
-           "pdqn-td3": {str(seed): r.summary for seed, r in pol.items()}}
-    if paper_dp:  # the paper's problem: eq. (26) alone, SOC_N >= the floor
-        row["dp_paper"] = solve_dp(veh, cyc, soc0, config=replace(
-            dp_cfg, objective="raw")).result.summary
-    for name in ("pdqn-td3", *BASELINES):
-        for x in tables.runs_of(row, name):
-            x["comparable_with_dp"] = comparable(x, veh.battery.soc_min)
-    best = min(pol, key=lambda s: pol[s].summary["cost_corrected_cny"])
-    trajs = {"dp": dp.trajectory, "pdqn-td3": pol[best].trajectory,
-             **{b: r.trajectory for b, r in base.items()}}
-    return row, trajs
+def _experiment_specs(cfg: CompareConfig) -> list:
+    """(cycle name, repeats) of every experiment (one copy of the first two with ``quick``)."""
+    if cfg.quick:
+        return [(n, 1) for n, _ in cfg.experiments[:2]]
+    return list(cfg.experiments)
 
 
 def _experiments(cfg: CompareConfig):
-    if cfg.quick:
-        return [load_cycle(n, 1) for n, _ in cfg.experiments[:2]]
-    return [load_cycle(n, r) for n, r in cfg.experiments]
+    return [load_cycle(n, r) for n, r in _experiment_specs(cfg)]
 
 
-def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, dp_cfg: DPConfig, timings: dict):
-    """All cases at the vehicle's start cost, at start cost 0, and the calibration row."""
-    no_start = replace(veh, engine=replace(veh.engine, start_fuel_g=0.0))
-    calibrated = load_vehicle(CALIBRATED_VEHICLE)
-    summary, no_starts, calib, trajs, dp_times = {}, {}, {}, {}, []
-    for cyc in _experiments(cfg):
-        label = cyc.label
-        summary[label], no_starts[label], calib[label] = {}, {}, {}
-        for soc0 in SOC0S:
-            _say(f"{label} SOC0 {soc0}: DP, CD-CS, ECMS, ECMS-trip, PDQN-TD3 x {len(policies)}",
-                 cfg)
-            t0 = time.perf_counter()
-            row, tr = _case(veh, cyc, soc0, policies, dp_cfg, paper_dp=True)
-            dp_times.append(time.perf_counter() - t0)
-            summary[label][str(soc0)] = row
-            no_starts[label][str(soc0)] = _case(no_start, cyc, soc0, policies, dp_cfg, False)[0]
-            calib[label][str(soc0)] = solve_dp(calibrated, cyc, soc0, config=replace(
+KINDS = ("main", "no-start", "calibrated")
+"""The vehicles of a compare run: the vehicle itself (every table), the same at start cost 0
+(the starts table) and the built-in calibrated to the paper (DP only, the calibration row)."""
+
+
+def _vehicle_of(kind: str, vehicle: str | None) -> Vehicle:
+    veh = load_vehicle(vehicle)
+    if kind == "no-start":
+        return replace(veh, engine=replace(veh.engine, start_fuel_g=0.0))
+    return load_vehicle(CALIBRATED_VEHICLE) if kind == "calibrated" else veh
+
+
+def _baseline_jobs(cfg: CompareConfig, dp_cfg: DPConfig) -> list[dict]:
+    """What needs no trained policy, one job per (vehicle kind, cycle): DP (and the paper's DP
+    on the vehicle itself) and the causal baselines at every SOC0; the trajectories of the
+    first cycle for the figures."""
+    specs = _experiment_specs(cfg)
+    return [dict(vehicle=cfg.vehicle, kind=kind, cycle=spec, dp=dp_cfg,
+                 trajectories=kind == "main" and i == 0)
+            for kind in KINDS for i, spec in enumerate(specs)]
+
+
+def baseline_job(job: dict) -> dict:
+    """One of :func:`_baseline_jobs` (module level: it runs in a worker process during the
+    training): {"rows": {soc0: {strategy: summary}}, "trajectories", "dp_s"}."""
+    veh, cyc = _vehicle_of(job["kind"], job["vehicle"]), load_cycle(*job["cycle"])
+    dp_cfg = job["dp"]
+    rows, trajs, dp_s = {}, {}, []
+    for soc0 in SOC0S:
+        if job["kind"] == "calibrated":
+            rows[str(soc0)] = solve_dp(veh, cyc, soc0, config=replace(
                 dp_cfg, objective="raw")).result.summary
-            if not trajs.get(soc0):
-                trajs[soc0] = tr
+            continue
+        t0 = time.perf_counter()
+        dp = solve_dp(veh, cyc, soc0, config=dp_cfg).result
+        dp_s.append(time.perf_counter() - t0)
+        base = {b: simulate(veh, cyc, b, soc0) for b in BASELINES}
+        row = {"dp": dp.summary, **{b: r.summary for b, r in base.items()}}
+        if job["kind"] == "main":  # the paper's problem: eq. (26) alone, SOC_N >= the floor
+            row["dp_paper"] = solve_dp(veh, cyc, soc0, config=replace(
+                dp_cfg, objective="raw")).result.summary
+        rows[str(soc0)] = row
+        if job["trajectories"]:
+            trajs[str(soc0)] = {"dp": dp.trajectory, **{b: r.trajectory for b, r in base.items()}}
+    return dict(rows=rows, trajectories=trajs, dp_s=dp_s)
+
+
+def _start_baselines(cfg: CompareConfig, dp_cfg: DPConfig, parallel: int):
+    """The baseline jobs, started in ``parallel`` background processes (lowest priority, so the
+    training keeps the cores and they use what it leaves idle) when ``parallel`` > 1: returns
+    (pool or None, futures or the jobs to run inline)."""
+    jobs = _baseline_jobs(cfg, dp_cfg)
+    if parallel <= 1:
+        return None, jobs
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from ..runner import background_worker_init
+
+    pool = ProcessPoolExecutor(max_workers=min(parallel, len(jobs)),
+                               mp_context=get_context("spawn"), initializer=background_worker_init)
+    return pool, [pool.submit(baseline_job, j) for j in jobs]
+
+
+def _policy_runs(cfg: CompareConfig, veh: Vehicle, policies: dict) -> dict:
+    """{(kind, label, soc0): {seed: SimResult}} of every trained policy on every experiment,
+    on the vehicle and at start cost 0."""
+    out = {}
+    for kind in KINDS[:2]:
+        v = veh if kind == "main" else replace(veh, engine=replace(veh.engine, start_fuel_g=0.0))
+        for cyc in _experiments(cfg):
+            for soc0 in SOC0S:
+                out[kind, cyc.label, soc0] = {seed: simulate(v, cyc, p, soc0)
+                                              for seed, p in policies.items()}
+    return out
+
+
+def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, jobs: list, pending: list,
+          timings: dict):
+    """Every case: the policies' runs here, then the baseline jobs' results (``pending``: their
+    futures, or the jobs themselves to run here), assembled into the summary (the vehicle), the
+    no-starts rows, the calibration rows and the figures' trajectories."""
+    _say(f"PDQN-TD3 x {len(policies)} on every case", cfg)
+    pol_runs = _policy_runs(cfg, veh, policies)
+    _say(f"DP, CD-CS, ECMS, ECMS-trip on {len(jobs)} (vehicle, cycle) cases", cfg)
+    results = [baseline_job(p) if isinstance(p, dict) else p.result() for p in pending]
+    summary, no_starts, calib, trajs, dp_times = {}, {}, {}, {}, []
+    for job, res in zip(jobs, results):
+        label = load_cycle(*job["cycle"]).label
+        if job["kind"] == "calibrated":
+            calib[label] = res["rows"]
+            continue
+        dp_times += res["dp_s"]
+        rows = {}
+        for soc0 in SOC0S:
+            base = res["rows"][str(soc0)]
+            pol = pol_runs[job["kind"], label, soc0]
+            row = {k: base[k] for k in ("dp", *BASELINES)}
+            row["pdqn-td3"] = {str(seed): r.summary for seed, r in pol.items()}
+            if "dp_paper" in base:
+                row["dp_paper"] = base["dp_paper"]
+            for name in ("pdqn-td3", *BASELINES):
+                for x in tables.runs_of(row, name):
+                    x["comparable_with_dp"] = comparable(x, veh.battery.soc_min)
+            rows[str(soc0)] = row
+            if job["trajectories"]:
+                best = min(pol, key=lambda s: pol[s].summary["cost_corrected_cny"])
+                t = res["trajectories"][str(soc0)]
+                trajs[soc0] = {"dp": t["dp"], "pdqn-td3": pol[best].trajectory,
+                               **{b: t[b] for b in BASELINES}}
+        (summary if job["kind"] == "main" else no_starts)[label] = rows
     timings["dp_solve_s_mean"] = float(np.mean(dp_times))
     return summary, no_starts, calib, trajs
 
@@ -179,10 +254,17 @@ def run_compare(cfg: CompareConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     veh = load_vehicle(cfg.vehicle)
     timings: dict = {}
-    policies, run_dir = _policies(cfg, veh, timings)
     dp_cfg = (DPConfig(soc_points=31, torque_points=31, refine_above_pct=None) if cfg.quick
               else DPConfig())
-    summary, no_starts, calib, trajs = _runs(cfg, veh, policies, dp_cfg, timings)
+    parallel = cfg.max_concurrent or (1 if cfg.quick else os.cpu_count() or 1)
+    jobs = _baseline_jobs(cfg, dp_cfg)
+    pool, pending = _start_baselines(cfg, dp_cfg, parallel)   # DP and baselines meanwhile
+    try:
+        policies, run_dir = _policies(cfg, veh, timings, parallel)
+        summary, no_starts, calib, trajs = _runs(cfg, veh, policies, jobs, pending, timings)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
     _timings(veh, policies, cfg, timings)
     _say("DP grid study", cfg)
     grids = ((31, 61), (31,)) if cfg.quick else ((61, 121, 241), (61, 121))

@@ -21,11 +21,13 @@ OBS_DIM = 3
 
 
 def _agent_env() -> E.EnvConfig:
-    """The agent's training environment: the paper's episodes, with the ECMS-style reward weight
-    2.0, the trip observation, the trip-based weight (trip_gain 5) and the steeper weight below
-    the SOC floor (floor_gain 10); docs/pdqn_td3.md, "Sample efficiency"."""
+    """The agent's training environment: the paper's episodes started anywhere in the first 80 %
+    of the cycle (trips of 14-70 km on 3xWLTC, ``trip_start_max``), with the ECMS-style reward
+    weight 2.0, the trip observation, the trip-based weight (trip_gain 5) and the steeper weight
+    below the SOC floor (floor_gain 10); docs/pdqn_td3.md, "Sample efficiency" and "On the final
+    model"."""
     return E.EnvConfig(equivalence_factor=2.0, observation="trip", trip_gain=5.0,
-                       floor_gain=10.0)
+                       floor_gain=10.0, trip_start_max=0.8)
 
 
 @dataclass(frozen=True)
