@@ -144,3 +144,33 @@ def test_soc_figure_draws_ecms_dashed(tmp_path, monkeypatch):
     assert sum(v == styles["ECMS"] for v in styles.values()) == 1
     assert lines["ECMS"].get_linestyle() != lines["DP"].get_linestyle()
 
+
+
+def test_background_baseline_job_gives_the_inline_numbers(quick_run):
+    """compare runs DP and the baselines in low-priority spawned processes while the agent
+    trains: the same job gives the same summaries there as in this process (and is picklable)."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from phev_ems.dp import DPConfig
+    from phev_ems.report.compare import baseline_job
+    from phev_ems.runner import background_worker_init
+
+    job = dict(vehicle=None, kind="no-start", cycle=("nedc", 1), trajectories=False,
+               dp=DPConfig(soc_points=31, torque_points=31, refine_above_pct=None))
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn"),
+                             initializer=background_worker_init) as pool:
+        there = pool.submit(baseline_job, job).result()
+    here = baseline_job(job)
+    assert set(here["rows"]) == {"0.8", "0.3"}
+    for soc0, row in here["rows"].items():
+        assert set(row) == {"dp", "cdcs", "ecms", "ecms-trip"}
+        for name, s in row.items():
+            assert s["cost_corrected_cny"] == there["rows"][soc0][name]["cost_corrected_cny"]
+        assert row["dp"]["cost_corrected_cny"] <= min(
+            s["cost_corrected_cny"] for s in row.values())
+    # the quick run's no-starts rows are this job's numbers
+    doc = json.loads((quick_run / "summary.json").read_text())
+    for soc0, row in here["rows"].items():
+        assert doc["no_starts"]["nedc"][soc0]["dp"]["cost_corrected_cny"] == pytest.approx(
+            row["dp"]["cost_corrected_cny"], rel=1e-12)

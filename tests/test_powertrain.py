@@ -367,3 +367,25 @@ def test_projection_meets_the_demand_at_the_floor(jstep, veh):
     # Above the floor the same request is served as it is.
     d = as_dict(jstep(np.full(N, 0.6, np.float32), w, td, np.zeros(N), np.zeros(N)))
     assert not np.any(d["projected"]) and np.all(d["engine_torque_nm"] == 0)
+
+
+def test_projection_switches_a_capped_clutched_engine_to_series(veh):
+    """At 100 km/h the engine clutched to the wheel gives at most ~99 N m; with the battery at its
+    floor the motor's share of a 417 N m demand cannot be served. The projection raising the
+    clutched torque to T_max still misses ~4 kW (found on 3xCLTC); the step's rescue instead runs
+    series at the generator's full power, which meets the demand and charges the battery."""
+    import jax.numpy as jnp
+
+    from phev_ems.powertrain.step import _evaluate, _fallback, step
+
+    w, d, soc = jnp.float32(82.298), jnp.float32(417.25), 0.3004
+    out = step(veh, soc, w, d, 99.3, 1.0, 1.0)
+    assert bool(out.projected) and float(out.mech.clutch) == 0.0
+    assert float(out.mech.shortfall_nm) <= 1e-3 and float(out.batt.shortfall_w) <= 1.0
+    assert float(out.batt.power_w) < 0.0                     # the surplus charges the battery
+    assert float(out.batt.soc_next) >= SOC_MIN
+    req, met, lack = _evaluate(veh, soc, w, d, 99.3, 1.0, 1.0)
+    t, k = _fallback(veh, soc, w, req.mech, 1.0, rescue=False)
+    capped, _, lack_capped = _evaluate(veh, soc, w, d, t, k, 1.0)
+    assert not bool(met) and float(k) == 1.0 and float(lack_capped) > 3000.0
+

@@ -220,7 +220,7 @@ def _evaluate(veh: Vehicle, soc, wheel, demand, engine_torque_nm, clutch, dt_s):
     return StepOut(mech, batt, cost, feasible, jnp.zeros_like(feasible)), met, lack_w
 
 
-def _fallback(veh: Vehicle, soc, wheel, m: Mechanics, dt_s, p_max_w=None):
+def _fallback(veh: Vehicle, soc, wheel, m: Mechanics, dt_s, p_max_w=None, rescue=True):
     """The correction of an action that leaves demand undelivered: (engine torque [N m], clutch).
 
     The engine's output is raised by what is missing, in the action's own clutch state: clutch
@@ -231,6 +231,12 @@ def _fallback(veh: Vehicle, soc, wheel, m: Mechanics, dt_s, p_max_w=None):
     serve and the torque the motor cannot deliver, up to T_max. 1 % + 100 W of margin keep the
     corrected request inside the battery limit. ``p_max_w`` [W] replaces the battery's discharge
     limit (:func:`hold_reserve`: 0, the engine covers all it can).
+
+    ``rescue``: a clutched request whose engine, at the speed the wheel imposes, cannot cover
+    what is missing even at T_max (and whose motor could deliver the wheel torque alone) is
+    corrected to series at the generator's full power instead, the engine then free to run at
+    the speed of its power (found on 3xCLTC: a clutched engine at 99 N m and 99 km/h with the
+    battery at its floor missed 3.5 kW, series delivered it with 7 kW to spare).
     """
     tr, b = veh.transmission, veh.battery
     p_max = power_limits(veh, soc, dt_s)[1] if p_max_w is None else p_max_w
@@ -241,10 +247,17 @@ def _fallback(veh: Vehicle, soc, wheel, m: Mechanics, dt_s, p_max_w=None):
     _, t_max, can_engage = engine_limits(veh, wheel, 0.0, 1.0)
     w_e = jnp.maximum(wheel * tr.engine_to_wheel_ratio, 1.0)
     excess = jnp.maximum(m.motor_power_w - allowed, 0.0) + (1.0 - m.clutch) * m.generator_power_w
-    t_clutched = jnp.minimum(m.engine_torque_nm * m.clutch + excess / (w_e * tr.efficiency)
-                             + m.shortfall_nm / (tr.engine_to_wheel_ratio * tr.efficiency), t_max)
-    clutched = can_engage & ((m.clutch > 0.5) | (m.shortfall_nm > TORQUE_TOL_NM))
-    return jnp.where(clutched, t_clutched, t_series), clutched.astype(jnp.float32)
+    need = (m.engine_torque_nm * m.clutch + excess / (w_e * tr.efficiency)
+            + m.shortfall_nm / (tr.engine_to_wheel_ratio * tr.efficiency))
+    motor_short = m.shortfall_nm > TORQUE_TOL_NM
+    capped = can_engage & (m.clutch > 0.5) & (need > t_max) & ~motor_short
+    if rescue:
+        t_series = jnp.where(capped, veh.engine.series_torque_by_power_nm.values[-1], t_series)
+    else:
+        capped = False
+    clutched = can_engage & (((m.clutch > 0.5) & ~capped) | motor_short)
+    t = jnp.where(clutched, jnp.minimum(need, t_max), t_series)
+    return t, clutched.astype(jnp.float32)
 
 
 def hold_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm,
@@ -264,7 +277,7 @@ def hold_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, eng
     w = jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
     d = jnp.asarray(demand_torque_nm, jnp.float32)
     m = mechanics(veh, w, d, engine_torque_nm, clutch, regen_allowed(veh, soc))
-    t_f, k_f = _fallback(veh, soc, w, m, dt_s, p_max_w=0.0)
+    t_f, k_f = _fallback(veh, soc, w, m, dt_s, p_max_w=0.0, rescue=False)
     use = (soc < veh.battery.soc_min + reserve_soc) & (m.motor_power_w > 0) & (
         m.battery_power_w > 0)
     return (jnp.where(use, t_f, engine_torque_nm),

@@ -119,14 +119,22 @@ def _baseline_jobs(cfg: CompareConfig, dp_cfg: DPConfig) -> list[dict]:
     on the vehicle itself) and the causal baselines at every SOC0; the trajectories of the
     first cycle for the figures."""
     specs = _experiment_specs(cfg)
-    return [dict(vehicle=cfg.vehicle, kind=kind, cycle=spec, dp=dp_cfg,
-                 trajectories=kind == "main" and i == 0)
-            for kind in KINDS for i, spec in enumerate(specs)]
+    grids = ((31, 61), (31,)) if cfg.quick else ((61, 121, 241), (61, 121))
+    study = dict(vehicle=cfg.vehicle, kind="dp-study", cycle=("wltc", 1 if cfg.quick else 3),
+                 grids=grids)
+    return [study] + [dict(vehicle=cfg.vehicle, kind=kind, cycle=spec, dp=dp_cfg,
+                           trajectories=kind == "main" and i == 0)
+                      for kind in KINDS for i, spec in enumerate(specs)]
 
 
 def baseline_job(job: dict) -> dict:
     """One of :func:`_baseline_jobs` (module level: it runs in a worker process during the
     training): {"rows": {soc0: {strategy: summary}}, "trajectories", "dp_s"}."""
+    if job["kind"] == "dp-study":  # DP's grid convergence on 3xWLTC from 0.8
+        t0 = time.perf_counter()
+        rows = dp_study(load_vehicle(job["vehicle"]), load_cycle(*job["cycle"]), 0.8,
+                        *job["grids"], progress=False)
+        return dict(rows=rows, wall_s=time.perf_counter() - t0)
     veh, cyc = _vehicle_of(job["kind"], job["vehicle"]), load_cycle(*job["cycle"])
     dp_cfg = job["dp"]
     rows, trajs, dp_s = {}, {}, []
@@ -149,11 +157,10 @@ def baseline_job(job: dict) -> dict:
     return dict(rows=rows, trajectories=trajs, dp_s=dp_s)
 
 
-def _start_baselines(cfg: CompareConfig, dp_cfg: DPConfig, parallel: int):
+def _start_baselines(jobs: list, parallel: int):
     """The baseline jobs, started in ``parallel`` background processes (lowest priority, so the
     training keeps the cores and they use what it leaves idle) when ``parallel`` > 1: returns
     (pool or None, futures or the jobs to run inline)."""
-    jobs = _baseline_jobs(cfg, dp_cfg)
     if parallel <= 1:
         return None, jobs
     from concurrent.futures import ProcessPoolExecutor
@@ -188,8 +195,12 @@ def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, jobs: list, pending:
     pol_runs = _policy_runs(cfg, veh, policies)
     _say(f"DP, CD-CS, ECMS, ECMS-trip on {len(jobs)} (vehicle, cycle) cases", cfg)
     results = [baseline_job(p) if isinstance(p, dict) else p.result() for p in pending]
-    summary, no_starts, calib, trajs, dp_times = {}, {}, {}, {}, []
+    summary, no_starts, calib, trajs, dp_times, study = {}, {}, {}, {}, [], []
     for job, res in zip(jobs, results):
+        if job["kind"] == "dp-study":
+            study = res["rows"]
+            timings["dp_study_s"] = res["wall_s"]
+            continue
         label = load_cycle(*job["cycle"]).label
         if job["kind"] == "calibrated":
             calib[label] = res["rows"]
@@ -214,7 +225,7 @@ def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, jobs: list, pending:
                                **{b: t[b] for b in BASELINES}}
         (summary if job["kind"] == "main" else no_starts)[label] = rows
     timings["dp_solve_s_mean"] = float(np.mean(dp_times))
-    return summary, no_starts, calib, trajs
+    return summary, no_starts, calib, trajs, study
 
 
 def _timings(veh: Vehicle, policies: dict, cfg: CompareConfig, timings: dict):
@@ -258,20 +269,15 @@ def run_compare(cfg: CompareConfig) -> dict:
               else DPConfig())
     parallel = cfg.max_concurrent or (1 if cfg.quick else os.cpu_count() or 1)
     jobs = _baseline_jobs(cfg, dp_cfg)
-    pool, pending = _start_baselines(cfg, dp_cfg, parallel)   # DP and baselines meanwhile
+    pool, pending = _start_baselines(jobs, parallel)   # DP and the baselines meanwhile
     try:
         policies, run_dir = _policies(cfg, veh, timings, parallel)
-        summary, no_starts, calib, trajs = _runs(cfg, veh, policies, jobs, pending, timings)
+        summary, no_starts, calib, trajs, study = _runs(cfg, veh, policies, jobs, pending,
+                                                        timings)
     finally:
         if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
     _timings(veh, policies, cfg, timings)
-    _say("DP grid study", cfg)
-    grids = ((31, 61), (31,)) if cfg.quick else ((61, 121, 241), (61, 121))
-    t0 = time.perf_counter()
-    study = dp_study(veh, load_cycle("wltc", 1 if cfg.quick else 3), 0.8, grids[0], grids[1],
-                     progress=False)
-    timings["dp_study_s"] = time.perf_counter() - t0
     _say("figures", cfg)
     fig = _figures(veh, trajs, next(iter(summary)), _experiments(cfg), run_dir, out)
     timings["total_s"] = time.perf_counter() - t_start

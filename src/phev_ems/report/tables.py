@@ -191,7 +191,7 @@ def compute_table(timings: dict, n_controls: int) -> list[str]:
     lines = ["### Compute cost (this machine)", "", "| step | wall time |", "|---|---|"]
     if "training_s" in timings:
         lines.append(f"| PDQN-TD3 training, all seeds | {timings['training_s']:.0f} s |")
-    lines += [f"| DP solve (backward + forward + replay), mean per run | "
+    lines += [f"| DP solve (backward + forward + replay, incl. compilation), mean per case | "
               f"{timings['dp_solve_s_mean']:.2f} s |",
               f"| PDQN-TD3 simulation of a whole cycle, mean | "
               f"{timings['simulate_s_mean'] * 1000:.1f} ms |",
@@ -199,7 +199,9 @@ def compute_table(timings: dict, n_controls: int) -> list[str]:
               f"{timings['simulate_ecms_s_mean'] * 1000:.1f} ms |", "",
               "DP needs the whole future speed trace and a full backward pass before the car "
               "moves; the trained policy is three small matrix products per step, ECMS a search "
-              "over DP's control grid at the current SOC only.", ""]
+              "over DP's control grid at the current SOC only. DP, the baselines and the grid "
+              "study run in low-priority background processes beside the training (their times "
+              "include waiting for a core); `python benchmarks/bench.py` times DP alone.", ""]
     return lines
 
 
