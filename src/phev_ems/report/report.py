@@ -12,7 +12,10 @@ def _what_was_run(meta: dict, summary: dict) -> list[str]:
     et = meta["ecms_trip"]
     trained = (f"trained policies from the run folder {t['policy']}" if "policy" in t else
                f"{t['steps']} training steps each on {t['repeat']}x{t['cycle']} with SOC0 ~ "
-               f"U({t['soc0_low']}, {t['soc0_high']})")
+               f"U({t['soc0_low']}, {t['soc0_high']})"
+               + (f", each episode starting at a step drawn from the first "
+                  f"{t['trip_start_max']:.0%} of the cycle (trips of varying length)"
+                  if t.get("trip_start_max") else ""))
     return [
         "## What was run", "",
         f"* phev-ems {meta['version']}, Python {meta['python']} on {meta['machine']}; vehicle: "
