@@ -17,11 +17,12 @@ import phev_ems
 
 
 @pytest.fixture(scope="session", autouse=True)
-def _compile_cache(tmp_path_factory):
-    """The CLI's persistent compilation cache in a folder of this test session (not the user's
-    ~/.cache); a module may point JAX_COMPILATION_CACHE_DIR elsewhere (test_sweep.py)."""
+def _compile_cache():
+    """No persistent compilation cache for the CLI called in the test processes (never the
+    user's ~/.cache; writing every compiled program slowed the DP tests by ~50 %); test_sweep.py
+    gives its worker processes one of their own."""
     mp = pytest.MonkeyPatch()
-    mp.setenv("PHEV_EMS_JAX_CACHE", str(tmp_path_factory.mktemp("jax_cache")))
+    mp.setenv("PHEV_EMS_JAX_CACHE", "off")
     yield
     mp.undo()
 

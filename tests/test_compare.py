@@ -61,7 +61,7 @@ def test_summary_json_has_every_key(quick_run):
             assert doc["calibration"][label][soc0]["cost_cny"] > row["dp"]["cost_cny"]
     assert doc["meta"]["quick"] is True
     assert doc["meta"]["training"] == {"steps": 2360, "cycle": "nedc", "repeat": 1,
-                                       "soc0_low": 0.3, "soc0_high": 0.8}
+                                       "soc0_low": 0.3, "soc0_high": 0.8, "trip_start_max": 0.8}
     assert doc["dp_study"] and "cost_cny" in doc["dp_study"][0]
 
 
@@ -148,7 +148,8 @@ def test_soc_figure_draws_ecms_dashed(tmp_path, monkeypatch):
 
 def test_background_baseline_job_gives_the_inline_numbers(quick_run):
     """compare runs DP and the baselines in low-priority spawned processes while the agent
-    trains: the same job gives the same summaries there as in this process (and is picklable)."""
+    trains: a job run there (picklable, module level) gives the numbers the quick run computed
+    inline for the same job (its calibration rows on 1xNEDC)."""
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
@@ -156,21 +157,13 @@ def test_background_baseline_job_gives_the_inline_numbers(quick_run):
     from phev_ems.report.compare import baseline_job
     from phev_ems.runner import background_worker_init
 
-    job = dict(vehicle=None, kind="no-start", cycle=("nedc", 1), trajectories=False,
+    job = dict(vehicle=None, kind="calibrated", cycle=("nedc", 1), trajectories=False,
                dp=DPConfig(soc_points=31, torque_points=31, refine_above_pct=None))
     with ProcessPoolExecutor(1, mp_context=get_context("spawn"),
                              initializer=background_worker_init) as pool:
         there = pool.submit(baseline_job, job).result()
-    here = baseline_job(job)
-    assert set(here["rows"]) == {"0.8", "0.3"}
-    for soc0, row in here["rows"].items():
-        assert set(row) == {"dp", "cdcs", "ecms", "ecms-trip"}
-        for name, s in row.items():
-            assert s["cost_corrected_cny"] == there["rows"][soc0][name]["cost_corrected_cny"]
-        assert row["dp"]["cost_corrected_cny"] <= min(
-            s["cost_corrected_cny"] for s in row.values())
-    # the quick run's no-starts rows are this job's numbers
     doc = json.loads((quick_run / "summary.json").read_text())
-    for soc0, row in here["rows"].items():
-        assert doc["no_starts"]["nedc"][soc0]["dp"]["cost_corrected_cny"] == pytest.approx(
-            row["dp"]["cost_corrected_cny"], rel=1e-12)
+    assert set(there["rows"]) == {"0.8", "0.3"}
+    for soc0, summary in there["rows"].items():
+        for key in ("cost_cny", "cost_corrected_cny", "fuel_l", "soc_end"):
+            assert summary[key] == doc["calibration"]["nedc"][soc0][key], (soc0, key)

@@ -509,7 +509,7 @@ def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh, min_on_s):
     included; with a minimum on-time (min_on_s 20) both hold the engine on for 20 s after each
     start."""
     cyc = phev_ems.load_cycle("nedc")
-    cfg = A.configure(A.Config(), observation="trip", min_on_s=min_on_s)
+    cfg = A.configure(A.Config(), observation="trip", min_on_s=min_on_s, trip_start_max=0.0)
     # Hand-set one-layer networks: series (x_0 = 0.5) when the engine was off before the step,
     # EV when it was on (the engine input, index 6, decides), so the engine starts every other
     # step, and only if obs.engine_on reaches the policy as the environment shows it.
@@ -818,18 +818,18 @@ def _fixed_action_rollout(veh, cyc, soc0, reserve: bool, k=0, x=(0.0, 0.0)):
     return np.asarray(soc), np.asarray(lack)
 
 
-def test_reserve_rule_follows_the_trace_where_the_floor_alone_would_not(veh):
+def test_reserve_rule_and_projection_follow_the_trace_from_near_the_floor(veh):
     """An agent that always asks for the clutch engaged at its lowest torque, from SOC 0.32 on
-    2xHWFET: with the raw decode it meets the floor and then misses demand (42 s here: clutched,
-    the motor needs battery power the floor does not give and the engine's torque is not
-    enough); the reserve rule (what the environment and the trained policy apply) keeps a reserve
-    above the floor and the car follows the trace on every step. The same agent asking for EV
-    follows it either way (the step's own projection)."""
+    2xHWFET: with the raw decode it meets the floor, where the clutched engine at WOT cannot cover
+    the motor's share; the step's projection then runs series (its rescue; without it the car
+    missed demand for 42 s here) and the car follows the trace on every step. The reserve rule
+    (what the environment and the trained policy apply) follows it too and keeps a reserve above
+    the floor. The same agent asking for EV follows it either way."""
     cyc = phev_ems.load_cycle("hwfet", repeat=2)
     floor = veh.battery.soc_min
     clutched = dict(k=2, x=(0.0, -1.0))
     soc, lack = _fixed_action_rollout(veh, cyc, 0.32, False, **clutched)
-    assert np.sum(lack > 100.0) > 10 and soc.min() >= floor - 1e-6
+    assert np.sum(lack > 100.0) == 0 and soc.min() >= floor - 1e-6 and soc.min() < floor + 1e-3
     soc, lack = _fixed_action_rollout(veh, cyc, 0.32, True, **clutched)
     assert np.sum(lack > 100.0) == 0
     assert soc.min() >= floor - 1e-6 and soc.min() > floor + 0.5 * X.RESERVE_SOC

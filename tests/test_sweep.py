@@ -65,7 +65,9 @@ def _spec(tmp_path, text=TINY, name="tiny.toml"):
 def jax_cache(tmp_path_factory):
     """A persistent JAX compilation cache shared by the worker processes of this module (each
     fresh worker would otherwise compile the training chunk again); numbers are unchanged."""
-    env = dict(PHEV_EMS_JAX_CACHE=str(tmp_path_factory.mktemp("jax_cache")),
+    cache = str(tmp_path_factory.mktemp("jax_cache"))
+    env = dict(PHEV_EMS_JAX_CACHE=cache,          # process workers (runner.enable_compile_cache)
+               JAX_COMPILATION_CACHE_DIR=cache,   # Ray workers (JAX reads it at import)
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     old = {k: os.environ.get(k) for k in env}

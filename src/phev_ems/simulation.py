@@ -81,7 +81,8 @@ def _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched):
                                                                           dt_s, o_)))(state, soc, on)
         else:
             state, a_ = act(state, Observation(t, v, a, w, td, soc, prep, dt_s, on))
-        out = step(veh, soc, w, td, a_.engine_torque_nm, a_.clutch, dt_s, on)
+        out = step(veh, soc, w, td, a_.engine_torque_nm, a_.clutch, dt_s, on,
+                   lazy_correction=True)
         return (out.batt.soc_next, out.mech.engine_on, state), (soc, on, a_.engine_torque_nm,
                                                                  a_.clutch)
 
@@ -101,7 +102,7 @@ def _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched):
         soc, was_on, torque_req, clutch = (x.T for x in (soc, was_on, torque_req, clutch))
         wheel, demand = wheel[None, :], demand[None, :]
     torque_req = jnp.asarray(torque_req, jnp.float32)
-    out = step(veh, soc, wheel, demand, torque_req, clutch, dt_s, was_on)
+    out = step(veh, soc, wheel, demand, torque_req, clutch, dt_s, was_on, lazy_correction=True)
     m, b = out.mech, out.batt
     return dict(
         engine_speed_rad_per_s=m.engine_speed_rad_per_s, engine_torque_nm=m.engine_torque_nm,

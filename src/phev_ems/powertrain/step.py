@@ -295,7 +295,7 @@ def start_cost_cny(veh: Vehicle):
 
 
 def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,
-         dt_s, engine_was_on=True) -> StepOut:
+         dt_s, engine_was_on=True, lazy_correction=None) -> StepOut:
     """The full powertrain step at a given SOC. Regeneration stops at SOC >= ``soc_max``.
 
     The car follows the trace whenever it physically can: an action that leaves demand
@@ -308,6 +308,12 @@ def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
 
     ``engine_was_on``: the engine's state before the step; a start (off -> on) adds
     :func:`start_cost_cny` to the cost (True, the default, charges no start).
+
+    ``lazy_correction``: evaluate the correction only when some action of the call misses
+    demand (``lax.cond``; the numbers are the same up to XLA's fusion of the branches, ~1e-8
+    of a trip's cost). None: for a single vehicle-step (under vmap, e.g. the RL environments,
+    the conditional becomes a select), not for arrays, where it costs compile time;
+    the simulation passes True (its whole batch per step, and its final recompute).
     """
     w = jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
     d = jnp.asarray(demand_torque_nm, jnp.float32)
@@ -321,8 +327,11 @@ def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
 
     # The correction only where some action misses demand (a few % of steps): skipped in a
     # sequential simulation, where it is most of the step's work; under vmap both branches run.
-    none = jnp.zeros_like(met)
-    out, use = jax.lax.cond(jnp.all(met), lambda: (_pick(none, req, req), none), corrected)
+    if jnp.ndim(met) == 0 if lazy_correction is None else lazy_correction:
+        none = jnp.zeros_like(met)
+        out, use = jax.lax.cond(jnp.all(met), lambda: (_pick(none, req, req), none), corrected)
+    else:
+        out, use = corrected()
     out = out._replace(mech=out.mech._replace(engine_ok=req.mech.engine_ok))  # of the request
     started = out.mech.engine_on & ~jnp.asarray(engine_was_on, bool)
     cost = out.cost_cny + jnp.where(started, start_cost_cny(veh), 0.0)
