@@ -1,9 +1,10 @@
 """``phev-ems compare``: the paper's Section 5 on the built-in DM-i, end to end.
 
-Trains PDQN-TD3 (every seed) unless a trained run is given, runs DP, CD-CS, ECMS (a causal
-baseline, not in the paper) and PDQN-TD3 on 3xWLTC, 5xNEDC and 3xCLTC from SOC0 0.8 and 0.3 (no
-retraining for NEDC and CLTC), and writes summary.json, tables.md, report.md and the figures into
-the output folder.
+Trains PDQN-TD3 (every seed) unless a trained run is given, runs DP, CD-CS, ECMS and ECMS-trip
+(causal baselines, not in the paper) and PDQN-TD3 on 3xWLTC, 5xNEDC and 3xCLTC from SOC0 0.8 and
+0.3 (no retraining for NEDC and CLTC), and writes summary.json, tables.md, report.md and the
+figures into the output folder. What needs no trained policy (DP, the baselines, the grid study)
+runs in low-priority background processes while the agent trains.
 """
 
 from __future__ import annotations
@@ -115,9 +116,9 @@ def _vehicle_of(kind: str, vehicle: str | None) -> Vehicle:
 
 
 def _baseline_jobs(cfg: CompareConfig, dp_cfg: DPConfig) -> list[dict]:
-    """What needs no trained policy, one job per (vehicle kind, cycle): DP (and the paper's DP
-    on the vehicle itself) and the causal baselines at every SOC0; the trajectories of the
-    first cycle for the figures."""
+    """What needs no trained policy: DP's grid study, then one job per (vehicle kind, cycle):
+    DP (and the paper's DP on the vehicle itself) and the causal baselines at every SOC0; the
+    trajectories of the first cycle for the figures."""
     specs = _experiment_specs(cfg)
     grids = ((31, 61), (31,)) if cfg.quick else ((61, 121, 241), (61, 121))
     study = dict(vehicle=cfg.vehicle, kind="dp-study", cycle=("wltc", 1 if cfg.quick else 3),
