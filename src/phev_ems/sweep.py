@@ -302,10 +302,10 @@ def _check_out(spec: Spec, out: Path, resume: bool):
 
     default = {**as_flat_dict(Config()),
                **{f"env.{k}": v for k, v in as_flat_dict(EnvConfig()).items()}}
-    kept = all(v["name"] in now and now[v["name"]] == {**{k: default[k] for k in now[v["name"]]
-                                                          if k not in v["config"]},
-                                                       **v["config"]}
-               for v in old["variants"])
+    def as_now(v):  # an old variant's config, with the options added since at their off value
+        return {**{k: default[k] for k in now[v["name"]] if k not in v["config"]}, **v["config"]}
+
+    kept = all(v["name"] in now and now[v["name"]] == as_now(v) for v in old["variants"])
     if not (same_frame and kept):
         raise InputError(f"the spec differs from the one {out} was started with ({saved}) in "
                          "more than added variants; use another --out")

@@ -250,11 +250,8 @@ def _fallback(veh: Vehicle, soc, wheel, m: Mechanics, dt_s, p_max_w=None, rescue
     need = (m.engine_torque_nm * m.clutch + excess / (w_e * tr.efficiency)
             + m.shortfall_nm / (tr.engine_to_wheel_ratio * tr.efficiency))
     motor_short = m.shortfall_nm > TORQUE_TOL_NM
-    capped = can_engage & (m.clutch > 0.5) & (need > t_max) & ~motor_short
-    if rescue:
-        t_series = jnp.where(capped, veh.engine.series_torque_by_power_nm.values[-1], t_series)
-    else:
-        capped = False
+    capped = rescue & can_engage & (m.clutch > 0.5) & (need > t_max) & ~motor_short
+    t_series = jnp.where(capped, veh.engine.series_torque_by_power_nm.values[-1], t_series)
     clutched = can_engage & (((m.clutch > 0.5) & ~capped) | motor_short)
     t = jnp.where(clutched, jnp.minimum(need, t_max), t_series)
     return t, clutched.astype(jnp.float32)

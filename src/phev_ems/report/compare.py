@@ -108,11 +108,16 @@ KINDS = ("main", "no-start", "calibrated")
 (the starts table) and the built-in calibrated to the paper (DP only, the calibration row)."""
 
 
+def _no_start(veh: Vehicle) -> Vehicle:
+    """The same vehicle with engine starts free (the starts table)."""
+    return replace(veh, engine=replace(veh.engine, start_fuel_g=0.0))
+
+
 def _vehicle_of(kind: str, vehicle: str | None) -> Vehicle:
+    if kind == "calibrated":
+        return load_vehicle(CALIBRATED_VEHICLE)
     veh = load_vehicle(vehicle)
-    if kind == "no-start":
-        return replace(veh, engine=replace(veh.engine, start_fuel_g=0.0))
-    return load_vehicle(CALIBRATED_VEHICLE) if kind == "calibrated" else veh
+    return _no_start(veh) if kind == "no-start" else veh
 
 
 def _baseline_jobs(cfg: CompareConfig, dp_cfg: DPConfig) -> list[dict]:
@@ -179,7 +184,7 @@ def _policy_runs(cfg: CompareConfig, veh: Vehicle, policies: dict) -> dict:
     on the vehicle and at start cost 0."""
     out = {}
     for kind in KINDS[:2]:
-        v = veh if kind == "main" else replace(veh, engine=replace(veh.engine, start_fuel_g=0.0))
+        v = veh if kind == "main" else _no_start(veh)
         for cyc in _experiments(cfg):
             for soc0 in SOC0S:
                 out[kind, cyc.label, soc0] = {seed: simulate(v, cyc, p, soc0)
