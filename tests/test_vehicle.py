@@ -184,3 +184,34 @@ def test_missing_vehicle_file():
     with pytest.raises(InputError, match="vehicle file not found: missing.toml"):
         load_vehicle("missing.toml")
     assert issubclass(phev_ems.InputError, ValueError)
+
+
+def test_vehicles_compare_by_content_and_share_compiled_programs(veh):
+    """A vehicle loaded again (or rebuilt with the same values) equals the first and reuses its
+    compiled simulation; any changed value (a parameter, one map entry, the name) is another
+    vehicle, compiled for itself."""
+    from dataclasses import replace
+
+    import jax.numpy as jnp
+
+    from phev_ems.simulation import _rollout_jit
+
+    again = load_vehicle()
+    assert again is not veh and again == veh and hash(again) == hash(veh)
+    rebuilt = replace(veh, engine=replace(veh.engine, start_fuel_g=float(veh.engine.start_fuel_g)))
+    assert rebuilt == veh
+    fuel = veh.engine.fuel_rate_g_per_s
+    one_entry = replace(veh, engine=replace(veh.engine, fuel_rate_g_per_s=replace(
+        fuel, values=jnp.asarray(fuel.values).at[3, 4].add(1e-3))))
+    for other in (replace(veh, engine=replace(veh.engine, start_fuel_g=0.25)), one_entry,
+                  replace(veh, name="another")):
+        assert other != veh
+    cyc = phev_ems.load_cycle("nedc")
+    a = phev_ems.simulate(veh, cyc, "cdcs", 0.6).summary
+    size = _rollout_jit._cache_size()
+    b = phev_ems.simulate(again, cyc, "cdcs", 0.6).summary
+    assert _rollout_jit._cache_size() == size           # nothing compiled for the second load
+    assert b["cost_cny"] == a["cost_cny"]
+    c = phev_ems.simulate(one_entry, cyc, "cdcs", 0.6).summary
+    assert _rollout_jit._cache_size() == size + 1
+    assert np.isfinite(c["cost_cny"])

@@ -8,9 +8,11 @@ jitted functions as an ordinary argument.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tomllib
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 
@@ -158,9 +160,11 @@ class Cost:
 class Vehicle:
     """A DM-i style PHEV: every parameter the common powertrain step needs.
 
-    Compared and hashed by identity, so that jitted functions take it as a static argument: its
-    maps and parameters become compile-time constants, which XLA:CPU folds into the step (about
-    20x faster scans than passing them as traced arguments).
+    Jitted functions take it as a static argument: its maps and parameters become compile-time
+    constants, which XLA:CPU folds into the step (about 20x faster scans than passing them as
+    traced arguments). It is compared and hashed by its content (every parameter, map value and
+    the name; :attr:`fingerprint`), so a vehicle loaded or rebuilt again with the same values
+    reuses what was compiled for the first one instead of compiling everything again.
     """
 
     body: Body
@@ -171,6 +175,25 @@ class Vehicle:
     battery: Battery
     cost: Cost
     name: str = field(default="vehicle", metadata=dict(static=True))
+
+    @cached_property
+    def fingerprint(self) -> str:
+        """SHA-256 of the vehicle's content: the name, the structure and every leaf's dtype,
+        shape and bytes (computed once per object)."""
+        leaves, treedef = jax.tree_util.tree_flatten(self)
+        h = hashlib.sha256(f"{self.name}|{treedef}".encode())
+        for leaf in leaves:
+            a = np.asarray(leaf)
+            h.update(f"|{a.dtype.str}{a.shape}".encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+
+    def __eq__(self, other) -> bool:
+        return self is other or (isinstance(other, Vehicle)
+                                 and self.fingerprint == other.fingerprint)
+
+    def __hash__(self) -> int:
+        return hash(self.fingerprint)
 
 
 # --------------------------------------------------------------------------- TOML loading
