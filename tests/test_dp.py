@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import generated_cycle
 from numpy.testing import assert_allclose
 
 import phev_ems
@@ -15,7 +16,6 @@ from phev_ems.dp import DPConfig, solve_dp
 from phev_ems.powertrain import step
 from phev_ems.powertrain.controls import control_grid
 from phev_ems.simulation import cycle_arrays
-from phev_ems.strategies import CDCS, EVOnly
 
 
 @pytest.fixture(scope="module")
@@ -105,65 +105,6 @@ def test_start_cost_zero_gives_the_model_without_starts(veh):
     assert again["fuel_l"] == a.summary["fuel_l"]
 
 
-def _rivals(seed: int):
-    rng = np.random.default_rng(seed)
-    rivals = ["cdcs", "ecms", "ecms-trip", "ev-only", CDCS(soc_cs=0.31),
-              EVOnly(soc_floor=0.305)]
-    for _ in range(3):
-        rivals.append(CDCS(soc_cs=float(rng.uniform(0.31, 0.5)),
-                           hysteresis=float(rng.uniform(0.01, 0.05)),
-                           switch_speed_mps=float(rng.uniform(8, 25)),
-                           optimal_torque_nm=float(rng.uniform(20, 115)),
-                           charge_gain_w=float(rng.uniform(1e5, 1e6))))
-    return rivals
-
-
-def _assert_dp_never_beaten(veh, cyc, soc0, seed=0):
-    """DP's replay is no dearer than any rival on the corrected cost (its objective) and the
-    paper's DP no dearer on the raw cost; every rival meets the demand in the same window."""
-    dp = solve_dp(veh, cyc, soc0).result.summary
-    dp_raw = solve_dp(veh, cyc, soc0, config=DPConfig(objective="raw")).result.summary
-    compared = 0
-    for r in _rivals(seed):
-        s = phev_ems.simulate(veh, cyc, r, soc0).summary
-        assert s["soc_min"] >= veh.battery.soc_min - 1e-6, (r, s)
-        if s["shortfall_s"] > 0:  # reached the floor where the engine alone cannot cover the
-            continue              # demand: it delivered less, not comparable
-        compared += 1
-        assert dp["cost_corrected_cny"] <= s["cost_corrected_cny"] + 1e-6, (r, s, dp)
-        assert dp_raw["cost_cny"] <= s["cost_cny"] + 1e-6, (r, s, dp_raw)
-    assert compared >= 5 and dp["shortfall_s"] == 0
-    assert dp["cost_cny"] <= dp_raw["cost_cny"] * 1.002   # DP ends at the floor: raw ~ paper DP
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", ["wltc", "nedc", "cltc", "udds", "hwfet"])
-@pytest.mark.parametrize("soc0", [0.8, 0.3])
-def test_dp_never_beaten_on_builtin_cycles(veh, name, soc0):
-    _assert_dp_never_beaten(veh, phev_ems.load_cycle(name), soc0)
-
-
-def _generated_cycle(seed: int, n: int = 900):
-    """A random trip of n + 1 samples within the car's reach: accelerations up to +-1.5 m/s^2,
-    stops, up to 110 km/h."""
-    rng = np.random.default_rng(seed)
-    v, out = 0.0, [0.0]
-    for k in range(n):
-        target = 0.0 if (k // 120) % 3 == 2 else rng.uniform(20, 110)
-        a = np.clip((target - v) / 3.6 * 0.2, -1.5, 1.5) + rng.normal(0, 0.15)
-        v = float(np.clip(v + a * 3.6, 0.0, 110.0))
-        out.append(v)
-    out[-1] = 0.0
-    return cycle_from_arrays(f"gen{seed}", np.arange(n + 1.0), out)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("seed", [1, 2, 3])
-def test_dp_never_beaten_on_generated_cycles(veh, seed):
-    soc0 = float(np.random.default_rng(seed).uniform(0.3, 0.9))
-    _assert_dp_never_beaten(veh, _generated_cycle(seed), soc0, seed)
-
-
 def test_replay_error_small_and_shrinking_bounds_hold(veh):
     cyc = phev_ems.load_cycle("wltc", repeat=3)
     errs = []
@@ -237,7 +178,7 @@ def test_dp_refines_its_grid_when_its_replay_disagrees(veh):
     that DP; with the check (default) DP solves again on 481 points, agrees with its replay, and
     is no dearer than ECMS-trip. On 3xWLTC the default grid already agrees (no refinement)."""
     seed = 2
-    cyc = _generated_cycle(seed)
+    cyc = generated_cycle(seed)
     soc0 = float(np.random.default_rng(seed).uniform(0.3, 0.9))
     coarse = solve_dp(veh, cyc, soc0, config=DPConfig(refine_above_pct=None))
     assert coarse.soc_grid.size == 241 and coarse.result.summary["dp_replay_error_pct"] > 10
