@@ -19,6 +19,7 @@ The settings are :class:`~phev_ems.rl.config.Config` (re-exported here), the rep
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import NamedTuple
 
 import jax
@@ -265,7 +266,12 @@ class TrainState(NamedTuple):
 
 
 def init_train_state(cfg: Config, params: E.EnvParams) -> TrainState:
-    key = jax.random.PRNGKey(cfg.seed)
+    """The agent, replay buffer and environments before the first step, from ``cfg.seed``."""
+    return _init_train_state_jit(replace(cfg, seed=0), params, jnp.int32(cfg.seed))
+
+
+def _init_train_state(cfg: Config, params: E.EnvParams, seed) -> TrainState:
+    key = jax.random.PRNGKey(seed)
     key, ka, ke = jax.random.split(key, 3)
     if cfg.n_envs > 1 or cfg.n_step > 1:
         env_state, obs = reset_staggered(params, ke, cfg.n_envs)
@@ -273,6 +279,11 @@ def init_train_state(cfg: Config, params: E.EnvParams) -> TrainState:
         env_state, obs = E.reset(params, ke)
     return TrainState(init_agent(cfg, ka), init_buffer(cfg), env_state, obs, key,
                       jnp.asarray(0, jnp.int32))
+
+
+# One compiled program for every seed (the seed a traced argument): run op by op, its ~100
+# small operations were compiled one by one, ~5 s more per process; the same numbers.
+_init_train_state_jit = jax.jit(_init_train_state, static_argnums=0)
 
 
 def reset_staggered(params: E.EnvParams, key, n_envs: int):
@@ -374,4 +385,11 @@ def train_chunk_any(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: i
     return train_chunk(cfg, params, ts, n_steps)
 
 
-train_chunk_jit = jax.jit(train_chunk_any, static_argnums=(0, 3), donate_argnums=(2,))
+_train_chunk_jit = jax.jit(train_chunk_any, static_argnums=(0, 3), donate_argnums=(2,))
+
+
+def train_chunk_jit(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
+    """:func:`train_chunk_any` compiled once for all seeds (the seed only draws the initial
+    state, :func:`init_train_state`; with it in the static config every seed compiled the chunk
+    again, ~10 s)."""
+    return _train_chunk_jit(replace(cfg, seed=0), params, ts, n_steps)
