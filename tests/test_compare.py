@@ -149,7 +149,8 @@ def test_soc_figure_draws_ecms_dashed(tmp_path, monkeypatch):
 def test_background_baseline_job_gives_the_inline_numbers(quick_run):
     """compare runs DP and the baselines in low-priority spawned processes while the agent
     trains: a job run there (picklable, module level) gives the numbers the quick run computed
-    inline for the same job (its calibration rows on 1xNEDC)."""
+    inline for the same job (its calibration rows on 1xNEDC; the quick run's job held 1xWLTC
+    too)."""
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
@@ -157,13 +158,14 @@ def test_background_baseline_job_gives_the_inline_numbers(quick_run):
     from phev_ems.report.compare import baseline_job
     from phev_ems.runner import background_worker_init
 
-    job = dict(vehicle=None, kind="calibrated", cycle=("nedc", 1), trajectories=False,
+    job = dict(vehicle=None, kind="calibrated", cycles=[("nedc", 1)], trajectories=False,
                dp=DPConfig(soc_points=31, torque_points=31, refine_above_pct=None))
     with ProcessPoolExecutor(1, mp_context=get_context("spawn"),
                              initializer=background_worker_init) as pool:
         there = pool.submit(baseline_job, job).result()
     doc = json.loads((quick_run / "summary.json").read_text())
-    assert set(there["rows"]) == {"0.8", "0.3"}
-    for soc0, summary in there["rows"].items():
+    (case,) = there["cases"]
+    assert set(case["rows"]) == {"0.8", "0.3"}
+    for soc0, summary in case["rows"].items():
         for key in ("cost_cny", "cost_corrected_cny", "fuel_l", "soc_end"):
             assert summary[key] == doc["calibration"]["nedc"][soc0][key], (soc0, key)

@@ -121,31 +121,39 @@ def _vehicle_of(kind: str, vehicle: str | None) -> Vehicle:
 
 
 def _baseline_jobs(cfg: CompareConfig, dp_cfg: DPConfig) -> list[dict]:
-    """What needs no trained policy: DP's grid study, then one job per (vehicle kind, cycle):
-    DP (and the paper's DP on the vehicle itself) and the causal baselines at every SOC0; the
-    trajectories of the first cycle for the figures."""
+    """What needs no trained policy: DP's grid study, then one job per vehicle kind, each over
+    every cycle: DP (and the paper's DP on the vehicle itself) and the causal baselines at
+    every SOC0, the trajectories of the first cycle for the figures. A job holds one vehicle,
+    so its programs are compiled in one process only (cycles of the same length share them)."""
     specs = _experiment_specs(cfg)
     grids = ((31, 61), (31,)) if cfg.quick else ((61, 121, 241), (61, 121))
     study = dict(vehicle=cfg.vehicle, kind="dp-study", cycle=("wltc", 1 if cfg.quick else 3),
                  grids=grids)
-    return [study] + [dict(vehicle=cfg.vehicle, kind=kind, cycle=spec, dp=dp_cfg,
-                           trajectories=kind == "main" and i == 0)
-                      for kind in KINDS for i, spec in enumerate(specs)]
+    return [study] + [dict(vehicle=cfg.vehicle, kind=kind, cycles=specs, dp=dp_cfg,
+                           trajectories=kind == "main") for kind in KINDS]
 
 
 def baseline_job(job: dict) -> dict:
     """One of :func:`_baseline_jobs` (module level: it runs in a worker process during the
-    training): {"rows": {soc0: {strategy: summary}}, "trajectories", "dp_s"}."""
+    training): the grid study's rows, or per cycle (``cases``, in the job's order)
+    {"rows": {soc0: {strategy: summary}}, "trajectories", "dp_s"}."""
+    t0 = time.perf_counter()
     if job["kind"] == "dp-study":  # DP's grid convergence on 3xWLTC from 0.8
-        t0 = time.perf_counter()
         rows = dp_study(load_vehicle(job["vehicle"]), load_cycle(*job["cycle"]), 0.8,
                         *job["grids"], progress=False)
         return dict(rows=rows, wall_s=time.perf_counter() - t0)
-    veh, cyc = _vehicle_of(job["kind"], job["vehicle"]), load_cycle(*job["cycle"])
-    dp_cfg = job["dp"]
+    veh = _vehicle_of(job["kind"], job["vehicle"])
+    cases = [_baseline_case(veh, job["kind"], load_cycle(*spec), job["dp"],
+                            job["trajectories"] and i == 0)
+             for i, spec in enumerate(job["cycles"])]
+    return dict(cases=cases, wall_s=time.perf_counter() - t0)
+
+
+def _baseline_case(veh: Vehicle, kind: str, cyc, dp_cfg: DPConfig, trajectories: bool) -> dict:
+    """DP and the baselines of one vehicle kind on one cycle at every SOC0."""
     rows, trajs, dp_s = {}, {}, []
     for soc0 in SOC0S:
-        if job["kind"] == "calibrated":
+        if kind == "calibrated":
             rows[str(soc0)] = solve_dp(veh, cyc, soc0, config=replace(
                 dp_cfg, objective="raw")).result.summary
             continue
@@ -154,11 +162,11 @@ def baseline_job(job: dict) -> dict:
         dp_s.append(time.perf_counter() - t0)
         base = {b: simulate(veh, cyc, b, soc0) for b in BASELINES}
         row = {"dp": dp.summary, **{b: r.summary for b, r in base.items()}}
-        if job["kind"] == "main":  # the paper's problem: eq. (26) alone, SOC_N >= the floor
+        if kind == "main":  # the paper's problem: eq. (26) alone, SOC_N >= the floor
             row["dp_paper"] = solve_dp(veh, cyc, soc0, config=replace(
                 dp_cfg, objective="raw")).result.summary
         rows[str(soc0)] = row
-        if job["trajectories"]:
+        if trajectories:
             trajs[str(soc0)] = {"dp": dp.trajectory, **{b: r.trajectory for b, r in base.items()}}
     return dict(rows=rows, trajectories=trajs, dp_s=dp_s)
 
@@ -199,7 +207,8 @@ def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, jobs: list, pending:
     no-starts rows, the calibration rows and the figures' trajectories."""
     _say(f"PDQN-TD3 x {len(policies)} on every case", cfg)
     pol_runs = _policy_runs(cfg, veh, policies)
-    _say(f"DP, CD-CS, ECMS, ECMS-trip on {len(jobs)} (vehicle, cycle) cases", cfg)
+    _say(f"DP, CD-CS, ECMS, ECMS-trip: {len(jobs)} background jobs (the grid study, each vehicle "
+         f"on every cycle)", cfg)
     results = [baseline_job(p) if isinstance(p, dict) else p.result() for p in pending]
     summary, no_starts, calib, trajs, dp_times, study = {}, {}, {}, {}, [], []
     for job, res in zip(jobs, results):
@@ -207,29 +216,30 @@ def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, jobs: list, pending:
             study = res["rows"]
             timings["dp_study_s"] = res["wall_s"]
             continue
-        label = load_cycle(*job["cycle"]).label
-        if job["kind"] == "calibrated":
-            calib[label] = res["rows"]
-            continue
-        dp_times += res["dp_s"]
-        rows = {}
-        for soc0 in SOC0S:
-            base = res["rows"][str(soc0)]
-            pol = pol_runs[job["kind"], label, soc0]
-            row = {k: base[k] for k in ("dp", *BASELINES)}
-            row["pdqn-td3"] = {str(seed): r.summary for seed, r in pol.items()}
-            if "dp_paper" in base:
-                row["dp_paper"] = base["dp_paper"]
-            for name in ("pdqn-td3", *BASELINES):
-                for x in tables.runs_of(row, name):
-                    x["comparable_with_dp"] = comparable(x, veh.battery.soc_min)
-            rows[str(soc0)] = row
-            if job["trajectories"]:
-                best = min(pol, key=lambda s: pol[s].summary["cost_corrected_cny"])
-                t = res["trajectories"][str(soc0)]
-                trajs[soc0] = {"dp": t["dp"], "pdqn-td3": pol[best].trajectory,
-                               **{b: t[b] for b in BASELINES}}
-        (summary if job["kind"] == "main" else no_starts)[label] = rows
+        for spec, case in zip(job["cycles"], res["cases"]):
+            label = load_cycle(*spec).label
+            if job["kind"] == "calibrated":
+                calib[label] = case["rows"]
+                continue
+            dp_times += case["dp_s"]
+            rows = {}
+            for soc0 in SOC0S:
+                base = case["rows"][str(soc0)]
+                pol = pol_runs[job["kind"], label, soc0]
+                row = {k: base[k] for k in ("dp", *BASELINES)}
+                row["pdqn-td3"] = {str(seed): r.summary for seed, r in pol.items()}
+                if "dp_paper" in base:
+                    row["dp_paper"] = base["dp_paper"]
+                for name in ("pdqn-td3", *BASELINES):
+                    for x in tables.runs_of(row, name):
+                        x["comparable_with_dp"] = comparable(x, veh.battery.soc_min)
+                rows[str(soc0)] = row
+                if case["trajectories"]:
+                    best = min(pol, key=lambda s: pol[s].summary["cost_corrected_cny"])
+                    t = case["trajectories"][str(soc0)]
+                    trajs[soc0] = {"dp": t["dp"], "pdqn-td3": pol[best].trajectory,
+                                   **{b: t[b] for b in BASELINES}}
+            (summary if job["kind"] == "main" else no_starts)[label] = rows
     timings["dp_solve_s_mean"] = float(np.mean(dp_times))
     return summary, no_starts, calib, trajs, study
 
