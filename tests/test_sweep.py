@@ -329,6 +329,23 @@ def test_train_in_parallel_matches_the_sweep_trials(process_run, tmp_path):
         assert all(np.array_equal(a[k], b[k]) for k in a.files if k != "header")
 
 
+def test_first_job_runs_alone_until_it_has_compiled(tmp_path, monkeypatch):
+    """run_jobs(lead=...) (train_seeds: the first seed until its first chunk's metrics) holds
+    the other jobs back until the first one's test passes, with the compilation cache on; without
+    it both jobs run at once."""
+    from phev_ems.runner import run_jobs
+
+    monkeypatch.setenv("PHEV_EMS_JAX_CACHE", str(tmp_path / "cache"))
+    a, b = tmp_path / "compiled", tmp_path / "second_saw_it"
+    jobs = [f"sleep 3; touch {a}; sleep 1", f"test -e {a} && touch {b}"]
+    assert run_jobs(os.system, jobs, backend="process", max_concurrent=2, lead=a.exists) == [0, 0]
+    assert b.exists()
+    a.unlink()
+    b.unlink()
+    status = run_jobs(os.system, jobs, backend="process", max_concurrent=2)
+    assert status[1] != 0 and not b.exists()
+
+
 def test_sweep_report_table(process_run, tmp_path):
     src, _, _ = process_run
     text = write_reproduction(src, tmp_path / "docs" / "reproduction.md")

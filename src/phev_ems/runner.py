@@ -102,11 +102,22 @@ def background_worker_init() -> None:
     enable_compile_cache()
 
 
+LEAD_POLL_S = 0.25
+"""How often :func:`run_jobs` checks whether its first job has compiled its programs [s]."""
+
+
 def run_jobs(fn: Callable, jobs: list, backend: str = "auto", address: str | None = None,
-             max_concurrent: int | None = None, on_result: Callable | None = None) -> list:
+             max_concurrent: int | None = None, on_result: Callable | None = None,
+             lead: Callable[[], bool] | None = None) -> list:
     """``[fn(job) for job in jobs]``, run in parallel on ``backend``; ``on_result(i, result)`` is
     called in this process as each job finishes. ``fn`` must be a module-level function and the
-    jobs picklable. ``max_concurrent``: jobs in flight at once (default: the CPU count)."""
+    jobs picklable. ``max_concurrent``: jobs in flight at once (default: the CPU count).
+
+    ``lead``: for jobs that compile the same programs (the seeds of one training), a test of
+    whether the first job has compiled them. With the process backend and the persistent
+    compilation cache on, the first job then runs alone until ``lead()`` is true (or it ends),
+    and the others load its programs from the cache instead of compiling them too; meanwhile
+    the idle cores are free for other work (compare's background jobs)."""
     backend = choose_backend(backend, address)
     n = max(1, min(max_concurrent or os.cpu_count() or 1, len(jobs) or 1))
     results = [None] * len(jobs)
@@ -122,7 +133,14 @@ def run_jobs(fn: Callable, jobs: list, backend: str = "auto", address: str | Non
     elif backend == "process":
         with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn"),
                                  initializer=enable_compile_cache) as pool:
-            futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
+            futures = {}
+            if lead is not None and n > 1 and compile_cache_dir() is not None:
+                first = pool.submit(fn, jobs[0])
+                futures[first] = 0
+                while not first.done() and not lead():
+                    time.sleep(LEAD_POLL_S)
+            futures.update({pool.submit(fn, job): i for i, job in enumerate(jobs)
+                            if i not in futures.values()})
             for fut in as_completed(futures):
                 done(futures[fut], fut.result())
     else:
@@ -183,4 +201,15 @@ def train_seeds(train_seed, cfg, seeds, out: Path, veh, resume: bool = False,
             print(f"  seed {seeds[i]} trained after {time.perf_counter() - t0:.0f} s "
                   f"(final policy {costs} CNY)", flush=True)
 
-    return run_jobs(_train_job, jobs, backend, None, max_concurrent, report)
+    first = Path(jobs[0]["out"]) / "metrics.csv" if jobs else None
+
+    def compiled() -> bool:
+        """The first seed has written the metrics of its first chunk (after compiling the
+        training chunk and the evaluation, so they are in the compilation cache)."""
+        try:
+            return first.stat().st_mtime >= t_wall
+        except OSError:
+            return False
+
+    t_wall = time.time()
+    return run_jobs(_train_job, jobs, backend, None, max_concurrent, report, lead=compiled)

@@ -121,16 +121,21 @@ def _vehicle_of(kind: str, vehicle: str | None) -> Vehicle:
 
 
 def _baseline_jobs(cfg: CompareConfig, dp_cfg: DPConfig) -> list[dict]:
-    """What needs no trained policy: DP's grid study, then one job per vehicle kind, each over
-    every cycle: DP (and the paper's DP on the vehicle itself) and the causal baselines at
-    every SOC0, the trajectories of the first cycle for the figures. A job holds one vehicle,
-    so its programs are compiled in one process only (cycles of the same length share them)."""
+    """What needs no trained policy: DP's grid study, then one job per vehicle kind and cycle
+    length, over the cycles of that length: DP (and the paper's DP on the vehicle itself) and
+    the causal baselines at every SOC0, the trajectories of the first cycle for the figures.
+    The cycles of a job share its compiled programs (their shapes are the same); jobs stay small
+    enough for the two background processes to finish together."""
     specs = _experiment_specs(cfg)
     grids = ((31, 61), (31,)) if cfg.quick else ((61, 121, 241), (61, 121))
     study = dict(vehicle=cfg.vehicle, kind="dp-study", cycle=("wltc", 1 if cfg.quick else 3),
                  grids=grids)
-    return [study] + [dict(vehicle=cfg.vehicle, kind=kind, cycles=specs, dp=dp_cfg,
-                           trajectories=kind == "main") for kind in KINDS]
+    by_length: dict[int, list] = {}
+    for spec in specs:
+        by_length.setdefault(load_cycle(*spec).time_s.size, []).append(spec)
+    return [study] + [dict(vehicle=cfg.vehicle, kind=kind, cycles=group, dp=dp_cfg,
+                           trajectories=kind == "main" and group[0] == specs[0])
+                      for kind in KINDS for group in by_length.values()]
 
 
 def baseline_job(job: dict) -> dict:
@@ -208,7 +213,7 @@ def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, jobs: list, pending:
     _say(f"PDQN-TD3 x {len(policies)} on every case", cfg)
     pol_runs = _policy_runs(cfg, veh, policies)
     _say(f"DP, CD-CS, ECMS, ECMS-trip: {len(jobs)} background jobs (the grid study, each vehicle "
-         f"on every cycle)", cfg)
+         f"on the cycles of each length)", cfg)
     results = [baseline_job(p) if isinstance(p, dict) else p.result() for p in pending]
     summary, no_starts, calib, trajs, dp_times, study = {}, {}, {}, {}, [], []
     for job, res in zip(jobs, results):
@@ -241,6 +246,8 @@ def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, jobs: list, pending:
                                    **{b: t[b] for b in BASELINES}}
             (summary if job["kind"] == "main" else no_starts)[label] = rows
     timings["dp_solve_s_mean"] = float(np.mean(dp_times))
+    order = [cyc.label for cyc in _experiments(cfg)]     # the experiments' order, not the jobs'
+    summary, no_starts, calib = ({k: d[k] for k in order} for d in (summary, no_starts, calib))
     return summary, no_starts, calib, trajs, study
 
 
