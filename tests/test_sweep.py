@@ -336,12 +336,14 @@ def test_first_job_runs_alone_until_it_has_compiled(tmp_path, monkeypatch):
     from phev_ems.runner import run_jobs
 
     monkeypatch.setenv("PHEV_EMS_JAX_CACHE", str(tmp_path / "cache"))
-    a, b = tmp_path / "compiled", tmp_path / "second_saw_it"
-    jobs = [f"sleep 3; touch {a}; sleep 1", f"test -e {a} && touch {b}"]
+    a, b, s = tmp_path / "compiled", tmp_path / "second_saw_it", tmp_path / "second_started"
+    # The first job "compiles" (writes a) once the second has started, or after 10 s.
+    first = f"for i in $(seq 100); do [ -e {s} ] && break; sleep 0.1; done; touch {a}"
+    jobs = [first, f"touch {s}; test -e {a} && touch {b}"]
     assert run_jobs(os.system, jobs, backend="process", max_concurrent=2, lead=a.exists) == [0, 0]
     assert b.exists()
-    a.unlink()
-    b.unlink()
+    for f in (a, b, s):
+        f.unlink()
     status = run_jobs(os.system, jobs, backend="process", max_concurrent=2)
     assert status[1] != 0 and not b.exists()
 
