@@ -31,12 +31,7 @@ TMP_PATTERNS = ("*.tmp", "*.tmp.npz", "*.tmp.png")
 
 def vehicle_fingerprint(veh) -> str:
     """A short hash of every parameter and map of a vehicle (to tell runs on other cars apart)."""
-    import jax
-
-    h = hashlib.sha256(veh.name.encode())
-    for leaf in jax.tree_util.tree_leaves(veh):
-        h.update(np.asarray(leaf).tobytes())
-    return h.hexdigest()[:16]
+    return veh.digest(layout=False)[:16]
 
 
 # --------------------------------------------------------------------------- output folders

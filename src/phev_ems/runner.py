@@ -133,14 +133,13 @@ def run_jobs(fn: Callable, jobs: list, backend: str = "auto", address: str | Non
     elif backend == "process":
         with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn"),
                                  initializer=enable_compile_cache) as pool:
-            futures = {}
+            futures, rest = {}, 0
             if lead is not None and n > 1 and compile_cache_dir() is not None:
                 first = pool.submit(fn, jobs[0])
-                futures[first] = 0
+                futures, rest = {first: 0}, 1
                 while not first.done() and not lead():
                     time.sleep(LEAD_POLL_S)
-            futures.update({pool.submit(fn, job): i for i, job in enumerate(jobs)
-                            if i not in futures.values()})
+            futures.update({pool.submit(fn, jobs[i]): i for i in range(rest, len(jobs))})
             for fut in as_completed(futures):
                 done(futures[fut], fut.result())
     else:

@@ -178,14 +178,23 @@ class Vehicle:
 
     @cached_property
     def fingerprint(self) -> str:
-        """SHA-256 of the vehicle's content: the name, the structure and every leaf's dtype,
-        shape and bytes (computed once per object)."""
+        """SHA-256 of the vehicle's content, layout included (the structure and every leaf's
+        dtype and shape): what it is compared and hashed by (computed once per object)."""
+        return self.digest(layout=True)
+
+    def digest(self, layout: bool) -> str:
+        """SHA-256 (hex) of the name and every leaf's bytes; with ``layout`` also of the
+        structure and the leaves' dtypes and shapes. Without it, the value that run records
+        keep (:func:`phev_ems.runfolder.vehicle_fingerprint`)."""
         leaves, treedef = jax.tree_util.tree_flatten(self)
-        h = hashlib.sha256(f"{self.name}|{treedef}".encode())
+        h = hashlib.sha256(self.name.encode())
+        if layout:
+            h.update(f"|{treedef}".encode())
         for leaf in leaves:
             a = np.asarray(leaf)
-            h.update(f"|{a.dtype.str}{a.shape}".encode())
-            h.update(np.ascontiguousarray(a).tobytes())
+            if layout:
+                h.update(f"|{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes())
         return h.hexdigest()
 
     def __eq__(self, other) -> bool:

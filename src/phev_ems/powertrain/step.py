@@ -324,7 +324,8 @@ def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torq
 
     # The correction only where some action misses demand (a few % of steps): skipped in a
     # sequential simulation, where it is most of the step's work; under vmap both branches run.
-    if jnp.ndim(met) == 0 if lazy_correction is None else lazy_correction:
+    lazy = jnp.ndim(met) == 0 if lazy_correction is None else lazy_correction
+    if lazy:
         none = jnp.zeros_like(met)
         out, use = jax.lax.cond(jnp.all(met), lambda: (_pick(none, req, req), none), corrected)
     else:
