@@ -878,3 +878,54 @@ def test_trips_of_varying_length_start_inside_the_cycle(veh):
     assert int(s.t) == 0 and float(s.d0) == 0.0
     with pytest.raises(phev_ems.InputError, match="trip_start_max"):
         E.make_env_params(veh, cyc, E.EnvConfig(trip_start_max=1.0))
+
+
+def test_dp_shaping_return_is_the_corrected_cost_and_dp_actions_have_no_advantage(veh):
+    """Shaping ``dp``: an episode's rewards sum to minus (its corrected cost - DP's cost-to-go at
+    its start + penalties) x scale, whatever the actions; and DP's own actions, stepped through the
+    common step, have a summed advantage of ~0 (DP's replay error), while a fixed EV-then-series
+    policy pays a clearly positive one."""
+    from phev_ems.dp import solve_dp
+
+    cyc = phev_ems.load_cycle("nedc")
+    p = E.make_env_params(veh, cyc, E.EnvConfig(shaping="dp", observation="trip"))
+    assert p.potential_cny.shape == (p.n_steps + 1, 2, p.potential_soc.shape[0])
+    soc0 = 0.55
+    rng = np.random.default_rng(4)
+    stepf = jax.jit(E.step)
+    s, _ = E.reset(p, jax.random.PRNGKey(0), soc0)
+    total, done, pen = 0.0, False, 0.0
+    while not done:
+        k, x = int(rng.integers(2)), jnp.asarray(rng.uniform(-1, 1, 2), jnp.float32)
+        s, _, r, done, info = stepf(p, s, k, x)
+        total += float(r)
+        pen += float(E.P_INFEASIBLE * info["infeasible"] + E.soc_penalty(info["soc"]))
+    credit = float(phev_ems.powertrain.end_soc_credit_cny(veh, s.soc))
+    v0 = float(E.potential(p, 0, False, soc0))
+    expect = -(float(s.ep_cost) - credit - v0 + pen) * p.reward_scale
+    assert_allclose(total, expect, rtol=2e-4)
+
+    sol = solve_dp(veh, cyc, soc0)
+
+    def body(c, u):
+        soc, on, t = c
+        out = phev_ems.powertrain.step(veh, soc, p.wheel_speed_rad_per_s[t],
+                                       p.demand_torque_nm[t], u[0], u[1], p.dt_s, on)
+        a = (out.cost_cny + E.potential(p, t + 1, out.mech.engine_on, out.batt.soc_next)
+             - E.potential(p, t, on, soc))
+        return (out.batt.soc_next, out.mech.engine_on, t + 1), a
+
+    u = jnp.stack([jnp.asarray(sol.engine_torque_nm, jnp.float32),
+                   jnp.asarray(sol.clutch, jnp.float32)], axis=1)
+    _, adv = jax.jit(lambda u: jax.lax.scan(
+        body, (jnp.float32(soc0), jnp.asarray(False), jnp.int32(0)), u))(u)
+    adv = np.asarray(adv, float)
+    assert abs(sum(adv)) < 0.01 * sol.dp_cost_cny
+    assert_allclose(sum(adv), sol.result.summary["cost_corrected_cny"] - sol.dp_cost_cny,
+                    atol=2e-3)
+    assert abs(float(s.ep_cost) - credit - v0) > 10 * abs(sum(adv))
+
+
+def test_dp_shaping_rejected_on_a_bad_name(veh):
+    with pytest.raises(phev_ems.InputError, match="unknown shaping"):
+        E.make_env_params(veh, phev_ems.load_cycle("nedc"), E.EnvConfig(shaping="dpx"))

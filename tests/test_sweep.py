@@ -182,12 +182,14 @@ def test_reproduction_spec_chain():
     assert tuple(get_value(v["paper"].config, k) for k in keys) == (
         2, "tanh", 1.0, 0.99, 0.02, 172_800, 0.3, 0.8)
     assert v["defaults"].config == Config(), "the chain must end at today's defaults"
-    assert v["defaults-fixed-soc0"].config == apply_overrides(
-        Config(), dict(soc0_low=0.8, soc0_high=0.8))
+    assert v["fixed-soc0"].config == apply_overrides(
+        v["trip-starts"].config, dict(soc0_low=0.8, soc0_high=0.8))
+    assert v["trip-starts"].config == apply_overrides(
+        Config(), dict(shaping="none", reward_scale=10.0))
     # One departure per row, each on the row above, but for the side branch measured and not
     # kept (a row nothing extends), which the next row skips.
     names = [x.name for x in spec.variants]
-    side = {"actor-grad-own"}
+    side = {"actor-grad-own", "fixed-soc0"}
     for i, cur in enumerate(spec.variants[1:], 1):
         above = [n for n in names[:i] if n not in side]
         assert cur.extends == above[-1] and len(cur.changes) <= 2, cur.name

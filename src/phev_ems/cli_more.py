@@ -11,6 +11,7 @@ from .defaults import (
     EVAL_SOC0,
     EXPERIMENTS,
     OBSERVATIONS,
+    SHAPINGS,
     TRAIN_SEEDS,
     TRAIN_STEPS,
 )
@@ -68,6 +69,8 @@ def _cmd_train(args) -> int:
     check_out_dir(out)
     seeds = seed_list(args.seeds)
     extra = {} if args.observation is None else dict(observation=args.observation)
+    if args.shaping is not None:
+        extra["shaping"] = args.shaping
     if args.steps is not None:
         extra["total_steps"] = args.steps
     cfg = configure(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
@@ -211,6 +214,10 @@ def add_commands(sub):
                    help="agent observation: trip (with trip distance, distance so far, battery "
                         "energy per remaining km, engine on before the step) or paper (speed, "
                         "demand torque, SOC); default: the Config's (trip)")
+    t.add_argument("--shaping", default=None, choices=SHAPINGS,
+                   help="training reward: dp (minus DP's advantage of the action on the "
+                        "training cycle: potential-based shaping with DP's cost-to-go) or none "
+                        "(this project's ECMS-style reward); default: the Config's (dp)")
     t.set_defaults(func=_cmd_train)
 
     d = sub.add_parser("dp-study", help="DP cost and time over SOC and torque grids")

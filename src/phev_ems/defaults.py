@@ -49,6 +49,10 @@ OBSERVATIONS = ("paper", "trip")
 """Observations of the RL environment: ``paper`` (speed, demand torque, SOC), eq. (24);
 ``trip``: the same plus what a navigation system knows of the trip and whether the engine ran
 on the previous step (:func:`phev_ems.rl.env.observe_trip`); never the future speed trace."""
+SHAPINGS = ("none", "dp")
+"""Reward shapings of the RL environment (``EnvConfig.shaping``): ``none``, or ``dp``, minus
+DP's advantage of the action on the training cycle (potential-based shaping with DP's
+cost-to-go; :func:`phev_ems.rl.env.potential`)."""
 TRAIN_STEPS = 172_800
 """Default training budget per seed [environment steps, all environments together]: 32 episodes
 of 3 x WLTC, the paper's ~1.7e5 (docs/pdqn_td3.md, "Sample efficiency"): ``Config`` and

@@ -22,12 +22,14 @@ OBS_DIM = 3
 
 def _agent_env() -> E.EnvConfig:
     """The agent's training environment: the paper's episodes started anywhere in the first 80 %
-    of the cycle (trips of 14-70 km on 3xWLTC, ``trip_start_max``), with the ECMS-style reward
-    weight 2.0, the trip observation, the trip-based weight (trip_gain 5) and the steeper weight
-    below the SOC floor (floor_gain 10); docs/pdqn_td3.md, "Sample efficiency" and "On the final
-    model"."""
+    of the cycle (trips of 14-70 km on 3xWLTC, ``trip_start_max``), the trip observation, and the
+    reward shaped with DP's cost-to-go of the training cycle (``shaping="dp"``: minus DP's
+    advantage of the action, scaled by 100); docs/pdqn_td3.md, "Sample efficiency", "On the
+    final model" and "DP-shaped reward". The ECMS-style weight settings (equivalence factor
+    2.0, trip_gain 5, floor_gain 10) are those of the reward before the shaping; the shaped
+    reward does not use them (``shaping="none"`` does)."""
     return E.EnvConfig(equivalence_factor=2.0, observation="trip", trip_gain=5.0,
-                       floor_gain=10.0, trip_start_max=0.8)
+                       floor_gain=10.0, trip_start_max=0.8, shaping="dp", reward_scale=100.0)
 
 
 @dataclass(frozen=True)
@@ -42,14 +44,12 @@ class Config:
     seed: int = 0
     """Seed of all randomness (network init, exploration, SOC0 draws, minibatches)."""
     env: E.EnvConfig = field(default_factory=_agent_env)
-    """The training environment (cycle, SOC0 randomization, reward). Its ``equivalence_factor``
-    is 2.0 here, the charge-sustaining equivalence factor of the ECMS baseline (docs/model.md);
-    1.0 is the paper's reward. Also the trip observation and trip-based reward weight
-    (``observation``, ``trip_gain``, ``floor_gain``)."""
+    """The training environment (cycle, SOC0 randomization, trip starts, observation, reward):
+    the trip observation and the DP-shaped reward (:func:`_agent_env`)."""
     gamma: float = 0.5
-    """Discount factor (Table 2: 0.99). With the reward's equivalence factor carrying the value
-    of battery energy, a short horizon suffices and gives far less noisy TD targets
-    (docs/pdqn_td3.md has the measurements)."""
+    """Discount factor (Table 2: 0.99). With the shaped reward carrying the value of battery
+    energy and of the engine's state (DP's cost-to-go), a short horizon suffices and gives far
+    less noisy TD targets; 0.3 and 0.7 were no better (docs/pdqn_td3.md has the measurements)."""
     tau: float = 0.001
     """Soft target update rate (Table 2)."""
     actor_lr: float = 1e-4

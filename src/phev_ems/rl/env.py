@@ -26,6 +26,7 @@ from ..defaults import (
     PAPER_SOC_HIGH,
     PAPER_SOC_LOW,
     POWER_TOL_W,
+    SHAPINGS,
     TORQUE_TOL_NM,
 )
 from ..errors import InputError
@@ -90,6 +91,11 @@ class EnvParams:
     """Minimum engine on-time [s] (actions.keep_running; 0: none)."""
     trip_start_max: float = 0.0
     """Episodes start at a step drawn from the first ``trip_start_max`` of the cycle (0: step 0)."""
+    potential_cny: jax.Array = None
+    """Shaping ``dp``: DP's cost-to-go of the cycle [CNY] (n_steps + 1, 2, soc points) by step,
+    engine state before the step (0 off, 1 on) and SOC (:func:`potential`); None: no shaping."""
+    potential_soc: jax.Array = None
+    """The SOC grid of ``potential_cny`` [-]."""
 
     @property
     def n_steps(self) -> int:
@@ -152,6 +158,15 @@ class EnvConfig:
     ``trip_start_max`` (a fraction in [0, 1)) of the cycle and runs to its end, and the trip
     observation and reward see the trip from there (its distance is the rest of the cycle). 0:
     every episode is the whole cycle (the paper's)."""
+    shaping: str = "none"
+    """``none``: the reward above (eqs. 25-28 with this project's weight). ``dp``: potential-based
+    reward shaping (Ng et al. 1999) with DP's cost-to-go of the training cycle as the potential:
+    the step's reward is minus (its corrected cost + V(t+1, engine, SOC') - V(t, engine, SOC)
+    + penalties), i.e. minus DP's advantage of the action, zero for DP's own action and positive
+    for every other (:func:`potential`). The return of an episode is still minus its corrected
+    cost, shifted by V at its start (which no action changes). DP sees the training cycle only;
+    the observation stays causal, and no other cycle is ever solved. The electricity weight,
+    its trip and floor terms and the EV baseline are then not used."""
 
     def validate(self) -> "EnvConfig":
         lo, hi = check_soc0(self.soc0_low), check_soc0(self.soc0_high)
@@ -171,6 +186,9 @@ class EnvConfig:
         if self.observation not in OBSERVATIONS:
             raise InputError(f"unknown observation '{self.observation}' (available: "
                              f"{', '.join(OBSERVATIONS)})")
+        if self.shaping not in SHAPINGS:
+            raise InputError(f"unknown shaping '{self.shaping}' (available: "
+                             f"{', '.join(SHAPINGS)})")
         if not 0.0 <= float(self.trip_start_max) < 1.0:
             raise InputError(f"trip_start_max must be in [0, 1), got {self.trip_start_max}")
         for name in ("trip_gain", "floor_gain", "min_on_s"):
@@ -191,12 +209,42 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
     ef = float(s.equivalence_factor)
     base = ef * step_cost_cny(vehicle, 0.0, ev.battery_power_w, ca.dt_s)
     dist = trip_distance_m(ca.speed_mps, ca.dt_s)
+    pot, pot_soc = (None, None) if s.shaping == "none" else dp_potential(vehicle, cycle)
     return EnvParams(f(ca.speed_mps), f(ca.accel_mps2), f(ca.wheel_speed_rad_per_s),
                      f(ca.demand_torque_nm), f(base), float(s.soc0_low), float(s.soc0_high),
                      float(s.reward_scale), ef, float(s.equivalence_soc_low),
                      float(s.equivalence_soc_high), float(ca.dt_s), vehicle, f(dist),
                      float(s.trip_gain), float(s.floor_gain), s.observation, float(s.min_on_s),
-                     float(s.trip_start_max))
+                     float(s.trip_start_max), pot, pot_soc)
+
+
+def dp_potential(vehicle: Vehicle, cycle: DriveCycle):
+    """DP's cost-to-go on ``cycle`` for the reward shaping ``dp``: (values [CNY] (n_steps + 1,
+    2, S) by step, engine state before the step and SOC; the SOC grid (S,) [-]), on the default
+    DP problem (the usable window, the corrected cost, 1 g per start). One backward pass gives the
+    cost-to-go from every step and SOC, so it serves every SOC0 and every trip start."""
+    from ..dp import DPConfig, solve_dp
+
+    sol = solve_dp(vehicle, cycle, float(vehicle.battery.soc_min), config=DPConfig(
+        refine_above_pct=None))
+    v = np.asarray(sol.value_cny, float)
+    bad = ~np.isfinite(v) | (v >= BIG_POTENTIAL_CNY)
+    if bad.any():
+        raise InputError(f"the DP potential of this cycle has {int(bad.sum())} infeasible "
+                         "(step, SOC) states; shaping 'dp' needs a cycle the car can drive "
+                         "from every SOC of its window")
+    return jnp.asarray(v, jnp.float32), jnp.asarray(sol.soc_grid, jnp.float32)
+
+
+BIG_POTENTIAL_CNY = 1e3
+"""A DP cost-to-go at or above this marks an infeasible state [CNY] (the DP's BIG is 1e6)."""
+
+
+def potential(p: EnvParams, t, engine_on, soc):
+    """DP's cost-to-go V(t, engine state, SOC) [CNY], linear in SOC between grid points (SOC is
+    held inside the grid's window by the battery)."""
+    row = p.potential_cny[t, jnp.asarray(engine_on, jnp.int32)]
+    return jnp.interp(soc, p.potential_soc, row)
 
 
 def trip_distance_m(speed_mps, dt_s):
@@ -341,10 +389,15 @@ def step(p: EnvParams, s: EnvState, k, x):
     unmet = (out.mech.shortfall_nm > TORQUE_TOL_NM) | (out.batt.shortfall_w > POWER_TOL_W)
     penalty = (jnp.where(infeasible, P_INFEASIBLE, 0.0) + jnp.where(unmet, P_SHORTFALL, 0.0)
                + soc_penalty(soc_next))
-    elec = step_cost_cny(veh, 0.0, out.batt.power_w, p.dt_s)
-    priced = out.cost_cny + (trip_electricity_weight(p, s.soc, t, s.d0) - 1.0) * elec
-    reward = -(priced - p.baseline_cost_cny[t] + penalty) * p.reward_scale
     t_next = t + 1
+    if p.potential_cny is None:
+        elec = step_cost_cny(veh, 0.0, out.batt.power_w, p.dt_s)
+        priced = out.cost_cny + (trip_electricity_weight(p, s.soc, t, s.d0) - 1.0) * elec
+        reward = -(priced - p.baseline_cost_cny[t] + penalty) * p.reward_scale
+    else:   # shaping "dp": minus DP's advantage of the action (and the penalties)
+        advantage = (out.cost_cny + potential(p, t_next, out.mech.engine_on, soc_next)
+                     - potential(p, t, s.engine_on, s.soc))
+        reward = -(advantage + penalty) * p.reward_scale
     done = t_next >= p.n_steps
     on_s = jnp.where(out.mech.engine_on, s.engine_on_s + p.dt_s, 0.0).astype(jnp.float32)
     ns = EnvState(t_next, soc_next, s.ep_cost + out.cost_cny, s.ep_return + reward,
@@ -409,6 +462,13 @@ class DMiEnv(gym.Env):
     p_soc = 0.1 (SOC - 0.9)/(1 - 0.9) above 0.9 and 0.1 (0.3 - SOC)/0.3 below 0.3.
     ``info["cost_cny"]`` is r_c, the true cost.
 
+    ``shaping="dp"`` (the trained agent's reward): ``-(r_c + V(t+1, s') - V(t, s) + p_omega_e
+    + p_soc) * reward_scale`` with V DP's cost-to-go of this cycle (engine state and SOC; the
+    corrected cost, engine starts included): minus DP's advantage of the action, potential-based
+    shaping whose episode return is still minus the corrected cost (shifted by V at the start).
+    The weight w, its trip and floor terms and b_t are then not used. Solving DP on the cycle
+    takes a few seconds when the environment is made.
+
     ## Starting State
     Step 0 of the cycle, SOC0 drawn uniformly from ``soc0_range`` (or fixed by ``soc0``).
 
@@ -420,7 +480,7 @@ class DMiEnv(gym.Env):
     ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=10``,
     ``equivalence_factor=1.0``, ``equivalence_soc=(0.31, 0.8)``, ``trip_gain=0.0`` and
     ``floor_gain=0.0`` (the electricity weight), ``observation="paper"`` or ``"trip"``,
-    ``min_on_s=0.0`` (minimum engine on-time [s]).
+    ``min_on_s=0.0`` (minimum engine on-time [s]), ``shaping="none"`` or ``"dp"``.
 
     ## Version History
     v0: initial version.
@@ -430,7 +490,8 @@ class DMiEnv(gym.Env):
 
     def __init__(self, cycle="wltc", repeat=3, soc0=None, soc0_range=(0.3, 0.8), vehicle=None,
                  reward_scale=10.0, equivalence_factor=1.0, equivalence_soc=(0.31, 0.8),
-                 observation="paper", trip_gain=0.0, floor_gain=0.0, min_on_s=0.0):
+                 observation="paper", trip_gain=0.0, floor_gain=0.0, min_on_s=0.0,
+                 shaping="none"):
         from ..cycles import load_cycle
         from ..vehicle import load_vehicle
 
@@ -442,7 +503,8 @@ class DMiEnv(gym.Env):
                              equivalence_factor=equivalence_factor,
                              equivalence_soc_low=equivalence_soc[0],
                              equivalence_soc_high=equivalence_soc[1], observation=observation,
-                             trip_gain=trip_gain, floor_gain=floor_gain, min_on_s=min_on_s)
+                             trip_gain=trip_gain, floor_gain=floor_gain, min_on_s=min_on_s,
+                             shaping=shaping)
         self.params = make_env_params(veh, cyc, settings)
         lo, hi = (OBS_LOW, OBS_HIGH) if observation == "paper" else (TRIP_OBS_LOW, TRIP_OBS_HIGH)
         self.observation_space = spaces.Box(low=lo, high=hi, dtype=np.float32)
