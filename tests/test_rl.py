@@ -889,7 +889,7 @@ def test_dp_shaping_return_is_the_corrected_cost_and_dp_actions_have_no_advantag
 
     cyc = phev_ems.load_cycle("nedc")
     p = E.make_env_params(veh, cyc, E.EnvConfig(shaping="dp", observation="trip"))
-    assert p.potential_cny.shape == (p.n_steps + 1, 2, p.potential_soc.shape[0])
+    assert p.potential_cny.shape == (1, p.n_steps + 1, 2, p.potential_soc.shape[0])
     soc0 = 0.55
     rng = np.random.default_rng(4)
     stepf = jax.jit(E.step)
@@ -929,3 +929,49 @@ def test_dp_shaping_return_is_the_corrected_cost_and_dp_actions_have_no_advantag
 def test_dp_shaping_rejected_on_a_bad_name(veh):
     with pytest.raises(phev_ems.InputError, match="unknown shaping"):
         E.make_env_params(veh, phev_ems.load_cycle("nedc"), E.EnvConfig(shaping="dpx"))
+
+
+def test_trips_that_end_inside_the_cycle(veh):
+    """trip_ends = 3: each reset draws one of three ends spaced evenly over the cycle (the
+    cycle's end first); the episode is done exactly there, the trip observation's distance is
+    the distance to that end, and with shaping ``dp`` the potential of that end is DP's of the
+    cycle cut there: its return is still minus the trip's corrected cost, shifted by V at the
+    start."""
+    cyc = phev_ems.load_cycle("nedc")
+    n = 1180
+    p = E.make_env_params(veh, cyc, E.EnvConfig(observation="trip", trip_ends=3,
+                                                shaping="dp", trip_start_max=0.5))
+    assert [int(e) for e in p.trip_end_steps] == [n, round(2 * n / 3), round(n / 3)]
+    assert p.potential_cny.shape[0] == 3
+    stepf = jax.jit(E.step)
+    ends = set()
+    for i in range(12):
+        s, o = E.reset(p, jax.random.PRNGKey(i), 0.5)
+        end = int(p.trip_end_steps[int(s.end)])
+        ends.add(end)
+        assert 0 <= int(s.t) <= 0.5 * end
+        assert float(o[3]) == pytest.approx((float(p.distance_m[end]) - float(s.d0)) / 1e5,
+                                            rel=1e-5)
+    assert ends == {n, round(2 * n / 3), round(n / 3)}
+    # One short trip, stepped to its end with a fixed action.
+    key = next(jax.random.PRNGKey(i) for i in range(50)
+               if int(E.reset(p, jax.random.PRNGKey(i), 0.5)[0].end) == 2)
+    s, _ = E.reset(p, key, 0.5)
+    t0, v0 = int(s.t), float(E.potential(p, s.t, False, 0.5, s.end))
+    total, done, steps = 0.0, False, 0
+    while not done:
+        s, _, r, done, info = stepf(p, s, 0, jnp.asarray([0.2, 0.0], jnp.float32))
+        total += float(r)
+        steps += 1
+        assert float(info["infeasible"]) == 0.0
+    assert t0 + steps == round(n / 3)
+    credit = float(phev_ems.powertrain.end_soc_credit_cny(veh, s.soc))
+    assert_allclose(total, -(float(s.ep_cost) - credit - v0) * p.reward_scale, rtol=2e-4)
+    cut = E.replace_cycle(cyc, round(n / 3))
+    from phev_ems.dp import solve_dp
+
+    v_cut = solve_dp(veh, cut, 0.5).value_cny
+    assert_allclose(np.asarray(p.potential_cny[2, : round(n / 3) + 1]), v_cut, rtol=1e-5,
+                    atol=1e-5)
+    with pytest.raises(phev_ems.InputError, match="trip_ends"):
+        E.make_env_params(veh, cyc, E.EnvConfig(trip_ends=0))

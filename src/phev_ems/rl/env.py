@@ -54,6 +54,8 @@ TRIP_SCALE_M = 100_000.0
 """Observation scaling of the trip distances [m] (100 km -> 1)."""
 ENERGY_PER_KM_SCALE_KWH = 0.2
 """Observation scaling of the battery energy per remaining km [kWh/km]."""
+MAX_TRIP_ENDS = 24
+"""Most trip ends of EnvConfig.trip_ends (each costs a DP solve with shaping ``dp``)."""
 MIN_REMAINING_KM = 1.0
 """Floor of the remaining distance in the energy per remaining km [km] (finite at the end)."""
 
@@ -92,10 +94,14 @@ class EnvParams:
     trip_start_max: float = 0.0
     """Episodes start at a step drawn from the first ``trip_start_max`` of the cycle (0: step 0)."""
     potential_cny: jax.Array = None
-    """Shaping ``dp``: DP's cost-to-go of the cycle [CNY] (n_steps + 1, 2, soc points) by step,
-    engine state before the step (0 off, 1 on) and SOC (:func:`potential`); None: no shaping."""
+    """Shaping ``dp``: DP's cost-to-go [CNY] (trip ends, n_steps + 1, 2, soc points) by trip end
+    (``trip_end_steps``), step, engine state before the step (0 off, 1 on) and SOC
+    (:func:`potential`); None: no shaping."""
     potential_soc: jax.Array = None
     """The SOC grid of ``potential_cny`` [-]."""
+    trip_end_steps: jax.Array = None
+    """Steps where a trip may end (EnvConfig.trip_ends), the cycle's end first (int32); None:
+    the cycle's end only."""
 
     @property
     def n_steps(self) -> int:
@@ -110,6 +116,7 @@ class EnvState(NamedTuple):
     engine_on: jax.Array = False  # the engine ran on the previous step (a start costs fuel)
     engine_on_s: jax.Array = 0.0  # time the engine has run since its last start [s]
     d0: jax.Array = 0.0           # distance of the cycle before the trip's start [m]
+    end: jax.Array = 0            # index of the trip's end in EnvParams.trip_end_steps (0: the cycle's)
 
 
 @dataclass(frozen=True)
@@ -158,6 +165,12 @@ class EnvConfig:
     ``trip_start_max`` (a fraction in [0, 1)) of the cycle and runs to its end, and the trip
     observation and reward see the trip from there (its distance is the rest of the cycle). 0:
     every episode is the whole cycle (the paper's)."""
+    trip_ends: int = 1
+    """Trips that end inside the cycle: each episode ends at one of ``trip_ends`` steps spaced
+    evenly over the cycle (step ``n k / trip_ends``, k = 1 .. trip_ends), drawn uniformly at every
+    reset; its start is then drawn from the first ``trip_start_max`` of the trip's part of the
+    cycle. 1: every trip ends at the cycle's end. With shaping ``dp`` DP is solved once per
+    end."""
     shaping: str = "none"
     """``none``: the reward above (eqs. 25-28 with this project's weight). ``dp``: potential-based
     reward shaping (Ng et al. 1999) with DP's cost-to-go of the training cycle as the potential:
@@ -189,6 +202,10 @@ class EnvConfig:
         if self.shaping not in SHAPINGS:
             raise InputError(f"unknown shaping '{self.shaping}' (available: "
                              f"{', '.join(SHAPINGS)})")
+        if (isinstance(self.trip_ends, bool) or not isinstance(self.trip_ends, int)
+                or not 1 <= self.trip_ends <= MAX_TRIP_ENDS):
+            raise InputError(f"trip_ends must be an integer in [1, {MAX_TRIP_ENDS}], got "
+                             f"{self.trip_ends!r}")
         if not 0.0 <= float(self.trip_start_max) < 1.0:
             raise InputError(f"trip_start_max must be in [0, 1), got {self.trip_start_max}")
         for name in ("trip_gain", "floor_gain", "min_on_s"):
@@ -209,42 +226,67 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
     ef = float(s.equivalence_factor)
     base = ef * step_cost_cny(vehicle, 0.0, ev.battery_power_w, ca.dt_s)
     dist = trip_distance_m(ca.speed_mps, ca.dt_s)
-    pot, pot_soc = (None, None) if s.shaping == "none" else dp_potential(vehicle, cycle)
+    n = int(ca.speed_mps.shape[0])
+    ends = [round(n * (s.trip_ends - k) / s.trip_ends) for k in range(s.trip_ends)]
+    if min(ends) < 2:
+        raise InputError(f"trip_ends = {s.trip_ends} leaves trips of fewer than 2 steps on this "
+                         f"{n}-step cycle")
+    pot, pot_soc = (None, None) if s.shaping == "none" else dp_potential(vehicle, cycle, ends)
     return EnvParams(f(ca.speed_mps), f(ca.accel_mps2), f(ca.wheel_speed_rad_per_s),
                      f(ca.demand_torque_nm), f(base), float(s.soc0_low), float(s.soc0_high),
                      float(s.reward_scale), ef, float(s.equivalence_soc_low),
                      float(s.equivalence_soc_high), float(ca.dt_s), vehicle, f(dist),
                      float(s.trip_gain), float(s.floor_gain), s.observation, float(s.min_on_s),
-                     float(s.trip_start_max), pot, pot_soc)
+                     float(s.trip_start_max), pot, pot_soc, jnp.asarray(ends, jnp.int32))
 
 
-def dp_potential(vehicle: Vehicle, cycle: DriveCycle):
-    """DP's cost-to-go on ``cycle`` for the reward shaping ``dp``: (values [CNY] (n_steps + 1,
-    2, S) by step, engine state before the step and SOC; the SOC grid (S,) [-]), on the default
-    DP problem (the usable window, the corrected cost, 1 g per start). One backward pass gives the
-    cost-to-go from every step and SOC, so it serves every SOC0 and every trip start."""
+def dp_potential(vehicle: Vehicle, cycle: DriveCycle, ends=None):
+    """DP's cost-to-go on ``cycle`` for the reward shaping ``dp``: (values [CNY] (len(ends),
+    n_steps + 1, 2, S) by trip end, step, engine state before the step and SOC; the SOC grid (S,)
+    [-]), on the default DP problem (the usable window, the corrected cost, 1 g per start) of
+    the cycle's first ``end`` steps for each end (default: the cycle's end only). One backward
+    pass gives the cost-to-go from every step and SOC, so it serves every SOC0 and every trip
+    start; rows after an end repeat its terminal row (never read)."""
     from ..dp import DPConfig, solve_dp
 
-    sol = solve_dp(vehicle, cycle, float(vehicle.battery.soc_min), config=DPConfig(
-        refine_above_pct=None))
-    v = np.asarray(sol.value_cny, float)
-    bad = ~np.isfinite(v) | (v >= BIG_POTENTIAL_CNY)
-    if bad.any():
-        raise InputError(f"the DP potential of this cycle has {int(bad.sum())} infeasible "
-                         "(step, SOC) states; shaping 'dp' needs a cycle the car can drive "
-                         "from every SOC of its window")
-    return jnp.asarray(v, jnp.float32), jnp.asarray(sol.soc_grid, jnp.float32)
+    n = cycle.time_s.shape[0] - 1
+    out = []
+    for end in ends or [n]:
+        part = cycle if end == n else replace_cycle(cycle, end)
+        sol = solve_dp(vehicle, part, float(vehicle.battery.soc_min), config=DPConfig(
+            refine_above_pct=None))
+        v = np.asarray(sol.value_cny, float)
+        bad = ~np.isfinite(v) | (v >= BIG_POTENTIAL_CNY)
+        if bad.any():
+            raise InputError(f"the DP potential of this cycle has {int(bad.sum())} infeasible "
+                             "(step, SOC) states; shaping 'dp' needs a cycle the car can drive "
+                             "from every SOC of its window")
+        out.append(np.concatenate([v, np.repeat(v[-1:], n - end, axis=0)]))
+    return jnp.asarray(np.stack(out), jnp.float32), jnp.asarray(sol.soc_grid, jnp.float32)
+
+
+def replace_cycle(cycle: DriveCycle, end: int) -> DriveCycle:
+    """The cycle's first ``end`` steps (samples 0 .. end), the same trace up to there."""
+    from dataclasses import replace
+
+    return replace(cycle, name=f"{cycle.name}[:{end}]", time_s=cycle.time_s[: end + 1],
+                   speed_mps=cycle.speed_mps[: end + 1], grade_rad=cycle.grade_rad[: end + 1])
 
 
 BIG_POTENTIAL_CNY = 1e3
 """A DP cost-to-go at or above this marks an infeasible state [CNY] (the DP's BIG is 1e6)."""
 
 
-def potential(p: EnvParams, t, engine_on, soc):
-    """DP's cost-to-go V(t, engine state, SOC) [CNY], linear in SOC between grid points (SOC is
-    held inside the grid's window by the battery)."""
-    row = p.potential_cny[t, jnp.asarray(engine_on, jnp.int32)]
-    return jnp.interp(soc, p.potential_soc, row)
+def potential(p: EnvParams, t, engine_on, soc, end=0):
+    """DP's cost-to-go V(t, engine state, SOC) [CNY] of the trip ending at
+    ``trip_end_steps[end]``, linear in SOC between grid points (SOC is held inside the grid's
+    window by the battery)."""
+    grid = p.potential_soc                       # uniform (DP's linspace)
+    ds = (grid[-1] - grid[0]) / (grid.shape[0] - 1)
+    u = jnp.clip((soc - grid[0]) / ds, 0.0, grid.shape[0] - 1.0)
+    i = jnp.minimum(jnp.floor(u).astype(jnp.int32), grid.shape[0] - 2)
+    row = p.potential_cny[end, t, jnp.asarray(engine_on, jnp.int32)]
+    return row[i] + (u - i) * (row[i + 1] - row[i])
 
 
 def trip_distance_m(speed_mps, dt_s):
@@ -272,7 +314,14 @@ def electricity_weight(p: EnvParams, soc):
     return 1.0 + (p.equivalence_factor - 1.0) * jnp.maximum(u, 0.0)
 
 
-def trip_electricity_weight(p: EnvParams, soc, t, d0=0.0):
+def end_step(p: EnvParams, end=0):
+    """The step where the trip of end index ``end`` ends (the cycle's end for 0)."""
+    if p.trip_end_steps is None:
+        return p.n_steps
+    return p.trip_end_steps[end]
+
+
+def trip_electricity_weight(p: EnvParams, soc, t, d0=0.0, end=0):
     """The reward's electricity weight: with ``trip_gain > 0`` an adaptive ECMS on the trip's
     distance, ``max(1, ef - trip_gain e)`` with ``e`` the battery energy above
     equivalence_soc_low per remaining km [kWh/km] (:func:`battery_energy_per_km`; negative
@@ -289,8 +338,8 @@ def trip_electricity_weight(p: EnvParams, soc, t, d0=0.0):
     below = p.floor_gain * jnp.maximum(p.equivalence_soc_low - soc, 0.0)
     if p.distance_m is None:
         return w_soc + below
-    e = battery_energy_per_km(p.vehicle, soc, p.distance_m[t] - d0, p.distance_m[-1] - d0,
-                              p.equivalence_soc_low)
+    e = battery_energy_per_km(p.vehicle, soc, p.distance_m[t] - d0,
+                              p.distance_m[end_step(p, end)] - d0, p.equivalence_soc_low)
     w_trip = jnp.maximum(p.equivalence_factor - p.trip_gain * e, 1.0)
     return jnp.where(p.trip_gain > 0, w_trip, w_soc) + below
 
@@ -334,11 +383,12 @@ def obs_dim(observation: str) -> int:
     return {"paper": 3, "trip": 7}[observation]
 
 
-def _obs_at(p: EnvParams, t, soc, engine_on=False, d0=0.0):
+def _obs_at(p: EnvParams, t, soc, engine_on=False, d0=0.0, end=0):
     i = jnp.minimum(t, p.n_steps - 1)
     if p.observation == "trip":
         return observe_trip(p.vehicle, p.speed_mps[i], p.demand_torque_nm[i], soc,
-                            p.distance_m[t] - d0, p.distance_m[-1] - d0, engine_on)
+                            p.distance_m[t] - d0, p.distance_m[end_step(p, end)] - d0,
+                            engine_on)
     return observe(p.speed_mps[i], p.demand_torque_nm[i], soc)
 
 
@@ -356,13 +406,17 @@ def reset(p: EnvParams, key, soc0=None):
         soc0 = jax.random.uniform(key, (), jnp.float32, p.soc0_low, p.soc0_high)
     soc0 = jnp.asarray(soc0, jnp.float32)
     # Trips of varying length (trip_start_max > 0): a start step from the cycle's first part.
-    last = jnp.floor(p.trip_start_max * p.n_steps).astype(jnp.int32)
+    # Trips that end inside the cycle (trip_ends > 1): an end drawn from the candidates.
+    n_ends = 1 if p.trip_end_steps is None else p.trip_end_steps.shape[0]
+    end = (jax.random.randint(jax.random.fold_in(key, 2), (), 0, n_ends) if n_ends > 1
+           else jnp.int32(0)).astype(jnp.int32)
+    last = jnp.floor(p.trip_start_max * end_step(p, end)).astype(jnp.int32)
     t0 = jax.random.randint(jax.random.fold_in(key, 1), (), 0, last + 1)
     t0 = jnp.where(p.trip_start_max > 0, t0, 0).astype(jnp.int32)
     d0 = p.distance_m[t0] if p.distance_m is not None else jnp.float32(0.0)
     s = EnvState(t0, soc0, jnp.float32(0.0), jnp.float32(0.0), jnp.asarray(False),
-                 jnp.float32(0.0), jnp.asarray(d0, jnp.float32))
-    return s, _obs_at(p, s.t, soc0, s.engine_on, s.d0)
+                 jnp.float32(0.0), jnp.asarray(d0, jnp.float32), end)
+    return s, _obs_at(p, s.t, soc0, s.engine_on, s.d0, s.end)
 
 
 def step(p: EnvParams, s: EnvState, k, x):
@@ -392,19 +446,19 @@ def step(p: EnvParams, s: EnvState, k, x):
     t_next = t + 1
     if p.potential_cny is None:
         elec = step_cost_cny(veh, 0.0, out.batt.power_w, p.dt_s)
-        priced = out.cost_cny + (trip_electricity_weight(p, s.soc, t, s.d0) - 1.0) * elec
+        priced = out.cost_cny + (trip_electricity_weight(p, s.soc, t, s.d0, s.end) - 1.0) * elec
         reward = -(priced - p.baseline_cost_cny[t] + penalty) * p.reward_scale
     else:   # shaping "dp": minus DP's advantage of the action (and the penalties)
-        advantage = (out.cost_cny + potential(p, t_next, out.mech.engine_on, soc_next)
-                     - potential(p, t, s.engine_on, s.soc))
+        advantage = (out.cost_cny + potential(p, t_next, out.mech.engine_on, soc_next, s.end)
+                     - potential(p, t, s.engine_on, s.soc, s.end))
         reward = -(advantage + penalty) * p.reward_scale
-    done = t_next >= p.n_steps
+    done = t_next >= end_step(p, s.end)
     on_s = jnp.where(out.mech.engine_on, s.engine_on_s + p.dt_s, 0.0).astype(jnp.float32)
     ns = EnvState(t_next, soc_next, s.ep_cost + out.cost_cny, s.ep_return + reward,
-                  out.mech.engine_on, on_s, s.d0)
+                  out.mech.engine_on, on_s, s.d0, s.end)
     info = dict(cost_cny=out.cost_cny, infeasible=infeasible, soc=soc_next,
                 engine_torque_nm=out.mech.engine_torque_nm, clutch=out.mech.clutch)
-    return ns, _obs_at(p, t_next, soc_next, ns.engine_on, ns.d0), reward, done, info
+    return ns, _obs_at(p, t_next, soc_next, ns.engine_on, ns.d0, ns.end), reward, done, info
 
 
 # --------------------------------------------------------------------------- Gymnasium wrapper
