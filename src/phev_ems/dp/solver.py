@@ -316,10 +316,20 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     return sol
 
 
-def _solve(vehicle, cycle, soc0, cfg: DPConfig, progress) -> DPSolution:
-    """DP on one grid (``cfg`` resolved)."""
-    term = cfg.validate(soc0)
-    t_start = time.perf_counter()
+def cost_to_go(vehicle: Vehicle, cycle: DriveCycle, config: DPConfig | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """DP's backward pass alone (no forward pass, no replay): (the SOC grid (S,) [-], the
+    cost-to-go [CNY] (n_steps + 1, 2, S) by step, engine state before the step (0 off, 1 on)
+    and SOC, as :attr:`DPSolution.value_cny`). It does not depend on SOC0."""
+    cycle = check_inputs(vehicle, cycle)
+    cfg = (config or DPConfig()).resolved(vehicle)
+    b = _backward_of(vehicle, cycle, cfg, cfg.validate(cfg.soc_low), False)
+    return np.asarray(b[1], float), np.asarray(b[2], float)
+
+
+def _backward_of(vehicle, cycle, cfg: DPConfig, term, progress):
+    """The backward pass of ``cycle``: (table, grid, value, bound, bounded, torque, clutch,
+    off_idx, start_cny, dt, window)."""
     ca = cycle_arrays(vehicle, cycle)
     _check_memory(ca.speed_mps.size, cfg)
     dt = ca.dt_s
@@ -332,6 +342,15 @@ def _solve(vehicle, cycle, soc0, cfg: DPConfig, progress) -> DPSolution:
     start_cny = float(start_cost_cny(vehicle))
     value, bound, bounded = _backward(vehicle, cfg, table, grid, dt, window, term, off_idx,
                                       start_cny, progress)
+    return table, grid, value, bound, bounded, torque, clutch, off_idx, start_cny, dt, window
+
+
+def _solve(vehicle, cycle, soc0, cfg: DPConfig, progress) -> DPSolution:
+    """DP on one grid (``cfg`` resolved)."""
+    term = cfg.validate(soc0)
+    t_start = time.perf_counter()
+    (table, grid, value, bound, bounded, torque, clutch, off_idx, start_cny, dt,
+     window) = _backward_of(vehicle, cycle, cfg, term, progress)
     t_back = time.perf_counter() - t_start
 
     t1 = time.perf_counter()

@@ -247,22 +247,29 @@ def dp_potential(vehicle: Vehicle, cycle: DriveCycle, ends=None):
     the cycle's first ``end`` steps for each end (default: the cycle's end only). One backward
     pass gives the cost-to-go from every step and SOC, so it serves every SOC0 and every trip
     start; rows after an end repeat its terminal row (never read)."""
-    from ..dp import DPConfig, solve_dp
+    from ..dp import DPConfig, cost_to_go
 
     n = cycle.time_s.shape[0] - 1
+    key = (vehicle, tuple(ends or [n]), np.asarray(cycle.time_s).tobytes(),
+           np.asarray(cycle.speed_mps).tobytes(), np.asarray(cycle.grade_rad).tobytes())
+    if key in _POTENTIALS:          # the seeds one process trains share it
+        return _POTENTIALS[key]
     out = []
     for end in ends or [n]:
         part = cycle if end == n else replace_cycle(cycle, end)
-        sol = solve_dp(vehicle, part, float(vehicle.battery.soc_min), config=DPConfig(
-            refine_above_pct=None))
-        v = np.asarray(sol.value_cny, float)
+        grid, v = cost_to_go(vehicle, part, DPConfig(refine_above_pct=None))
         bad = ~np.isfinite(v) | (v >= BIG_POTENTIAL_CNY)
         if bad.any():
             raise InputError(f"the DP potential of this cycle has {int(bad.sum())} infeasible "
                              "(step, SOC) states; shaping 'dp' needs a cycle the car can drive "
                              "from every SOC of its window")
         out.append(np.concatenate([v, np.repeat(v[-1:], n - end, axis=0)]))
-    return jnp.asarray(np.stack(out), jnp.float32), jnp.asarray(sol.soc_grid, jnp.float32)
+    _POTENTIALS.clear()             # keep one (tens of MB)
+    _POTENTIALS[key] = (jnp.asarray(np.stack(out), jnp.float32), jnp.asarray(grid, jnp.float32))
+    return _POTENTIALS[key]
+
+
+_POTENTIALS: dict = {}
 
 
 def replace_cycle(cycle: DriveCycle, end: int) -> DriveCycle:
