@@ -21,15 +21,17 @@ OBS_DIM = 3
 
 
 def _agent_env() -> E.EnvConfig:
-    """The agent's training environment: the paper's episodes started anywhere in the first 80 %
-    of the cycle (trips of 14-70 km on 3xWLTC, ``trip_start_max``), the trip observation, and the
+    """The agent's training environment: trips that end at one of six points of the cycle
+    (``trip_ends``) and start anywhere in the first 80 % of the part before it
+    (``trip_start_max``), the trip observation, and the
     reward shaped with DP's cost-to-go of the training cycle (``shaping="dp"``: minus DP's
     advantage of the action, scaled by 100); docs/pdqn_td3.md, "Sample efficiency", "On the
     final model" and "DP-shaped reward". The ECMS-style weight settings (equivalence factor
     2.0, trip_gain 5, floor_gain 10) are those of the reward before the shaping; the shaped
     reward does not use them (``shaping="none"`` does)."""
     return E.EnvConfig(equivalence_factor=2.0, observation="trip", trip_gain=5.0,
-                       floor_gain=10.0, trip_start_max=0.8, shaping="dp", reward_scale=100.0)
+                       floor_gain=10.0, trip_start_max=0.8, shaping="dp", reward_scale=100.0,
+                       trip_ends=6)
 
 
 @dataclass(frozen=True)
