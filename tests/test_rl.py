@@ -975,3 +975,28 @@ def test_trips_that_end_inside_the_cycle(veh):
                     atol=1e-5)
     with pytest.raises(phev_ems.InputError, match="trip_ends"):
         E.make_env_params(veh, cyc, E.EnvConfig(trip_ends=0))
+
+
+def test_dp_potential_is_shared_through_its_file(veh, tmp_path, monkeypatch):
+    """The first process writes the potential to the run's file; another (here: the same one with
+    its in-process copy dropped) reads it without solving DP; a file of other trip ends is not
+    used."""
+    import phev_ems.dp as D
+
+    cyc = E.replace_cycle(phev_ems.load_cycle("nedc"), 400)
+    f = tmp_path / "dp_potential.npz"
+    E._POTENTIALS.clear()
+    v, soc = E.dp_potential(veh, cyc, [400], f)
+    assert f.is_file()
+    E._POTENTIALS.clear()
+
+    def no_dp(*a, **k):
+        raise AssertionError("DP solved again")
+
+    monkeypatch.setattr(D, "cost_to_go", no_dp)
+    v2, soc2 = E.dp_potential(veh, cyc, [400], f)
+    assert np.array_equal(np.asarray(v2), np.asarray(v)) and np.array_equal(soc2, soc)
+    E._POTENTIALS.clear()
+    with pytest.raises(AssertionError, match="DP solved again"):
+        E.dp_potential(veh, cyc, [400, 200], f)
+    E._POTENTIALS.clear()

@@ -13,6 +13,8 @@ both discrete actions in [-1, 1]^2 (P-DQN's x_k); only ``x[k]`` is used.
 
 from __future__ import annotations
 
+import hashlib
+import os
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -215,10 +217,12 @@ class EnvConfig:
         return self
 
 
-def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | None = None
-                    ) -> EnvParams:
+def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | None = None,
+                    potential_file=None) -> EnvParams:
     """Environment on ``cycle`` (``settings.cycle`` and ``repeat`` are not used here: the caller
-    loads the cycle); each episode starts at SOC0 ~ U(soc0_low, soc0_high) unless given."""
+    loads the cycle); each episode starts at SOC0 ~ U(soc0_low, soc0_high) unless given.
+    ``potential_file``: where the DP potential of shaping ``dp`` is kept for other processes
+    (:func:`dp_potential`)."""
     s = (settings or EnvConfig()).validate()
     ca = cycle_arrays(vehicle, cycle)
     f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
@@ -231,7 +235,8 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
     if min(ends) < 2:
         raise InputError(f"trip_ends = {s.trip_ends} leaves trips of fewer than 2 steps on this "
                          f"{n}-step cycle")
-    pot, pot_soc = (None, None) if s.shaping == "none" else dp_potential(vehicle, cycle, ends)
+    pot, pot_soc = (None, None) if s.shaping == "none" else dp_potential(vehicle, cycle, ends,
+                                                                    potential_file)
     return EnvParams(f(ca.speed_mps), f(ca.accel_mps2), f(ca.wheel_speed_rad_per_s),
                      f(ca.demand_torque_nm), f(base), float(s.soc0_low), float(s.soc0_high),
                      float(s.reward_scale), ef, float(s.equivalence_soc_low),
@@ -240,13 +245,16 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
                      float(s.trip_start_max), pot, pot_soc, jnp.asarray(ends, jnp.int32))
 
 
-def dp_potential(vehicle: Vehicle, cycle: DriveCycle, ends=None):
+def dp_potential(vehicle: Vehicle, cycle: DriveCycle, ends=None, file=None):
     """DP's cost-to-go on ``cycle`` for the reward shaping ``dp``: (values [CNY] (len(ends),
     n_steps + 1, 2, S) by trip end, step, engine state before the step and SOC; the SOC grid (S,)
     [-]), on the default DP problem (the usable window, the corrected cost, 1 g per start) of
     the cycle's first ``end`` steps for each end (default: the cycle's end only). One backward
     pass gives the cost-to-go from every step and SOC, so it serves every SOC0 and every trip
-    start; rows after an end repeat its terminal row (never read)."""
+    start; rows after an end repeat its terminal row (never read). Kept in this process for the
+    next call, and in ``file`` (an .npz, written atomically) when given: the processes that
+    train the other seeds of a run read it instead of solving DP again (a file of another
+    vehicle, cycle or ends is not used)."""
     from ..dp import DPConfig, cost_to_go
 
     n = cycle.time_s.shape[0] - 1
@@ -254,6 +262,12 @@ def dp_potential(vehicle: Vehicle, cycle: DriveCycle, ends=None):
            np.asarray(cycle.speed_mps).tobytes(), np.asarray(cycle.grade_rad).tobytes())
     if key in _POTENTIALS:          # the seeds one process trains share it
         return _POTENTIALS[key]
+    digest = hashlib.sha256(repr(key[1:]).encode() + vehicle.fingerprint.encode()).hexdigest()
+    got = _read_potential(file, digest)
+    if got is not None:
+        _POTENTIALS.clear()
+        _POTENTIALS[key] = got
+        return got
     out = []
     for end in ends or [n]:
         part = cycle if end == n else replace_cycle(cycle, end)
@@ -266,7 +280,32 @@ def dp_potential(vehicle: Vehicle, cycle: DriveCycle, ends=None):
         out.append(np.concatenate([v, np.repeat(v[-1:], n - end, axis=0)]))
     _POTENTIALS.clear()             # keep one (tens of MB)
     _POTENTIALS[key] = (jnp.asarray(np.stack(out), jnp.float32), jnp.asarray(grid, jnp.float32))
+    if file is not None:
+        _write_potential(file, digest, *_POTENTIALS[key])
     return _POTENTIALS[key]
+
+
+def _read_potential(file, digest):
+    """The potential kept in ``file`` if it is there, whole, and of ``digest``; else None."""
+    try:
+        with np.load(file, allow_pickle=False) as z:
+            if str(z["digest"]) != digest:
+                return None
+            return jnp.asarray(z["value"], jnp.float32), jnp.asarray(z["soc"], jnp.float32)
+    except Exception:  # absent, being written, damaged: solve it again
+        return None
+
+
+def _write_potential(file, digest, value, soc):
+    from pathlib import Path
+
+    file = Path(file)
+    tmp = file.with_name(f".{file.name}.{os.getpid()}.tmp.npz")
+    try:
+        np.savez(tmp, digest=np.asarray(digest), value=np.asarray(value), soc=np.asarray(soc))
+        os.replace(tmp, file)
+    except OSError:   # a read-only or full folder: the other processes solve it themselves
+        tmp.unlink(missing_ok=True)
 
 
 _POTENTIALS: dict = {}

@@ -151,9 +151,14 @@ def evaluate(veh: Vehicle, policy: PolicyStrategy, cycle, soc0s=EVAL_SOC0) -> di
     return {s: simulate(veh, cycle, policy, s).summary for s in soc0s}
 
 
-def env_params_of(cfg: Config, veh: Vehicle, cycle) -> E.EnvParams:
-    """The training environment of ``cfg`` on ``cycle`` (SOC0 range and reward settings)."""
-    return E.make_env_params(veh, cycle, cfg.env)
+POTENTIAL_FILE = "dp_potential.npz"
+"""The DP potential of shaping ``dp``, shared by the seeds of a run (next to their folders)."""
+
+
+def env_params_of(cfg: Config, veh: Vehicle, cycle, potential_file=None) -> E.EnvParams:
+    """The training environment of ``cfg`` on ``cycle`` (SOC0 range and reward settings);
+    ``potential_file``: where the seeds of a run share their DP potential."""
+    return E.make_env_params(veh, cycle, cfg.env, potential_file)
 
 
 def policy_of(cfg: Config, ts: TrainState) -> PolicyStrategy:
@@ -240,7 +245,7 @@ def train_seed(cfg: Config, veh: Vehicle, out: Path, resume: bool = False, progr
 def _train_locked(cfg, veh, out: Path, resume, overwrite, progress, eval_cycle, stop_after):
     cycle = load_cycle(cfg.env.cycle, cfg.env.repeat)
     eval_cycle = eval_cycle or cycle
-    params = env_params_of(cfg, veh, cycle)
+    params = env_params_of(cfg, veh, cycle, out.parent / POTENTIAL_FILE)
     n_chunks = math.ceil(cfg.total_steps / cfg.chunk_steps)
     identity = run_identity(cfg, veh)
     ts, done_chunks, best, rows = _start(cfg, params, out, resume, overwrite, identity)
