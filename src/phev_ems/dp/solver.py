@@ -316,20 +316,33 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     return sol
 
 
-def cost_to_go(vehicle: Vehicle, cycle: DriveCycle, config: DPConfig | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """DP's backward pass alone (no forward pass, no replay): (the SOC grid (S,) [-], the
-    cost-to-go [CNY] (n_steps + 1, 2, S) by step, engine state before the step (0 off, 1 on)
-    and SOC, as :attr:`DPSolution.value_cny`). It does not depend on SOC0."""
+def cost_to_go(vehicle: Vehicle, cycle: DriveCycle, config: DPConfig | None = None,
+               ends=None) -> tuple[np.ndarray, list[np.ndarray]]:
+    """DP's backward pass alone (no forward pass, no replay): the SOC grid (S,) [-] and, for
+    each trip end in ``ends`` (steps; default: the cycle's end only), the cost-to-go [CNY]
+    (end + 1, 2, S) of the trip of the cycle's first ``end`` steps, by step, engine state before
+    the step (0 off, 1 on) and SOC, as :attr:`DPSolution.value_cny`. It does not depend on SOC0.
+    The control table is computed once for the whole cycle (one compiled program, whatever the
+    ends)."""
     cycle = check_inputs(vehicle, cycle)
     cfg = (config or DPConfig()).resolved(vehicle)
-    b = _backward_of(vehicle, cycle, cfg, cfg.validate(cfg.soc_low), False)
-    return np.asarray(b[1], float), np.asarray(b[2], float)
+    term = cfg.validate(cfg.soc_low)
+    n = cycle.time_s.shape[0] - 1
+    ends = [n] if ends is None else [int(e) for e in ends]
+    if not all(1 <= e <= n for e in ends):
+        raise InputError(f"trip ends must lie in [1, {n}] steps, got {ends}")
+    table, grid, dt, window, off_idx, start_cny = _cycle_table_of(vehicle, cycle, cfg)
+    values = []
+    for e in ends:
+        part = table if e == n else jax.tree_util.tree_map(lambda t: t[:e], table)
+        values.append(np.asarray(_backward(vehicle, cfg, part, grid, dt, window, term, off_idx,
+                                           start_cny, False)[0], float))
+    return np.asarray(grid, float), values
 
 
-def _backward_of(vehicle, cycle, cfg: DPConfig, term, progress):
-    """The backward pass of ``cycle``: (table, grid, value, bound, bounded, torque, clutch,
-    off_idx, start_cny, dt, window)."""
+def _cycle_table_of(vehicle, cycle, cfg: DPConfig):
+    """The control table of ``cycle`` and the grid: (table, grid, dt, window, off_idx,
+    start_cny)."""
     ca = cycle_arrays(vehicle, cycle)
     _check_memory(ca.speed_mps.size, cfg)
     dt = ca.dt_s
@@ -339,7 +352,14 @@ def _backward_of(vehicle, cycle, cfg: DPConfig, term, progress):
     table = _cycle_table_jit(vehicle, ca.wheel_speed_rad_per_s, ca.demand_torque_nm, torque,
                              clutch, dt)
     off_idx = tuple(int(i) for i in np.flatnonzero(torque == 0.0))
-    start_cny = float(start_cost_cny(vehicle))
+    return table, grid, dt, window, off_idx, float(start_cost_cny(vehicle))
+
+
+def _backward_of(vehicle, cycle, cfg: DPConfig, term, progress):
+    """The backward pass of ``cycle``: (table, grid, value, bound, bounded, torque, clutch,
+    off_idx, start_cny, dt, window)."""
+    table, grid, dt, window, off_idx, start_cny = _cycle_table_of(vehicle, cycle, cfg)
+    torque, clutch = control_grid(vehicle, cfg.torque_points)
     value, bound, bounded = _backward(vehicle, cfg, table, grid, dt, window, term, off_idx,
                                       start_cny, progress)
     return table, grid, value, bound, bounded, torque, clutch, off_idx, start_cny, dt, window

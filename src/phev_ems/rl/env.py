@@ -268,10 +268,9 @@ def dp_potential(vehicle: Vehicle, cycle: DriveCycle, ends=None, file=None):
         _POTENTIALS.clear()
         _POTENTIALS[key] = got
         return got
+    grid, values = cost_to_go(vehicle, cycle, DPConfig(refine_above_pct=None), ends or [n])
     out = []
-    for end in ends or [n]:
-        part = cycle if end == n else replace_cycle(cycle, end)
-        grid, v = cost_to_go(vehicle, part, DPConfig(refine_above_pct=None))
+    for end, v in zip(ends or [n], values):
         bad = ~np.isfinite(v) | (v >= BIG_POTENTIAL_CNY)
         if bad.any():
             raise InputError(f"the DP potential of this cycle has {int(bad.sum())} infeasible "
