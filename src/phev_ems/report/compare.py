@@ -346,7 +346,8 @@ def _training_meta(cfg: CompareConfig) -> dict:
     t = train_config(cfg)
     n = -(-t.total_steps // t.chunk_steps) * t.chunk_steps
     return dict(steps=n, cycle=t.env.cycle, repeat=t.env.repeat, soc0_low=t.env.soc0_low,
-                soc0_high=t.env.soc0_high, trip_start_max=t.env.trip_start_max)
+                soc0_high=t.env.soc0_high, trip_start_max=t.env.trip_start_max,
+                trip_ends=t.env.trip_ends, shaping=t.env.shaping)
 
 
 def ecms_params(name: str = "ecms") -> dict:

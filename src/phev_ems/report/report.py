@@ -13,9 +13,15 @@ def _what_was_run(meta: dict, summary: dict) -> list[str]:
     trained = (f"trained policies from the run folder {t['policy']}" if "policy" in t else
                f"{t['steps']} training steps each on {t['repeat']}x{t['cycle']} with SOC0 ~ "
                f"U({t['soc0_low']}, {t['soc0_high']})"
+               + (f", trips ending at one of {t['trip_ends']} points spaced evenly over the "
+                  "cycle" if t.get("trip_ends", 1) > 1 else "")
                + (f", each episode starting at a step drawn from the first "
-                  f"{t['trip_start_max']:.0%} of the cycle (trips of varying length)"
-                  if t.get("trip_start_max") else ""))
+                  f"{t['trip_start_max']:.0%} of the "
+                  + ("part before its end" if t.get("trip_ends", 1) > 1 else "cycle")
+                  + " (trips of varying length)" if t.get("trip_start_max") else "")
+               + ("; its reward shaped with DP's cost-to-go of the training trips (minus DP's "
+                  "advantage of the action, docs/pdqn_td3.md): the policy's inputs stay causal "
+                  "and no evaluation cycle is solved for it" if t.get("shaping") == "dp" else ""))
     return [
         "## What was run", "",
         f"* phev-ems {meta['version']}, Python {meta['python']} on {meta['machine']}; vehicle: "
