@@ -967,7 +967,7 @@ def test_trips_that_end_inside_the_cycle(veh):
     assert t0 + steps == round(n / 3)
     credit = float(phev_ems.powertrain.end_soc_credit_cny(veh, s.soc))
     assert_allclose(total, -(float(s.ep_cost) - credit - v0) * p.reward_scale, rtol=2e-4)
-    cut = E.replace_cycle(cyc, round(n / 3))
+    cut = phev_ems.cycles.cycle_head(cyc, round(n / 3))
     from phev_ems.dp import solve_dp
 
     v_cut = solve_dp(veh, cut, 0.5).value_cny
@@ -983,7 +983,7 @@ def test_dp_potential_is_shared_through_its_file(veh, tmp_path, monkeypatch):
     used."""
     import phev_ems.dp as D
 
-    cyc = E.replace_cycle(phev_ems.load_cycle("nedc"), 400)
+    cyc = phev_ems.cycles.cycle_head(phev_ems.load_cycle("nedc"), 400)
     f = tmp_path / "dp_potential.npz"
     E._POTENTIALS.clear()
     v, soc = E.dp_potential(veh, cyc, [400], f)

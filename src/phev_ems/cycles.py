@@ -168,6 +168,16 @@ def repeat_cycle(cycle: DriveCycle, repeat: int) -> DriveCycle:
                       cycle.source)
 
 
+def cycle_head(cycle: DriveCycle, n_steps: int) -> DriveCycle:
+    """The cycle's first ``n_steps`` steps (samples 0 .. n_steps), the same trace up to there."""
+    if isinstance(n_steps, bool) or not 1 <= int(n_steps) < cycle.time_s.size:
+        raise InputError(f"{cycle.name}: cannot cut {n_steps!r} steps from a cycle of "
+                         f"{cycle.time_s.size - 1} steps")
+    k = int(n_steps) + 1
+    return DriveCycle(f"{cycle.name}[:{n_steps}]", cycle.time_s[:k], cycle.speed_mps[:k],
+                      cycle.grade_rad[:k], cycle.repeat, cycle.description, cycle.source)
+
+
 def load_cycle(name_or_path: str | Path, repeat: int = 1) -> DriveCycle:
     """A built-in cycle by name (``wltc``, ``nedc``, ``cltc``, ``udds``, ``hwfet``) or a file.
 

@@ -331,7 +331,7 @@ def cost_to_go(vehicle: Vehicle, cycle: DriveCycle, config: DPConfig | None = No
     ends = [n] if ends is None else [int(e) for e in ends]
     if not all(1 <= e <= n for e in ends):
         raise InputError(f"trip ends must lie in [1, {n}] steps, got {ends}")
-    table, grid, dt, window, off_idx, start_cny = _cycle_table_of(vehicle, cycle, cfg)
+    table, grid, dt, window, off_idx, start_cny, _ = _cycle_table_of(vehicle, cycle, cfg)
     values = []
     for e in ends:
         part = table if e == n else jax.tree_util.tree_map(lambda t: t[:e], table)
@@ -342,7 +342,7 @@ def cost_to_go(vehicle: Vehicle, cycle: DriveCycle, config: DPConfig | None = No
 
 def _cycle_table_of(vehicle, cycle, cfg: DPConfig):
     """The control table of ``cycle`` and the grid: (table, grid, dt, window, off_idx,
-    start_cny)."""
+    start_cny, (torque, clutch) of the controls)."""
     ca = cycle_arrays(vehicle, cycle)
     _check_memory(ca.speed_mps.size, cfg)
     dt = ca.dt_s
@@ -352,25 +352,17 @@ def _cycle_table_of(vehicle, cycle, cfg: DPConfig):
     table = _cycle_table_jit(vehicle, ca.wheel_speed_rad_per_s, ca.demand_torque_nm, torque,
                              clutch, dt)
     off_idx = tuple(int(i) for i in np.flatnonzero(torque == 0.0))
-    return table, grid, dt, window, off_idx, float(start_cost_cny(vehicle))
-
-
-def _backward_of(vehicle, cycle, cfg: DPConfig, term, progress):
-    """The backward pass of ``cycle``: (table, grid, value, bound, bounded, torque, clutch,
-    off_idx, start_cny, dt, window)."""
-    table, grid, dt, window, off_idx, start_cny = _cycle_table_of(vehicle, cycle, cfg)
-    torque, clutch = control_grid(vehicle, cfg.torque_points)
-    value, bound, bounded = _backward(vehicle, cfg, table, grid, dt, window, term, off_idx,
-                                      start_cny, progress)
-    return table, grid, value, bound, bounded, torque, clutch, off_idx, start_cny, dt, window
+    return table, grid, dt, window, off_idx, float(start_cost_cny(vehicle)), (torque, clutch)
 
 
 def _solve(vehicle, cycle, soc0, cfg: DPConfig, progress) -> DPSolution:
     """DP on one grid (``cfg`` resolved)."""
     term = cfg.validate(soc0)
     t_start = time.perf_counter()
-    (table, grid, value, bound, bounded, torque, clutch, off_idx, start_cny, dt,
-     window) = _backward_of(vehicle, cycle, cfg, term, progress)
+    table, grid, dt, window, off_idx, start_cny, (torque, clutch) = _cycle_table_of(
+        vehicle, cycle, cfg)
+    value, bound, bounded = _backward(vehicle, cfg, table, grid, dt, window, term, off_idx,
+                                      start_cny, progress)
     t_back = time.perf_counter() - t_start
 
     t1 = time.perf_counter()

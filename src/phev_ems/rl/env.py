@@ -14,8 +14,9 @@ both discrete actions in [-1, 1]^2 (P-DQN's x_k); only ``x[k]`` is used.
 from __future__ import annotations
 
 import hashlib
-import os
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -34,6 +35,7 @@ from ..defaults import (
 from ..errors import InputError
 from ..powertrain import mechanics, step_cost_cny
 from ..powertrain import step as pt_step
+from ..runfolder import save_npz, verify_npz
 from ..simulation import check_soc0, cycle_arrays
 from ..vehicle import Vehicle
 from .actions import decode_action, decode_with_reserve, keep_running  # noqa: F401
@@ -255,71 +257,62 @@ def dp_potential(vehicle: Vehicle, cycle: DriveCycle, ends=None, file=None):
     next call, and in ``file`` (an .npz, written atomically) when given: the processes that
     train the other seeds of a run read it instead of solving DP again (a file of another
     vehicle, cycle or ends is not used)."""
-    from ..dp import DPConfig, cost_to_go
+    n = cycle.time_s.shape[0] - 1
+    ends = list(ends or [n])
+    h = hashlib.sha256(vehicle.fingerprint.encode() + repr(ends).encode())
+    for a in (cycle.time_s, cycle.speed_mps, cycle.grade_rad):
+        h.update(np.asarray(a, float).tobytes())
+    key = h.hexdigest()
+    if key not in _POTENTIALS:      # the seeds one process trains share it
+        got = _read_potential(file, key)
+        _POTENTIALS.clear()         # keep one (tens of MB)
+        _POTENTIALS[key] = got if got is not None else _solve_potential(vehicle, cycle, ends)
+        if got is None and file is not None:
+            _write_potential(file, key, *_POTENTIALS[key])
+    return _POTENTIALS[key]
+
+
+def _solve_potential(vehicle: Vehicle, cycle: DriveCycle, ends):
+    """:func:`dp_potential` solved: (values (len(ends), n_steps + 1, 2, S), SOC grid (S,))."""
+    from ..dp import BIG, DPConfig, cost_to_go
 
     n = cycle.time_s.shape[0] - 1
-    key = (vehicle, tuple(ends or [n]), np.asarray(cycle.time_s).tobytes(),
-           np.asarray(cycle.speed_mps).tobytes(), np.asarray(cycle.grade_rad).tobytes())
-    if key in _POTENTIALS:          # the seeds one process trains share it
-        return _POTENTIALS[key]
-    digest = hashlib.sha256(repr(key[1:]).encode() + vehicle.fingerprint.encode()).hexdigest()
-    got = _read_potential(file, digest)
-    if got is not None:
-        _POTENTIALS.clear()
-        _POTENTIALS[key] = got
-        return got
-    grid, values = cost_to_go(vehicle, cycle, DPConfig(refine_above_pct=None), ends or [n])
+    grid, values = cost_to_go(vehicle, cycle, DPConfig(refine_above_pct=None), ends)
     out = []
-    for end, v in zip(ends or [n], values):
-        bad = ~np.isfinite(v) | (v >= BIG_POTENTIAL_CNY)
+    for end, v in zip(ends, values):
+        bad = ~np.isfinite(v) | (v >= BIG / 2)
         if bad.any():
             raise InputError(f"the DP potential of this cycle has {int(bad.sum())} infeasible "
                              "(step, SOC) states; shaping 'dp' needs a cycle the car can drive "
                              "from every SOC of its window")
         out.append(np.concatenate([v, np.repeat(v[-1:], n - end, axis=0)]))
-    _POTENTIALS.clear()             # keep one (tens of MB)
-    _POTENTIALS[key] = (jnp.asarray(np.stack(out), jnp.float32), jnp.asarray(grid, jnp.float32))
-    if file is not None:
-        _write_potential(file, digest, *_POTENTIALS[key])
-    return _POTENTIALS[key]
+    return jnp.asarray(np.stack(out), jnp.float32), jnp.asarray(grid, jnp.float32)
 
 
-def _read_potential(file, digest):
-    """The potential kept in ``file`` if it is there, whole, and of ``digest``; else None."""
+def _read_potential(file, key):
+    """The potential kept in ``file`` if it is there, whole (its checksum) and of ``key``;
+    else None."""
+    if file is None:
+        return None
     try:
         with np.load(file, allow_pickle=False) as z:
-            if str(z["digest"]) != digest:
+            meta = json.loads(str(z["meta"]))
+            verify_npz(z, meta, file)
+            if meta.get("key") != key:
                 return None
             return jnp.asarray(z["value"], jnp.float32), jnp.asarray(z["soc"], jnp.float32)
     except Exception:  # absent, being written, damaged: solve it again
         return None
 
 
-def _write_potential(file, digest, value, soc):
-    from pathlib import Path
-
-    file = Path(file)
-    tmp = file.with_name(f".{file.name}.{os.getpid()}.tmp.npz")
+def _write_potential(file, key, value, soc):
     try:
-        np.savez(tmp, digest=np.asarray(digest), value=np.asarray(value), soc=np.asarray(soc))
-        os.replace(tmp, file)
-    except OSError:   # a read-only or full folder: the other processes solve it themselves
-        tmp.unlink(missing_ok=True)
+        save_npz(Path(file), dict(key=key), dict(value=value, soc=soc))
+    except OSError:   # a read-only or full folder, or another process writing it: fine
+        pass
 
 
 _POTENTIALS: dict = {}
-
-
-def replace_cycle(cycle: DriveCycle, end: int) -> DriveCycle:
-    """The cycle's first ``end`` steps (samples 0 .. end), the same trace up to there."""
-    from dataclasses import replace
-
-    return replace(cycle, name=f"{cycle.name}[:{end}]", time_s=cycle.time_s[: end + 1],
-                   speed_mps=cycle.speed_mps[: end + 1], grade_rad=cycle.grade_rad[: end + 1])
-
-
-BIG_POTENTIAL_CNY = 1e3
-"""A DP cost-to-go at or above this marks an infeasible state [CNY] (the DP's BIG is 1e6)."""
 
 
 def potential(p: EnvParams, t, engine_on, soc, end=0):
