@@ -7,6 +7,7 @@ scaling documented in docs/model.md, so that the limit checks do not trust the v
 from __future__ import annotations
 
 import math
+import os
 from importlib import resources
 
 import numpy as np
@@ -16,12 +17,22 @@ import phev_ems
 
 
 @pytest.fixture(scope="session", autouse=True)
-def _compile_cache():
-    """No persistent compilation cache for the CLI called in the test processes (never the
-    user's ~/.cache; writing every compiled program slowed the DP tests by ~50 %); test_sweep.py
-    gives its worker processes one of their own."""
+def _compile_cache(tmp_path_factory):
+    """One persistent compilation cache for the whole test session, never the user's ~/.cache:
+    the xdist workers and every process they spawn (the CLI, sweep and compare workers, the
+    killed-and-resumed runs) load the programs another process compiled (a training chunk,
+    DP's passes) instead of compiling them again. test_sweep.py gives its workers one of their
+    own where a test is about the cache."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent          # shared by the workers of this run
+    cache = root / "jax_cache"
+    cache.mkdir(exist_ok=True)
     mp = pytest.MonkeyPatch()
-    mp.setenv("PHEV_EMS_JAX_CACHE", "off")
+    mp.setenv("PHEV_EMS_JAX_CACHE", str(cache))
+    from phev_ems.runner import enable_compile_cache
+
+    enable_compile_cache()
     yield
     mp.undo()
 
