@@ -12,7 +12,7 @@ from numpy.testing import assert_allclose
 
 import phev_ems
 from phev_ems.cycles import cycle_from_arrays
-from phev_ems.dp import DPConfig, solve_dp
+from phev_ems.dp import DPConfig, solve_dp, solve_dp_each
 from phev_ems.powertrain import step
 from phev_ems.powertrain.controls import control_grid
 from phev_ems.simulation import cycle_arrays
@@ -130,6 +130,32 @@ def test_terminal_constraints(veh, terminal, check):
     cyc = phev_ems.load_cycle("nedc")
     sol = solve_dp(veh, cyc, 0.5, config=DPConfig(terminal=terminal))
     assert check(sol.result.summary)
+
+
+@pytest.mark.parametrize("terminal, passes", [("min", 1), ("band:0.02", 3)])
+def test_solve_dp_each_shares_the_backward_pass_and_gives_solve_dps_solutions(
+        veh, monkeypatch, terminal, passes):
+    """Several SOC0 on one cycle: one backward pass when the terminal interval does not depend
+    on SOC0 (``min``), one per SOC0 when it does (a band around SOC0); either way every
+    solution is solve_dp's, to the bit (actions, value, replayed cost)."""
+    import phev_ems.dp.solver as S
+
+    cyc = phev_ems.load_cycle("nedc")
+    cfg = DPConfig(soc_points=61, torque_points=31, terminal=terminal)
+    soc0s = (0.8, 0.5, 0.35)
+    alone = [solve_dp(veh, cyc, s, config=cfg) for s in soc0s]
+    calls = []
+    real = S._backward
+    monkeypatch.setattr(S, "_backward", lambda *a: calls.append(1) or real(*a))
+    each = solve_dp_each(veh, cyc, soc0s, config=cfg)
+    assert len(calls) == passes and len(each) == len(soc0s)
+    for a, b in zip(alone, each):
+        assert np.array_equal(a.engine_torque_nm, b.engine_torque_nm)
+        assert np.array_equal(a.clutch, b.clutch) and np.array_equal(a.value_cny, b.value_cny)
+        assert a.dp_cost_cny == b.dp_cost_cny
+        assert a.result.summary["cost_corrected_cny"] == b.result.summary["cost_corrected_cny"]
+    with pytest.raises(phev_ems.InputError, match="soc0"):
+        solve_dp_each(veh, cyc, (0.5, 1.2), config=cfg)
 
 
 def test_linear_interpolation_option_converges(veh):

@@ -501,22 +501,26 @@ def test_trip_observation_distances_exact_on_nedc(veh):
     assert paper.params.equivalence_factor == 1.0
 
 
-@pytest.mark.parametrize("min_on_s", [0.0, 20.0])
-def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh, min_on_s):
+@pytest.mark.parametrize("min_on_s, charge_band", [(0.0, 0.0), (20.0, 0.0), (0.0, 0.04)])
+def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh, min_on_s, charge_band):
     """A trip policy driven through the environment (greedy actions from the environment's
     observations) and through simulate() (observations from PolicyStrategy.act, the engine state
     from obs.engine_on) takes the same actions: the same SOC trace and cost, engine starts
     included; with a minimum on-time (min_on_s 20) both hold the engine on for 20 s after each
-    start."""
+    start; with the charging hysteresis (charge_band 0.04, from SOC0 0.32) both keep the first
+    started engine charging at its most efficient series power up to SOC 0.35."""
     cyc = phev_ems.load_cycle("nedc")
-    cfg = A.configure(A.Config(), observation="trip", min_on_s=min_on_s, trip_start_max=0.0)
+    cfg = A.configure(A.Config(), observation="trip", min_on_s=min_on_s, trip_start_max=0.0,
+                      charge_band=charge_band)
+    soc0 = 0.32 if charge_band else 0.6
     # Hand-set one-layer networks: series (x_0 = 0.5) when the engine was off before the step,
     # EV when it was on (the engine input, index 6, decides), so the engine starts every other
     # step, and only if obs.engine_on reaches the policy as the environment shows it.
     actor = [dict(w=jnp.zeros((7, 2)), b=jnp.array([0.5, 0.0]))]
     w = jnp.zeros((9, 3)).at[6].set(jnp.array([1.0, -1.0, 0.0]))
     critic = [dict(w=w, b=jnp.array([0.0, 0.5, -10.0]))]
-    pol = PolicyStrategy(actor, critic, observation="trip", min_on_s=min_on_s)
+    pol = PolicyStrategy(actor, critic, observation="trip", min_on_s=min_on_s,
+                         charge_band=charge_band)
     p = E.make_env_params(veh, cyc, cfg.env)
 
     def run(carry, _):
@@ -525,20 +529,52 @@ def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh, min_on_s):
         s, o, _, _, info = E.step(p, s, *X.to_env_action(cfg.action_modes, k, x))
         return (s, o), (info["soc"], info["cost_cny"], s.engine_on)
 
-    s0, o0 = E.reset(p, jax.random.PRNGKey(0), 0.6)
+    s0, o0 = E.reset(p, jax.random.PRNGKey(0), soc0)
     _, (soc, cost, on) = jax.jit(lambda c: jax.lax.scan(run, c, None, length=p.n_steps))((s0, o0))
-    res = phev_ems.simulate(veh, cyc, pol, 0.6)
+    res = phev_ems.simulate(veh, cyc, pol, soc0)
     assert_allclose(np.asarray(soc), np.asarray(res.trajectory["soc_next"]), atol=1e-5)
     assert float(np.sum(cost)) == pytest.approx(res.summary["cost_cny"], rel=1e-4)
     starts = int(np.sum(np.diff(np.concatenate([[0], np.asarray(on).astype(int)])) == 1))
     assert starts == res.summary["engine_starts"]
-    if min_on_s == 0:
+    if charge_band:  # the first run: started at step 0 below 0.35, it charges until 0.35
+        top = veh.battery.soc_min + X.RESERVE_SOC + charge_band
+        on_steps = np.asarray(res.trajectory["engine_torque_nm"]) > 0
+        end = int(np.argmin(on_steps))          # the first engine-off step
+        soc_next = np.asarray(res.trajectory["soc_next"])
+        assert end > 10 and soc_next[end - 2] < top <= soc_next[end - 1] + 1e-6
+        efficient = float(X.series_torque_nm(veh, X.charge_level(veh)))
+        held = np.asarray(res.trajectory["engine_torque_nm"])[1:end]
+        clutch = np.asarray(res.trajectory["clutch"])[1:end]
+        assert np.all(clutch == 0) and np.allclose(held, efficient, atol=1e-3)
+        assert np.all(np.diff(soc_next[:end]) > 0)       # charging all the way
+    elif min_on_s == 0:
         assert starts > 0.3 * p.n_steps
     else:   # runs of 20 s (a start, then held 19 more steps), one step off, the next start
         on_steps = np.asarray(res.trajectory["engine_torque_nm"]) > 0
         edges = np.flatnonzero(np.diff(np.r_[0, on_steps.astype(int), 0]))
         runs = edges[1::2] - edges[::2]
         assert np.all(runs[:-1] == 20) and abs(starts - p.n_steps / 21) <= 2
+
+
+def test_charge_level_is_the_least_fuel_per_generated_kwh(veh):
+    """charge_level: the series level of the least fuel per kWh of generator output, checked on
+    a 4x finer grid of levels and against the ends of the series range; a bad charge_band is
+    refused by the environment and in a policy file."""
+    from phev_ems.powertrain import mechanics
+
+    def g_per_kwh(level):
+        t = X.series_torque_nm(veh, jnp.asarray(level, jnp.float32))
+        z = jnp.zeros_like(t)
+        m = mechanics(veh, z, z, t, z)
+        return np.asarray(m.fuel_rate_g_per_s / m.generator_power_w * 3.6e6)
+
+    best = X.charge_level(veh)
+    fine = np.linspace(0.0, 1.0, 401)
+    assert float(g_per_kwh(best)) <= float(np.min(g_per_kwh(fine))) * 1.002
+    assert float(g_per_kwh(best)) < min(float(g_per_kwh(0.0)), float(g_per_kwh(1.0))) - 5.0
+    for bad in (-0.01, 0.5, float("nan")):
+        with pytest.raises(phev_ems.InputError, match="charge_band"):
+            E.EnvConfig(charge_band=bad).validate()
 
 
 def test_trip_electricity_weight_by_hand(veh):
@@ -683,6 +719,17 @@ def test_trip_policy_file_records_observation(veh, tmp_path):
     held = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="trip", min_on_s=30.0)
     f4 = save_policy(tmp_path / "held.npz", held)
     assert load_policy(f4).min_on_s == 30.0
+    # So does the charging hysteresis; a file with a bad one is refused.
+    band = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="trip",
+                          charge_band=0.01)
+    f5 = save_policy(tmp_path / "band.npz", band)
+    assert load_policy(f5).charge_band == 0.01 and load_policy(f4).charge_band == 0.0
+    with np.load(f5) as d:
+        arrays = {k: d[k] for k in d.files}
+    meta = dict(json.loads(str(arrays["meta"])), charge_band=-1)
+    np.savez(tmp_path / "badband.npz", **{**arrays, "meta": np.asarray(json.dumps(meta))})
+    with pytest.raises(phev_ems.InputError, match="charge_band"):
+        load_policy(tmp_path / "badband.npz")
     s4 = phev_ems.simulate(veh, cyc, load_policy(f4), 0.6).summary
     assert s4["engine_on_run_median_s"] >= 30 or s4["engine_starts"] <= 1
 

@@ -71,6 +71,8 @@ def _cmd_train(args) -> int:
     extra = {} if args.observation is None else dict(observation=args.observation)
     if args.shaping is not None:
         extra["shaping"] = args.shaping
+    if args.charge_band is not None:
+        extra["charge_band"] = args.charge_band
     if args.steps is not None:
         extra["total_steps"] = args.steps
     cfg = configure(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
@@ -218,6 +220,10 @@ def add_commands(sub):
                    help="training reward: dp (minus DP's advantage of the action on the "
                         "training cycle: potential-based shaping with DP's cost-to-go) or none "
                         "(this project's ECMS-style reward); default: the Config's (dp)")
+    t.add_argument("--charge-band", type=float, default=None, metavar="SOC",
+                   help="charging hysteresis: a running engine below the charge reserve plus "
+                        "this much SOC keeps charging at its most efficient series power (0: "
+                        "off); default: the Config's (0.005)")
     t.set_defaults(func=_cmd_train)
 
     d = sub.add_parser("dp-study", help="DP cost and time over SOC and torque grids")

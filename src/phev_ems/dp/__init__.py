@@ -3,11 +3,11 @@
 * :mod:`.problem`: :class:`DPConfig` (grids, SOC window, terminal constraint).
 * :mod:`.interp`: cost-to-go interpolation.
 * :mod:`.boundary`: the exact feasible SOC interval (boundary-line method).
-* :mod:`.solver`: backward and forward passes, :func:`solve_dp`; the backward pass alone, :func:`cost_to_go`.
+* :mod:`.solver`: backward and forward passes, :func:`solve_dp` (:func:`solve_dp_each`: several SOC0, one backward pass); the backward pass alone, :func:`cost_to_go`.
 * :mod:`.study`: grid-convergence study (``phev-ems dp-study``).
 """
 
 from .problem import BIG, DPConfig
-from .solver import DPSolution, cost_to_go, solve_dp
+from .solver import DPSolution, cost_to_go, solve_dp, solve_dp_each
 
-__all__ = ["DPConfig", "DPSolution", "cost_to_go", "solve_dp", "BIG"]
+__all__ = ["DPConfig", "DPSolution", "cost_to_go", "solve_dp", "solve_dp_each", "BIG"]

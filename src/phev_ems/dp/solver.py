@@ -298,22 +298,42 @@ def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int |
     ``soc_points`` / ``torque_points`` override those of ``config``. The replayed summary carries
     the extra keys ``dp_cost_cny`` (backward value at SOC0) and ``dp_replay_error_pct``.
     """
-    cycle = check_inputs(vehicle, cycle)
-    cfg = (config or DPConfig()).resolved(vehicle)
+    cfg = (config or DPConfig())
     if soc_points is not None or torque_points is not None:
         cfg = replace(cfg, soc_points=soc_points or cfg.soc_points,
                       torque_points=torque_points or cfg.torque_points)
-    soc0 = check_soc0(soc0)
-    sol = _solve(vehicle, cycle, soc0, cfg, progress)
-    limit = cfg.refine_above_pct
-    while (limit is not None and sol.result.summary["dp_replay_error_pct"] > limit
-           and 2 * cfg.soc_points - 1 <= MAX_REFINED_SOC_POINTS):
-        cfg = replace(cfg, soc_points=2 * cfg.soc_points - 1)
-        try:
-            sol = _solve(vehicle, cycle, soc0, cfg, progress)
-        except InputError:          # the finer grid would not fit in memory: keep this one
-            break
-    return sol
+    return solve_dp_each(vehicle, cycle, [soc0], config=cfg, progress=progress)[0]
+
+
+def solve_dp_each(vehicle: Vehicle, cycle: DriveCycle, soc0s, config: DPConfig | None = None,
+                  progress: bool = False) -> list[DPSolution]:
+    """:func:`solve_dp` from each SOC0 of ``soc0s``, in order, with one backward pass for all
+    whose terminal constraint is the same interval (with the default ``min``, ``free`` or
+    ``>=VALUE``: all of them; the backward pass does not depend on SOC0, only the forward pass
+    does). Each solution is the one :func:`solve_dp` gives, to the bit; its ``backward_s`` is
+    that of the shared pass, which the summary's ``wall_s`` counts in the first solution only."""
+    cycle = check_inputs(vehicle, cycle)
+    cfg = (config or DPConfig()).resolved(vehicle)
+    out, back = [], None
+    for soc0 in soc0s:
+        soc0 = check_soc0(soc0)
+        term = cfg.validate(soc0)
+        shared = back is not None and back.term == term
+        if not shared:
+            back = _backward_of(vehicle, cycle, cfg, term, progress)
+        sol = _solve(vehicle, cycle, soc0, cfg, back, shared)
+        limit = cfg.refine_above_pct
+        fine = cfg
+        while (limit is not None and sol.result.summary["dp_replay_error_pct"] > limit
+               and 2 * fine.soc_points - 1 <= MAX_REFINED_SOC_POINTS):
+            fine = replace(fine, soc_points=2 * fine.soc_points - 1)
+            try:
+                sol = _solve(vehicle, cycle, soc0, fine,
+                             _backward_of(vehicle, cycle, fine, term, progress))
+            except InputError:      # the finer grid would not fit in memory: keep this one
+                break
+        out.append(sol)
+    return out
 
 
 def cost_to_go(vehicle: Vehicle, cycle: DriveCycle, config: DPConfig | None = None,
@@ -355,35 +375,58 @@ def _cycle_table_of(vehicle, cycle, cfg: DPConfig):
     return table, grid, dt, window, off_idx, float(start_cost_cny(vehicle)), (torque, clutch)
 
 
-def _solve(vehicle, cycle, soc0, cfg: DPConfig, progress) -> DPSolution:
-    """DP on one grid (``cfg`` resolved)."""
-    term = cfg.validate(soc0)
-    t_start = time.perf_counter()
-    table, grid, dt, window, off_idx, start_cny, (torque, clutch) = _cycle_table_of(
-        vehicle, cycle, cfg)
+@dataclass(frozen=True)
+class _Backward:
+    """A backward pass and what its forward passes need (:func:`_backward_of`)."""
+
+    term: tuple
+    table: ControlTable
+    grid: jax.Array
+    dt: float
+    window: tuple
+    off_idx: tuple
+    start_cny: float
+    controls: tuple
+    value: jax.Array
+    bound: tuple
+    bounded: bool
+    seconds: float
+
+
+def _backward_of(vehicle, cycle, cfg: DPConfig, term, progress) -> _Backward:
+    """The control table of ``cycle`` and the backward pass to the terminal interval ``term``."""
+    t0 = time.perf_counter()
+    table, grid, dt, window, off_idx, start_cny, controls = _cycle_table_of(vehicle, cycle, cfg)
     value, bound, bounded = _backward(vehicle, cfg, table, grid, dt, window, term, off_idx,
                                       start_cny, progress)
-    t_back = time.perf_counter() - t_start
+    return _Backward(term, table, grid, dt, window, off_idx, start_cny, controls, value, bound,
+                     bounded, time.perf_counter() - t0)
 
+
+def _solve(vehicle, cycle, soc0, cfg: DPConfig, b: _Backward, shared=False) -> DPSolution:
+    """The forward pass from ``soc0`` on the backward pass ``b`` (of ``cfg``), and its replay;
+    ``shared``: ``b`` served an earlier solution, whose ``wall_s`` includes it."""
+    t_start = time.perf_counter() - (0.0 if shared else b.seconds)
+    torque, clutch = b.controls
     t1 = time.perf_counter()
-    u, _ = _forward_jit(vehicle, cfg.interpolation == "quadratic", bounded,
-                        cfg.objective == "corrected", off_idx, grid, value, bound, table, soc0, dt,
-                        window, term, start_cny)
+    u, _ = _forward_jit(vehicle, cfg.interpolation == "quadratic", b.bounded,
+                        cfg.objective == "corrected", b.off_idx, b.grid, b.value, b.bound,
+                        b.table, soc0, b.dt, b.window, b.term, b.start_cny)
     u = np.asarray(u)
     t_fwd = time.perf_counter() - t1
-    value_np = np.asarray(value, float)                    # (n + 1, 2, S): engine off, on
-    grid_np = np.asarray(grid, float)
-    bound_np = [np.asarray(x, float) for x in bound]
+    value_np = np.asarray(b.value, float)                  # (n + 1, 2, S): engine off, on
+    grid_np = np.asarray(b.grid, float)
+    bound_np = [np.asarray(x, float) for x in b.bound]
     lo, v_lo, hi, v_hi = (x[0] for x in bound_np)
     dp_cost = value_at(grid_np, value_np[0, 0], lo, v_lo[0], hi, v_hi[0], soc0)  # engine off
     if dp_cost >= BIG / 2:
         raise InputError(f"DP found no feasible solution from SOC0 {soc0:g} with terminal "
                          f"constraint '{cfg.terminal}' on this cycle")
     res = _replay(vehicle, cycle, soc0, torque[u], clutch[u], dp_cost, t_start, cfg)
-    res.extra.update(dp_backward_s=t_back, dp_forward_s=t_fwd, soc_points=cfg.soc_points,
+    res.extra.update(dp_backward_s=b.seconds, dp_forward_s=t_fwd, soc_points=cfg.soc_points,
                      torque_points=cfg.torque_points, terminal=cfg.terminal,
                      objective=cfg.objective)
-    return DPSolution(grid_np, value_np, torque[u], clutch[u], dp_cost, res, t_back, t_fwd,
+    return DPSolution(grid_np, value_np, torque[u], clutch[u], dp_cost, res, b.seconds, t_fwd,
                       bound_np[0], bound_np[2])
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from .. import __version__
 from ..cycles import load_cycle
 from ..defaults import EVAL_SOC0, EXPERIMENTS, PAPER_SOC_LOW, TRAIN_SEEDS, TRAIN_STEPS
-from ..dp import DPConfig, solve_dp
+from ..dp import DPConfig, solve_dp_each
 from ..dp.study import dp_study
 from ..simulation import simulate
 from ..strategies import get_strategy
@@ -155,21 +155,24 @@ def baseline_job(job: dict) -> dict:
 
 
 def _baseline_case(veh: Vehicle, kind: str, cyc, dp_cfg: DPConfig, trajectories: bool) -> dict:
-    """DP and the baselines of one vehicle kind on one cycle at every SOC0."""
-    rows, trajs, dp_s = {}, {}, []
-    for soc0 in SOC0S:
-        if kind == "calibrated":
-            rows[str(soc0)] = solve_dp(veh, cyc, soc0, config=replace(
-                dp_cfg, objective="raw")).result.summary
-            continue
-        t0 = time.perf_counter()
-        dp = solve_dp(veh, cyc, soc0, config=dp_cfg).result
-        dp_s.append(time.perf_counter() - t0)
+    """DP and the baselines of one vehicle kind on one cycle at every SOC0 (each DP problem's
+    backward pass once for all SOC0, :func:`~phev_ems.dp.solve_dp_each`)."""
+    raw = replace(dp_cfg, objective="raw")
+    if kind == "calibrated":
+        sols = solve_dp_each(veh, cyc, SOC0S, config=raw)
+        return dict(rows={str(s): d.result.summary for s, d in zip(SOC0S, sols)},
+                    trajectories={}, dp_s=[])
+    rows, trajs = {}, {}
+    t0 = time.perf_counter()
+    dps = solve_dp_each(veh, cyc, SOC0S, config=dp_cfg)
+    dp_s = [(time.perf_counter() - t0) / len(SOC0S)] * len(SOC0S)
+    papers = solve_dp_each(veh, cyc, SOC0S, config=raw) if kind == "main" else None
+    for i, soc0 in enumerate(SOC0S):
+        dp = dps[i].result
         base = {b: simulate(veh, cyc, b, soc0) for b in BASELINES}
         row = {"dp": dp.summary, **{b: r.summary for b, r in base.items()}}
-        if kind == "main":  # the paper's problem: eq. (26) alone, SOC_N >= the floor
-            row["dp_paper"] = solve_dp(veh, cyc, soc0, config=replace(
-                dp_cfg, objective="raw")).result.summary
+        if papers is not None:  # the paper's problem: eq. (26) alone, SOC_N >= the floor
+            row["dp_paper"] = papers[i].result.summary
         rows[str(soc0)] = row
         if trajectories:
             trajs[str(soc0)] = {"dp": dp.trajectory, **{b: r.trajectory for b, r in base.items()}}
@@ -347,7 +350,8 @@ def _training_meta(cfg: CompareConfig) -> dict:
     n = -(-t.total_steps // t.chunk_steps) * t.chunk_steps
     return dict(steps=n, cycle=t.env.cycle, repeat=t.env.repeat, soc0_low=t.env.soc0_low,
                 soc0_high=t.env.soc0_high, trip_start_max=t.env.trip_start_max,
-                trip_ends=t.env.trip_ends, shaping=t.env.shaping)
+                trip_ends=t.env.trip_ends, shaping=t.env.shaping,
+                charge_band=t.env.charge_band)
 
 
 def ecms_params(name: str = "ecms") -> dict:

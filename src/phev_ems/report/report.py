@@ -21,7 +21,10 @@ def _what_was_run(meta: dict, summary: dict) -> list[str]:
                   + " (trips of varying length)" if t.get("trip_start_max") else "")
                + ("; its reward shaped with DP's cost-to-go of the training trips (minus DP's "
                   "advantage of the action, docs/pdqn_td3.md): the policy's inputs stay causal "
-                  "and no evaluation cycle is solved for it" if t.get("shaping") == "dp" else ""))
+                  "and no evaluation cycle is solved for it" if t.get("shaping") == "dp" else "")
+               + (f"; a running engine below the charge reserve plus {t['charge_band']:g} of SOC "
+                  "keeps charging at its most efficient series power (the charging hysteresis, "
+                  "in the training and in the policy)" if t.get("charge_band") else ""))
     return [
         "## What was run", "",
         f"* phev-ems {meta['version']}, Python {meta['python']} on {meta['machine']}; vehicle: "

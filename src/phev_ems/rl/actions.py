@@ -9,9 +9,12 @@ states) or 3 (EV, series, clutch engaged), mapped onto ``(k, x)`` by :func:`to_e
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 
-from ..powertrain import engine_limits, hold_reserve
+from ..powertrain import engine_limits, hold_reserve, mechanics
 from ..vehicle import Vehicle
 
 N_DISCRETE = 2
@@ -36,13 +39,17 @@ the largest demands of the built-in cycles."""
 
 
 def decode_with_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s,
-                        keep_on=False):
-    """:func:`decode_action`, then (``keep_on`` True: the engine must keep running, see
+                        keep_on=False, charge=False):
+    """:func:`decode_action`, then (``charge`` True: the engine keeps charging, see
+    :func:`keep_charging`) an engine-off request replaced by series at its most efficient power
+    (:func:`charge_level`), then (``keep_on`` True: the engine must keep running, see
     :func:`keep_running`) an engine-off request replaced by series at its lowest power, then
     the reserve rule of :func:`~phev_ems.powertrain.hold_reserve` (RESERVE_SOC above
     ``soc_min``): the action the environment and the trained policy apply. Returns (engine
     torque [N m], clutch, projected)."""
     torque, clutch, projected = decode_action(veh, wheel_speed_rad_per_s, k, x)
+    efficient = series_torque_nm(veh, charge_level(veh))
+    torque = jnp.where(jnp.asarray(charge, bool) & (torque <= 0.0), efficient, torque)
     lowest = series_torque_nm(veh, 0.0)
     torque = jnp.where(jnp.asarray(keep_on, bool) & (torque <= 0.0), lowest, torque)
     torque, clutch = hold_reserve(veh, soc, wheel_speed_rad_per_s, demand_torque_nm, torque,
@@ -56,6 +63,30 @@ def keep_running(engine_on, engine_on_s, min_on_s):
     short-horizon agent that pays each start only when it happens stops and restarts the engine
     every few seconds (as the myopic ECMS does); ``min_on_s = 0`` never holds."""
     return jnp.asarray(engine_on, bool) & (engine_on_s < min_on_s)
+
+
+def keep_charging(veh: Vehicle, engine_on, soc, charge_band):
+    """Whether a running engine must keep charging: it ran on the previous step and SOC is
+    below ``soc_min + RESERVE_SOC + charge_band`` [-] (``charge_band`` 0: never). A hysteresis
+    above the reserve band: once the engine runs at a low SOC it charges the battery at its most
+    efficient series power up to that SOC, as DP does (a few long charging runs at ~45 kW),
+    instead of the reserve rule's load following (the generator at the motor's power, low and
+    inefficient, with a start every time SOC leaves the band)."""
+    top = veh.battery.soc_min + RESERVE_SOC + charge_band
+    return jnp.asarray(engine_on, bool) & (soc < top) & (charge_band > 0)
+
+
+@functools.lru_cache(maxsize=16)
+def charge_level(veh: Vehicle) -> float:
+    """The series level (:func:`series_torque_nm`) of the least fuel per kWh of generator output
+    at standstill (the built-in DM-i: level 0.49, 40.5 kW, 234 g/kWh), on 101 levels."""
+    with jax.ensure_compile_time_eval():
+        levels = jnp.linspace(0.0, 1.0, 101)
+        t = series_torque_nm(veh, levels)
+        zero = jnp.zeros_like(t)
+        m = mechanics(veh, zero, zero, t, zero)
+        g_per_j = m.fuel_rate_g_per_s / jnp.maximum(m.generator_power_w, 1.0)
+        return float(levels[int(jnp.argmin(g_per_j))])
 
 
 def series_torque_nm(veh: Vehicle, level):

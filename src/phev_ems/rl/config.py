@@ -16,6 +16,12 @@ BOUNDS = ("tanh", "inverting")
 """How the actor keeps its parameters in [-1, 1] (Config.bound; see pdqn_td3.actor_apply)."""
 
 
+CHARGE_BAND = 0.005
+"""The agent's charging hysteresis above its charge reserve [-] (EnvConfig.charge_band): ~65 Wh
+of the built-in battery, a minute of charging at ~40 kW series; 0.01 and 0.02 measured about the
+same (docs/pdqn_td3.md, "Charging hysteresis")."""
+
+
 OBS_DIM = 3
 """Observation length of the paper's observation (Config.obs_dim gives the configured one)."""
 
@@ -25,13 +31,15 @@ def _agent_env() -> E.EnvConfig:
     (``trip_ends``) and start anywhere in the first 80 % of the part before it
     (``trip_start_max``), the trip observation, and the
     reward shaped with DP's cost-to-go of the training cycle (``shaping="dp"``: minus DP's
-    advantage of the action, scaled by 100); docs/pdqn_td3.md, "Sample efficiency", "On the
-    final model" and "DP-shaped reward". The ECMS-style weight settings (equivalence factor
+    advantage of the action, scaled by 100), and the charging hysteresis (``charge_band``
+    0.005: a running engine below SOC 0.315 keeps charging at its most efficient series power);
+    docs/pdqn_td3.md, "Sample efficiency", "On the final model", "DP-shaped reward" and
+    "Charging hysteresis". The ECMS-style weight settings (equivalence factor
     2.0, trip_gain 5, floor_gain 10) are those of the reward before the shaping; the shaped
     reward does not use them (``shaping="none"`` does)."""
     return E.EnvConfig(equivalence_factor=2.0, observation="trip", trip_gain=5.0,
                        floor_gain=10.0, trip_start_max=0.8, shaping="dp", reward_scale=100.0,
-                       trip_ends=6)
+                       trip_ends=6, charge_band=CHARGE_BAND)
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ from ..powertrain import step as pt_step
 from ..runfolder import save_npz, verify_npz
 from ..simulation import check_soc0, cycle_arrays
 from ..vehicle import Vehicle
-from .actions import decode_action, decode_with_reserve, keep_running  # noqa: F401
+from .actions import decode_action, decode_with_reserve, keep_charging, keep_running  # noqa: F401
 
 SPEED_SCALE_MPS = 40.0
 """Observation scaling of the speed [m/s] (144 km/h -> 1)."""
@@ -106,6 +106,8 @@ class EnvParams:
     trip_end_steps: jax.Array = None
     """Steps where a trip may end (EnvConfig.trip_ends), the cycle's end first (int32); None:
     the cycle's end only."""
+    charge_band: float = 0.0
+    """The charging hysteresis above the reserve band [-] (actions.keep_charging; 0: none)."""
 
     @property
     def n_steps(self) -> int:
@@ -175,6 +177,11 @@ class EnvConfig:
     reset; its start is then drawn from the first ``trip_start_max`` of the trip's part of the
     cycle. 1: every trip ends at the cycle's end. With shaping ``dp`` DP is solved once per
     end."""
+    charge_band: float = 0.0
+    """Charging hysteresis [-]: a running engine whose SOC is below the usable floor plus the
+    charge reserve plus ``charge_band`` keeps running, an engine-off request replaced by series
+    at its most efficient power (:func:`~phev_ems.rl.actions.keep_charging`); 0: none. The
+    trained policy applies the same rule."""
     shaping: str = "none"
     """``none``: the reward above (eqs. 25-28 with this project's weight). ``dp``: potential-based
     reward shaping (Ng et al. 1999) with DP's cost-to-go of the training cycle as the potential:
@@ -212,6 +219,8 @@ class EnvConfig:
                              f"{self.trip_ends!r}")
         if not 0.0 <= float(self.trip_start_max) < 1.0:
             raise InputError(f"trip_start_max must be in [0, 1), got {self.trip_start_max}")
+        if not 0.0 <= float(self.charge_band) <= 0.2:
+            raise InputError(f"charge_band must be in [0, 0.2], got {self.charge_band}")
         for name in ("trip_gain", "floor_gain", "min_on_s"):
             g = float(getattr(self, name))
             if not (np.isfinite(g) and g >= 0.0):
@@ -244,7 +253,8 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
                      float(s.reward_scale), ef, float(s.equivalence_soc_low),
                      float(s.equivalence_soc_high), float(ca.dt_s), vehicle, f(dist),
                      float(s.trip_gain), float(s.floor_gain), s.observation, float(s.min_on_s),
-                     float(s.trip_start_max), pot, pot_soc, jnp.asarray(ends, jnp.int32))
+                     float(s.trip_start_max), pot, pot_soc, jnp.asarray(ends, jnp.int32),
+                     float(s.charge_band))
 
 
 def dp_potential(vehicle: Vehicle, cycle: DriveCycle, ends=None, file=None):
@@ -474,7 +484,8 @@ def step(p: EnvParams, s: EnvState, k, x):
     w = p.wheel_speed_rad_per_s[t]
     td = p.demand_torque_nm[t]
     hold = keep_running(s.engine_on, s.engine_on_s, p.min_on_s)
-    torque, clutch, projected = decode_with_reserve(veh, s.soc, w, td, k, x, p.dt_s, hold)
+    charge = keep_charging(veh, s.engine_on, s.soc, p.charge_band)
+    torque, clutch, projected = decode_with_reserve(veh, s.soc, w, td, k, x, p.dt_s, hold, charge)
     out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s, s.engine_on)
     soc_next = out.batt.soc_next
     infeasible = projected | ~out.feasible
@@ -572,7 +583,8 @@ class DMiEnv(gym.Env):
     ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=10``,
     ``equivalence_factor=1.0``, ``equivalence_soc=(0.31, 0.8)``, ``trip_gain=0.0`` and
     ``floor_gain=0.0`` (the electricity weight), ``observation="paper"`` or ``"trip"``,
-    ``min_on_s=0.0`` (minimum engine on-time [s]), ``shaping="none"`` or ``"dp"``.
+    ``min_on_s=0.0`` (minimum engine on-time [s]), ``shaping="none"`` or ``"dp"``,
+    ``charge_band=0.0`` (the charging hysteresis [-], :func:`~phev_ems.rl.actions.keep_charging`).
 
     ## Version History
     v0: initial version.
@@ -583,7 +595,7 @@ class DMiEnv(gym.Env):
     def __init__(self, cycle="wltc", repeat=3, soc0=None, soc0_range=(0.3, 0.8), vehicle=None,
                  reward_scale=10.0, equivalence_factor=1.0, equivalence_soc=(0.31, 0.8),
                  observation="paper", trip_gain=0.0, floor_gain=0.0, min_on_s=0.0,
-                 shaping="none"):
+                 shaping="none", charge_band=0.0):
         from ..cycles import load_cycle
         from ..vehicle import load_vehicle
 
@@ -596,7 +608,7 @@ class DMiEnv(gym.Env):
                              equivalence_soc_low=equivalence_soc[0],
                              equivalence_soc_high=equivalence_soc[1], observation=observation,
                              trip_gain=trip_gain, floor_gain=floor_gain, min_on_s=min_on_s,
-                             shaping=shaping)
+                             shaping=shaping, charge_band=charge_band)
         self.params = make_env_params(veh, cyc, settings)
         lo, hi = (OBS_LOW, OBS_HIGH) if observation == "paper" else (TRIP_OBS_LOW, TRIP_OBS_HIGH)
         self.observation_space = spaces.Box(low=lo, high=hi, dtype=np.float32)

@@ -11,9 +11,21 @@ import numpy as np
 
 from ..errors import InputError
 from ..runfolder import save_npz, verify_npz
-from ..strategies.base import (Action, Observation, Strategy, strategy_dataclass,
-                               trip_distances_m)
-from .actions import MODE_PARAMS, PARAM_DIM, decode_with_reserve, keep_running, to_env_action
+from ..strategies.base import (
+    Action,
+    Observation,
+    Strategy,
+    strategy_dataclass,
+    trip_distances_m,
+)
+from .actions import (
+    MODE_PARAMS,
+    PARAM_DIM,
+    decode_with_reserve,
+    keep_charging,
+    keep_running,
+    to_env_action,
+)
 from .env import OBSERVATIONS, obs_dim, observe, observe_trip
 from .pdqn_td3 import BOUNDS, actor_apply, critic_apply, n_modes
 
@@ -35,6 +47,8 @@ class PolicyStrategy(Strategy):
     """The environment observation the networks were trained on (env.OBSERVATIONS)."""
     min_on_s: float = field(default=0.0, metadata=dict(static=True))
     """The minimum engine on-time the policy was trained with [s] (EnvConfig.min_on_s)."""
+    charge_band: float = field(default=0.0, metadata=dict(static=True))
+    """The charging hysteresis the policy was trained with [-] (EnvConfig.charge_band)."""
 
     def init_state(self):
         return jnp.float32(0.0)   # time the engine has run since its last start [s]
@@ -60,7 +74,8 @@ class PolicyStrategy(Strategy):
         on_s = jnp.where(on, state, 0.0)
         torque, clutch, _ = decode_with_reserve(veh, obs.soc, obs.wheel_speed_rad_per_s,
                                                 obs.demand_torque_nm, k, x, obs.dt_s,
-                                                keep_running(on, on_s, self.min_on_s))
+                                                keep_running(on, on_s, self.min_on_s),
+                                                keep_charging(veh, on, obs.soc, self.charge_band))
         return (on_s + obs.dt_s).astype(jnp.float32), Action(torque, clutch)
 
 
@@ -86,7 +101,8 @@ def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     info = dict(format=FORMAT, algo=policy.name, bound=policy.bound,
-                observation=policy.observation, min_on_s=float(policy.min_on_s), **(meta or {}))
+                observation=policy.observation, min_on_s=float(policy.min_on_s),
+                charge_band=float(policy.charge_band), **(meta or {}))
     actor, critic = policy.actor, policy.critic
     arrays = {**_flatten("actor", actor), **_flatten("critic", critic)}
     save_npz(path, info, arrays)
@@ -139,5 +155,9 @@ def load_policy(path) -> PolicyStrategy:
     min_on_s = meta.get("min_on_s", 0.0)
     if not (isinstance(min_on_s, (int, float)) and min_on_s >= 0):
         raise InputError(f"{path}: bad min_on_s {min_on_s!r} in the policy file")
+    band = meta.get("charge_band", 0.0)
+    if not (isinstance(band, (int, float)) and 0 <= band < 1):
+        raise InputError(f"{path}: bad charge_band {band!r} in the policy file")
     return PolicyStrategy(actor, critic, multipass=algo == "mp-dqn", name=algo, bound=bound,
-                          observation=observation, min_on_s=float(min_on_s))
+                          observation=observation, min_on_s=float(min_on_s),
+                          charge_band=float(band))

@@ -164,7 +164,8 @@ def env_params_of(cfg: Config, veh: Vehicle, cycle, potential_file=None) -> E.En
 def policy_of(cfg: Config, ts: TrainState) -> PolicyStrategy:
     return PolicyStrategy(ts.agent.actor, first_critic(ts.agent.critics),
                           multipass=cfg.multipass, name=cfg.algo, bound=cfg.bound,
-                          observation=cfg.env.observation, min_on_s=float(cfg.env.min_on_s))
+                          observation=cfg.env.observation, min_on_s=float(cfg.env.min_on_s),
+                          charge_band=float(cfg.env.charge_band))
 
 
 def _metrics_row(cfg: Config, m: dict, step: int, sps: float, last_cost: float, ev: dict) -> dict:
