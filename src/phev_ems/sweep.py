@@ -256,24 +256,30 @@ def run_trial(job: dict) -> dict:
 
 
 def baselines(spec: Spec, veh, out: Path, progress: bool = True) -> dict:
-    """{case: {"dp": cost, "cdcs": cost}} [CNY, corrected cost], cached in out/dp.json (one DP
-    per case; a cached entry of another cost or DP config is recomputed)."""
+    """{case: {"dp": cost, "cdcs": cost}} [CNY, corrected cost], cached in out/dp.json (a cached
+    entry of another cost or DP config is recomputed). The SOC0s of one cycle share DP's
+    backward pass (:func:`~phev_ems.dp.solve_dp_each`)."""
     from .cycles import load_cycle
-    from .dp import DPConfig, solve_dp
+    from .dp import DPConfig, solve_dp_each
     from .simulation import simulate
 
     path = out / "dp.json"
     cache = json.loads(path.read_text()) if path.is_file() else {}
     dp_cfg = replace(DPConfig(), **dict(spec.dp))
+    todo: dict[tuple, list] = {}
     for key, cycle, repeat, soc0 in spec.cases():
         if cache.get(key, {}).get("cost") == COST_KEY and cache[key]["dp_config"] == dict(spec.dp):
             continue
+        todo.setdefault((cycle, repeat), []).append((key, soc0))
+    for (cycle, repeat), cases in todo.items():
         if progress:
-            print(f"DP and CD-CS on {key}", flush=True)
+            print(f"DP and CD-CS on {', '.join(k for k, _ in cases)}", flush=True)
         cyc = load_cycle(cycle, repeat)
-        cache[key] = dict(dp=solve_dp(veh, cyc, soc0, config=dp_cfg).result.summary[COST_KEY],
-                          cdcs=simulate(veh, cyc, "cdcs", soc0).summary[COST_KEY],
-                          dp_config=dict(spec.dp), cost=COST_KEY)
+        sols = solve_dp_each(veh, cyc, [s for _, s in cases], config=dp_cfg)
+        for (key, soc0), sol in zip(cases, sols):
+            cache[key] = dict(dp=sol.result.summary[COST_KEY],
+                              cdcs=simulate(veh, cyc, "cdcs", soc0).summary[COST_KEY],
+                              dp_config=dict(spec.dp), cost=COST_KEY)
         write_json(path, cache)
     return cache
 
