@@ -348,3 +348,41 @@ def test_python_api_bad_inputs(veh, wltc3):
     with pytest.raises(InputError, match="unknown strategy 'warp'"):
         simulate(veh, wltc3, "warp", 0.5)
     assert phev_ems.get_strategy("CDCS").name == "cdcs"
+
+
+def test_padding_to_length_buckets_changes_no_number(veh, monkeypatch):
+    """simulate() runs a cycle padded with standstill to whole buckets of steps and cuts the
+    padding off: every trajectory column is the unpadded run's to the bit (the trip's distance
+    too, which ecms-trip and a trip policy see), and cycles of similar length share one
+    compiled program."""
+    import jax
+
+    from phev_ems import simulation as S
+    from phev_ems.rl import pdqn_td3 as A
+    from phev_ems.rl.policy import PolicyStrategy
+
+    cfg = A.configure(A.Config(), observation="trip")
+    ag = A.init_agent(cfg, jax.random.PRNGKey(3))
+    pol = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="trip",
+                         charge_band=0.01)
+    udds = phev_ems.load_cycle("udds")          # 1,369 steps: run as 2,048
+    assert S.padded_length(1369) == 2048 and S.padded_length(2048) == 2048
+    for strat in ("cdcs", "ecms-trip", pol):
+        for soc0 in (0.8, 0.32):
+            padded = simulate(veh, udds, strat, soc0)
+            with monkeypatch.context() as m:
+                m.setattr(S, "LENGTH_BUCKET", 1)
+                plain = simulate(veh, udds, strat, soc0)
+            for key in TRAJECTORY_COLUMNS:
+                assert np.array_equal(padded.trajectory[key], plain.trajectory[key]), key
+            assert padded.trajectory["soc"].shape == (1369,)
+            seq = ActionSequence.from_arrays(padded.trajectory["engine_torque_request_nm"],
+                                             padded.trajectory["clutch"])
+            assert simulate(veh, udds, seq, soc0).summary["cost_cny"] == padded.summary["cost_cny"]
+    # 5 x NEDC (5,900 steps) after 3 x WLTC (5,400): no new program.
+    simulate(veh, phev_ems.load_cycle("wltc", 3), "cdcs", 0.8)
+    compiled = S._rollout_jit._cache_size()
+    simulate(veh, phev_ems.load_cycle("nedc", 5), "cdcs", 0.8)
+    assert S._rollout_jit._cache_size() == compiled
+    with pytest.raises(InputError, match="has 3 steps, the cycle 1369"):
+        simulate(veh, udds, ActionSequence.from_arrays(np.zeros(3), np.zeros(3)), 0.8)

@@ -15,7 +15,8 @@ from .defaults import POWER_TOL_W, TORQUE_TOL_NM
 from .errors import InputError
 from .powertrain import MODE_NAMES, end_soc_credit_cny, step, wheel_demand
 from .runfolder import write_json
-from .strategies import Observation, Strategy, get_strategy
+from .strategies import ActionSequence, Observation, Strategy, get_strategy
+from .strategies.base import trip_total_m
 from .units import G_PER_KG, J_PER_KWH
 from .vehicle import Vehicle
 
@@ -55,18 +56,21 @@ def cycle_arrays(veh: Vehicle, cycle: DriveCycle) -> CycleArrays:
     return CycleArrays(vm, a, w, t, cycle.dt_s)
 
 
-def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0, dt_s):
-    """The simulation proper, pure and jittable: returns a dict of per-step arrays.
+def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0, dt_s,
+            trip_m=None):
+    """The simulation proper, pure and jittable: returns a dict of per-step arrays. ``trip_m``:
+    the trip's distance [m] the strategies see (default: the sum over the given steps).
 
     The scan carries only what is sequential (SOC and the strategy state) and records the actions
     and SOC; every other per-step quantity is then recomputed by the same vectorized
     :func:`~phev_ems.powertrain.step` over all steps at once (identical numbers, fewer ops in the
     loop).
     """
-    return _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched=False)
+    return _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched=False,
+                 trip_m=trip_m)
 
 
-def _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched):
+def _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched, trip_m=None):
     """:func:`rollout`, or with ``batched`` a batch of SOC0 (shape (B,)) stepped together: the
     strategy is vmapped, the step evaluates the whole batch at once (so its correction runs only
     on the steps where some vehicle of the batch needs it); outputs are (B, n_steps)."""
@@ -88,7 +92,8 @@ def _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched):
 
     n = speed.shape[0]
     ts = jnp.arange(n)
-    prep = strategy.prepare(veh, Observation(ts, speed, accel, wheel, demand, None, None, dt_s))
+    prep = strategy.prepare(veh, Observation(ts, speed, accel, wheel, demand, None, None, dt_s,
+                                             trip_m=trip_m))
     xs = (ts, speed, accel, wheel, demand, prep)
     # The engine is off at the start of a trip: a first start is charged like any other.
     soc0 = jnp.asarray(soc0, jnp.float32)
@@ -122,6 +127,7 @@ def _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched):
 UNROLL = 1
 
 _rollout_jit = jax.jit(rollout, static_argnums=0)
+_trip_total_jit = jax.jit(trip_total_m)
 
 
 def _batch(veh, strategy, speed, accel, wheel, demand, soc0s, dt_s):
@@ -210,11 +216,15 @@ def simulate(vehicle: Vehicle, cycle: DriveCycle, strategy: str | Strategy, soc0
     strat = get_strategy(strategy)
     t0 = time.perf_counter()
     ca = cycle_arrays(vehicle, cycle)
-    rec = _rollout_jit(vehicle, strat, jnp.asarray(ca.speed_mps, jnp.float32),
-                       jnp.asarray(ca.accel_mps2, jnp.float32),
-                       jnp.asarray(ca.wheel_speed_rad_per_s, jnp.float32),
-                       jnp.asarray(ca.demand_torque_nm, jnp.float32), soc0, ca.dt_s)
-    rec = jax.device_get(rec)
+    n = ca.speed_mps.size
+    n_run = padded_length(n)
+    strat = _pad_sequence(strat, n, n_run)
+    # The trip's distance summed over the cycle's own steps, as an unpadded run sums it.
+    trip_m = _trip_total_jit(_pad(ca.speed_mps, n), ca.dt_s)
+    rec = _rollout_jit(vehicle, strat, *(_pad(x, n_run) for x in (
+        ca.speed_mps, ca.accel_mps2, ca.wheel_speed_rad_per_s, ca.demand_torque_nm)), soc0, ca.dt_s,
+        trip_m)
+    rec = {k: v[:n] for k, v in jax.device_get(rec).items()}
     wall = time.perf_counter() - t0
     traj = {
         "time_s": np.asarray(cycle.time_s[:-1], float),
@@ -225,6 +235,36 @@ def simulate(vehicle: Vehicle, cycle: DriveCycle, strategy: str | Strategy, soc0
     traj = {k: traj[k] for k in TRAJECTORY_COLUMNS}
     summary = summarize(vehicle, cycle, traj, strat.name, soc0, wall)
     return SimResult(summary, traj, cycle, vehicle)
+
+
+LENGTH_BUCKET = 1024
+""":func:`simulate` runs a cycle padded at its end with standstill to a whole number of buckets
+of this many steps, then cuts the padding off: cycles of similar length (5 x NEDC, 5,900 steps;
+3 x WLTC, 5,400) share one compiled program. The first steps' numbers are unchanged, as every
+strategy is causal and standstill adds no distance to the trip."""
+
+
+def padded_length(n_steps: int) -> int:
+    """``n_steps`` rounded up to a whole number of :data:`LENGTH_BUCKET` steps."""
+    return -(-int(n_steps) // LENGTH_BUCKET) * LENGTH_BUCKET
+
+
+def _pad(x, n: int):
+    """``x`` (1-D) zero-padded at its end to length ``n``, as float32."""
+    x = np.asarray(x, np.float32)
+    return jnp.asarray(np.concatenate([x, np.zeros(n - x.size, np.float32)]))
+
+
+def _pad_sequence(strat: Strategy, n_steps: int, n_run: int) -> Strategy:
+    """An :class:`ActionSequence` of the cycle's length padded (engine off) to ``n_run``."""
+    if not isinstance(strat, ActionSequence):
+        return strat
+    n_seq = int(strat.engine_torque_nm.shape[0])
+    if n_seq != n_steps:
+        raise InputError(f"action sequence '{strat.name}' has {n_seq} steps, the cycle "
+                         f"{n_steps}")
+    return ActionSequence(_pad(strat.engine_torque_nm, n_run), _pad(strat.clutch, n_run),
+                          name=strat.name)
 
 
 def summarize(veh: Vehicle, cycle: DriveCycle, traj: dict, strategy: str, soc0: float,

@@ -41,6 +41,7 @@ class Observation(NamedTuple):
     prep: Any = None                    # this step's slice of Strategy.prepare(...), if any
     dt_s: Any = None                    # the cycle's time step [s]
     engine_on: Any = None               # the engine ran on the previous step (off at t = 0)
+    trip_m: Any = None                  # the trip's distance [m], if given (else from the speeds)
 
 
 def trip_distances_m(obs: Observation):
@@ -49,7 +50,14 @@ def trip_distances_m(obs: Observation):
     trip (never the future speed trace)."""
     step_m = obs.speed_mps * obs.dt_s
     done_m = jnp.cumsum(step_m) - step_m
-    return done_m, jnp.broadcast_to(jnp.sum(step_m), done_m.shape)
+    trip_m = trip_total_m(obs.speed_mps, obs.dt_s) if obs.trip_m is None else obs.trip_m
+    return done_m, jnp.broadcast_to(trip_m, done_m.shape)
+
+
+def trip_total_m(speed_mps, dt_s):
+    """The trip's distance [m] as :func:`trip_distances_m` sums it from the step-mean speeds
+    [m/s] and the step [s] (float32, the same reduction)."""
+    return jnp.sum(speed_mps * dt_s)
 
 
 class Action(NamedTuple):
