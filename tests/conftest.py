@@ -289,13 +289,5 @@ def write_csv(path, header: str, rows) -> str:
 
 def generated_cycle(seed: int, n: int = 900):
     """A random trip of n + 1 samples within the car's reach: accelerations up to +-1.5 m/s^2,
-    stops, up to 110 km/h."""
-    rng = np.random.default_rng(seed)
-    v, out = 0.0, [0.0]
-    for k in range(n):
-        target = 0.0 if (k // 120) % 3 == 2 else rng.uniform(20, 110)
-        a = np.clip((target - v) / 3.6 * 0.2, -1.5, 1.5) + rng.normal(0, 0.15)
-        v = float(np.clip(v + a * 3.6, 0.0, 110.0))
-        out.append(v)
-    out[-1] = 0.0
-    return phev_ems.cycles.cycle_from_arrays(f"gen{seed}", np.arange(n + 1.0), out)
+    stops, up to 110 km/h (:func:`phev_ems.cycles.noisy_trip`)."""
+    return phev_ems.cycles.noisy_trip(seed, n, name=f"gen{seed}")

@@ -144,3 +144,23 @@ def test_unknown_name_and_missing_file(tmp_path):
         load_cycle("nope")
     with pytest.raises(InputError, match="cycle file not found"):
         load_cycle(tmp_path / "absent.csv")
+
+
+def test_synthetic_trips_are_seeded_and_within_their_limits():
+    """smooth_trip and noisy_trip: the same trip for the same seed, standstill at both ends,
+    speeds and accelerations inside what they promise; the noisy trip's demand flips sign far
+    more often than WLTC's."""
+    from phev_ems.cycles import noisy_trip, smooth_trip
+
+    for seed in (1, 8):
+        a, b = smooth_trip(seed), smooth_trip(seed)
+        assert np.array_equal(a.speed_mps, b.speed_mps) and a.duration_s == 2399.0
+        assert a.speed_mps[0] == 0.0 and a.speed_mps[-1] == 0.0
+        assert a.speed_mps.max() * 3.6 <= 130.0 + 1e-9
+        acc = np.diff(a.speed_mps)[:-1]          # the last step is the forced stop
+        assert np.abs(acc).max() <= 2.0 + 0.15 * seed + 0.2 + 1e-9   # + the cruise noise
+    assert not np.array_equal(smooth_trip(1).speed_mps, smooth_trip(2).speed_mps)
+    n = noisy_trip(11)
+    assert n.duration_s == 3600.0 and n.speed_mps.max() * 3.6 <= 110.0 + 1e-9
+    flips = lambda c: np.mean(np.diff(np.sign(np.diff(c.speed_mps))) != 0)  # noqa: E731
+    assert flips(n) > 3 * flips(phev_ems.load_cycle("wltc"))

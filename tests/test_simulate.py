@@ -386,3 +386,17 @@ def test_padding_to_length_buckets_changes_no_number(veh, monkeypatch):
     assert S._rollout_jit._cache_size() == compiled
     with pytest.raises(InputError, match="has 3 steps, the cycle 1369"):
         simulate(veh, udds, ActionSequence.from_arrays(np.zeros(3), np.zeros(3)), 0.8)
+
+
+def test_aggressive_trips_followed_where_the_rule_keeps_charge(veh):
+    """Synthetic trips with accelerations of 2.15-3.2 m/s^2 up to 130 km/h
+    (docs/results/aggressive.md): CD-CS, which keeps charge above its floor, follows every trip
+    from SOC0 0.3 but smooth7, where DP has no feasible solution either (a hard acceleration
+    soon after a start at the floor: 5 s missed); ECMS-trip follows every one from SOC0 0.8."""
+    from phev_ems.cycles import smooth_trip
+
+    for seed in range(1, 9):
+        cyc = smooth_trip(seed)
+        cdcs = simulate(veh, cyc, "cdcs", 0.3).summary["shortfall_s"]
+        assert (cdcs > 0) == (seed == 7), (seed, cdcs)
+        assert simulate(veh, cyc, "ecms-trip", 0.8).summary["shortfall_s"] == 0.0, seed

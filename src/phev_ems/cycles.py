@@ -331,3 +331,51 @@ def _numeric(found: dict, name: str, source: str) -> np.ndarray:
         return np.asarray(found[name], float)
     except (TypeError, ValueError):
         raise InputError(f"{source}: variable {name} is not a numeric array") from None
+
+
+# --------------------------------------------------------------------------- synthetic trips
+
+
+def smooth_trip(seed: int, duration_s: int = 2400, vmax_kmh: float = 130.0,
+                amax_mps2: float | None = None) -> DriveCycle:
+    """A seeded synthetic trip of ``duration_s`` 1-s steps, for checking a strategy on driving
+    no one tuned it on: stops (30 % of the targets) and cruises at random speeds up to
+    ``vmax_kmh`` [km/h], joined by accelerations and decelerations of random strength up to
+    ``amax_mps2`` [m/s^2] (default ``2.0 + 0.15 seed``: 2.15-3.2 for seeds 1-8, more aggressive
+    than any built-in cycle), with a little speed noise while cruising."""
+    rng = np.random.default_rng(seed)
+    amax = 2.0 + 0.15 * seed if amax_mps2 is None else float(amax_mps2)
+    v, out = 0.0, [0.0]
+    while len(out) < duration_s:
+        target = 0.0 if rng.random() < 0.3 else rng.uniform(15.0, vmax_kmh)
+        a_lim, hold = rng.uniform(0.6, amax), int(rng.uniform(10, 90))
+        while abs(v - target) > 0.5 and len(out) < duration_s:
+            a = np.clip((target - v) / KMH_PER_MPS * 0.15, -a_lim, a_lim)
+            v = float(np.clip(v + a * KMH_PER_MPS, 0.0, vmax_kmh))
+            out.append(v)
+        for _ in range(hold):
+            if len(out) >= duration_s:
+                break
+            v = (float(np.clip(v + rng.normal(0.0, 0.05) * KMH_PER_MPS, 0.0, vmax_kmh))
+                 if v > 0 else 0.0)
+            out.append(v)
+    out[-1] = 0.0
+    return cycle_from_arrays(f"smooth{seed}", np.arange(len(out), dtype=float), out,
+                             description="synthetic trip (phev_ems.cycles.smooth_trip)")
+
+
+def noisy_trip(seed: int, duration_s: int = 3600, name: str | None = None) -> DriveCycle:
+    """A seeded synthetic trip of ``duration_s`` 1-s steps with noisy accelerations: random
+    target speeds of 20-110 km/h every 2 minutes and stops, approached at up to 1.5 m/s^2 plus
+    0.15 m/s^2 of noise on every second's acceleration (the wheel demand changes sign ~45 times
+    per 100 s; WLTC: 8)."""
+    rng = np.random.default_rng(seed)
+    v, out = 0.0, [0.0]
+    for k in range(duration_s):
+        target = 0.0 if (k // 120) % 3 == 2 else rng.uniform(20, 110)
+        a = np.clip((target - v) / KMH_PER_MPS * 0.2, -1.5, 1.5) + rng.normal(0, 0.15)
+        v = float(np.clip(v + a * KMH_PER_MPS, 0.0, 110.0))
+        out.append(v)
+    out[-1] = 0.0
+    return cycle_from_arrays(name or f"noisy{seed}", np.arange(duration_s + 1.0), out,
+                             description="synthetic trip (phev_ems.cycles.noisy_trip)")
