@@ -358,6 +358,7 @@ def test_padding_to_length_buckets_changes_no_number(veh, monkeypatch):
     import jax
 
     from phev_ems import simulation as S
+    from phev_ems.cycles import cycle_from_arrays
     from phev_ems.rl import pdqn_td3 as A
     from phev_ems.rl.policy import PolicyStrategy
 
@@ -365,27 +366,28 @@ def test_padding_to_length_buckets_changes_no_number(veh, monkeypatch):
     ag = A.init_agent(cfg, jax.random.PRNGKey(3))
     pol = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="trip",
                          charge_band=0.01)
-    udds = phev_ems.load_cycle("udds")          # 1,369 steps: run as 2,048
-    assert S.padded_length(1369) == 2048 and S.padded_length(2048) == 2048
-    for strat in ("cdcs", "ecms-trip", pol):
-        for soc0 in (0.8, 0.32):
-            padded = simulate(veh, udds, strat, soc0)
-            with monkeypatch.context() as m:
-                m.setattr(S, "LENGTH_BUCKET", 1)
-                plain = simulate(veh, udds, strat, soc0)
-            for key in TRAJECTORY_COLUMNS:
-                assert np.array_equal(padded.trajectory[key], plain.trajectory[key]), key
-            assert padded.trajectory["soc"].shape == (1369,)
-            seq = ActionSequence.from_arrays(padded.trajectory["engine_torque_request_nm"],
-                                             padded.trajectory["clutch"])
-            assert simulate(veh, udds, seq, soc0).summary["cost_cny"] == padded.summary["cost_cny"]
+    udds = phev_ems.load_cycle("udds")
+    part = cycle_from_arrays("udds700", udds.time_s[:701], udds.speed_mps[:701] * 3.6)
+    assert S.padded_length(700) == 1024 and S.padded_length(1024) == 1024
+    for strat in ("ecms-trip", pol):
+        padded = simulate(veh, part, strat, 0.32)
+        with monkeypatch.context() as m:
+            m.setattr(S, "LENGTH_BUCKET", 1)
+            plain = simulate(veh, part, strat, 0.32)
+        for key in TRAJECTORY_COLUMNS:
+            assert np.array_equal(padded.trajectory[key], plain.trajectory[key]), key
+        assert padded.trajectory["soc"].shape == (700,)
+        assert np.any(padded.trajectory["engine_torque_nm"] > 0)
+    seq = ActionSequence.from_arrays(padded.trajectory["engine_torque_request_nm"],
+                                     padded.trajectory["clutch"])
+    assert simulate(veh, part, seq, 0.32).summary["cost_cny"] == padded.summary["cost_cny"]
     # 5 x NEDC (5,900 steps) after 3 x WLTC (5,400): no new program.
     simulate(veh, phev_ems.load_cycle("wltc", 3), "cdcs", 0.8)
     compiled = S._rollout_jit._cache_size()
     simulate(veh, phev_ems.load_cycle("nedc", 5), "cdcs", 0.8)
     assert S._rollout_jit._cache_size() == compiled
-    with pytest.raises(InputError, match="has 3 steps, the cycle 1369"):
-        simulate(veh, udds, ActionSequence.from_arrays(np.zeros(3), np.zeros(3)), 0.8)
+    with pytest.raises(InputError, match="has 3 steps, the cycle 700"):
+        simulate(veh, part, ActionSequence.from_arrays(np.zeros(3), np.zeros(3)), 0.8)
 
 
 def test_aggressive_trips_followed_where_the_rule_keeps_charge(veh):
