@@ -209,9 +209,8 @@ SHORT = dict(cycle="nedc", repeat=1, total_steps=4 * 1180, chunk_steps=1180, lea
 def test_seeded_determinism_save_load_and_resume(veh, tmp_path):
     cfg = A.configure(A.Config(), **SHORT)
     a = train_seed(cfg, veh, tmp_path / "a", progress=False)
-    b = train_seed(cfg, veh, tmp_path / "b", progress=False)
-    assert a["eval"]["0.8"]["cost_cny"] == pytest.approx(b["eval"]["0.8"]["cost_cny"], rel=1e-9)
-    # Interrupted after 2 chunks, resumed: same final numbers as uninterrupted.
+    # Interrupted after 2 chunks, resumed: the numbers of the uninterrupted run (which a
+    # training that is not deterministic for its seed would not give either).
     r = train_seed(cfg, veh, tmp_path / "c", progress=False, stop_after_chunks=2)
     assert r.get("interrupted")
     c = train_seed(cfg, veh, tmp_path / "c", resume=True, progress=False)

@@ -117,6 +117,29 @@ class DamagedCheckpoint(InputError):
     """A checkpoint file that cannot be read or fails its checksum."""
 
 
+def _check_identity(path: Path, meta: dict, identity: dict):
+    """An InputError naming every setting in which a checkpoint's run differs from this one."""
+    diff = _differences(identity, {k: meta.get(k) for k in identity})
+    if diff:
+        raise InputError(f"{path}: the checkpoint is of another run ({'; '.join(diff)})"
+                         "; resume with the run's own settings or start a fresh run")
+
+
+def _refuse_other_runs(out: Path, identity: dict):
+    """Before anything is built (the DP potential, the compiled chunk): refuse to resume the
+    checkpoint of another run, read from the latest checkpoint whose meta reads; damage and
+    other formats are left to :func:`_start`."""
+    for path in (out / "checkpoint.npz", out / PREV_CHECKPOINT):
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(str(data["meta"]))
+        except Exception:   # missing or damaged: the next one, or _start's handling
+            continue
+        if meta.get("format") == CHECKPOINT_FORMAT:
+            _check_identity(path, meta, identity)
+        return
+
+
 def _load_state(path: Path, like: TrainState, identity: dict):
     """The training state of a checkpoint, checked against its sha256, the structure of
     ``like`` and the run's identity (config and vehicle); a clear InputError on any mismatch or
@@ -128,10 +151,7 @@ def _load_state(path: Path, like: TrainState, identity: dict):
                 raise InputError(f"{path}: checkpoint format {meta.get('format')!r} is not "
                                  f"{CHECKPOINT_FORMAT!r} (from another phev-ems version)")
             verify_npz(data, meta, path)
-            diff = _differences(identity, {k: meta.get(k) for k in identity})
-            if diff:
-                raise InputError(f"{path}: the checkpoint is of another run ({'; '.join(diff)})"
-                                 "; resume with the run's own settings or start a fresh run")
+            _check_identity(path, meta, identity)
             if meta["structure"] != _structure(like):
                 raise InputError(f"{path}: the checkpoint's training state does not have the "
                                  "structure of this phev-ems version's agent")
@@ -244,11 +264,13 @@ def train_seed(cfg: Config, veh: Vehicle, out: Path, resume: bool = False, progr
 
 
 def _train_locked(cfg, veh, out: Path, resume, overwrite, progress, eval_cycle, stop_after):
+    identity = run_identity(cfg, veh)
+    if resume:
+        _refuse_other_runs(out, identity)
     cycle = load_cycle(cfg.env.cycle, cfg.env.repeat)
     eval_cycle = eval_cycle or cycle
     params = env_params_of(cfg, veh, cycle, out.parent / POTENTIAL_FILE)
     n_chunks = math.ceil(cfg.total_steps / cfg.chunk_steps)
-    identity = run_identity(cfg, veh)
     ts, done_chunks, best, rows = _start(cfg, params, out, resume, overwrite, identity)
     tb = scalar_writer(out / "tb")
     bar = None
