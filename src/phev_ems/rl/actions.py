@@ -34,8 +34,8 @@ that part of the range only adds a poor local optimum next to the engine-off ban
 
 RESERVE_SOC = 0.01
 """The agent's charge reserve above the usable floor [-] (:func:`decode_with_reserve`): 0.01 of
-the built-in 12.9 kWh battery is ~130 Wh, some 10 s of the power the generator cannot give at
-the largest demands of the built-in cycles."""
+the built-in 8.5 kWh battery is ~85 Wh, some 10 s of a 30 kW deficit beyond what the generator
+gives (docs/pdqn_td3.md, "Aggressive and noisy trips": 0.02 was measured and not kept)."""
 
 
 def decode_with_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s,
