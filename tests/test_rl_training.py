@@ -1,0 +1,100 @@
+"""PDQN-TD3 training runs: seeded determinism, save/load, resume and its refusals, a real
+(short) learning check, and the train CLI (split from test_rl.py so that the test workers share
+the training runs evenly)."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from test_rl import SHORT
+
+import phev_ems
+from phev_ems.rl import env as E
+from phev_ems.rl import pdqn_td3 as A
+from phev_ems.rl.policy import load_policy, save_policy
+from phev_ems.rl.train import train_seed
+
+
+@pytest.fixture(scope="module")
+def veh():
+    return phev_ems.load_vehicle()
+
+
+def test_seeded_determinism_save_load_and_resume(veh, tmp_path):
+    cfg = A.configure(A.Config(), **SHORT)
+    a = train_seed(cfg, veh, tmp_path / "a", progress=False)
+    # Interrupted after 2 chunks, resumed: the numbers of the uninterrupted run (which a
+    # training that is not deterministic for its seed would not give either).
+    r = train_seed(cfg, veh, tmp_path / "c", progress=False, stop_after_chunks=2)
+    assert r.get("interrupted")
+    c = train_seed(cfg, veh, tmp_path / "c", resume=True, progress=False)
+    for s in ("0.8", "0.3"):
+        assert c["eval"][s]["cost_cny"] == pytest.approx(a["eval"][s]["cost_cny"], rel=1e-6)
+    # Save / load round trip gives the same simulation.
+    pol = load_policy(tmp_path / "a" / "policy.npz")
+    s1 = phev_ems.simulate(veh, phev_ems.load_cycle("nedc"), pol, 0.8).summary
+    assert s1["cost_cny"] == pytest.approx(a["eval"]["0.8"]["cost_cny"], rel=1e-6)
+    p2 = save_policy(tmp_path / "again.npz", pol)
+    assert load_policy(p2).bound == pol.bound == "inverting"
+    s2 = phev_ems.simulate(veh, phev_ems.load_cycle("nedc"), load_policy(p2), 0.8).summary
+    assert s2["cost_cny"] == pytest.approx(s1["cost_cny"], rel=1e-9)
+    for name in ("metrics.csv", "checkpoint.npz", "best_policy.npz"):
+        assert (tmp_path / "a" / name).is_file()
+
+
+def test_resume_checks_config_and_damage(veh, tmp_path):
+    """A checkpoint is resumed only by the run that wrote it: other settings, another car or a
+    damaged file are refused with a clear message naming the problem."""
+    cfg = A.configure(A.Config(), **SHORT)
+    train_seed(cfg, veh, tmp_path / "r", progress=False, stop_after_chunks=1)
+    with pytest.raises(phev_ems.InputError, match="gamma"):
+        train_seed(replace(cfg, gamma=0.9), veh, tmp_path / "r", resume=True, progress=False)
+    with pytest.raises(phev_ems.InputError, match="env.repeat"):
+        train_seed(A.configure(cfg, repeat=2), veh, tmp_path / "r", resume=True, progress=False)
+    other = replace(veh, body=replace(veh.body, mass_kg=veh.body.mass_kg + 1.0))
+    with pytest.raises(phev_ems.InputError, match="vehicle"):
+        train_seed(cfg, other, tmp_path / "r", resume=True, progress=False)
+    ckpt = tmp_path / "r" / "checkpoint.npz"
+    data = bytearray(ckpt.read_bytes())
+    ckpt.write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(phev_ems.InputError, match="damaged checkpoint"):
+        train_seed(cfg, veh, tmp_path / "r", resume=True, progress=False)
+
+
+def test_short_training_learns(veh, tmp_path):
+    """A real learning check: ~10k steps on NEDC cut the deterministic evaluation score (cost plus
+    unmet demand and SOC-below-window penalties) clearly below the untrained policy's."""
+    from phev_ems.rl.train import evaluate, policy_of, selection_score
+
+    cfg = A.configure(A.Config(), cycle="nedc", repeat=1, total_steps=8 * 1180, chunk_steps=1180,
+                      learning_starts=512, buffer_size=20_000, epsilon_decay_steps=4000, seed=1)
+    cyc = phev_ems.load_cycle("nedc")
+    from phev_ems.rl.train import env_params_of
+    params = env_params_of(cfg, veh, cyc)
+    untrained = evaluate(veh, policy_of(cfg, A.init_train_state(cfg, params)), cyc)
+    before = np.mean([selection_score(untrained[s]) for s in (0.8, 0.3)])
+    train_seed(cfg, veh, tmp_path / "run", progress=False)
+    trained = evaluate(veh, load_policy(tmp_path / "run" / "best_policy.npz"), cyc)
+    after = np.mean([selection_score(trained[s]) for s in (0.8, 0.3)])
+    assert after < 0.8 * before, (before, after)
+    assert all(trained[s]["shortfall_s"] == 0 for s in (0.8, 0.3))
+
+
+def test_cli_train_observation_flag_reaches_config_and_policy(tmp_path):
+    """`phev-ems train --observation paper` trains the paper observation (the default is trip)
+    and the run's policy file says so; simulate --policy then needs no flag."""
+    import json
+
+    from phev_ems.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "--observation", "paper", "--cycle", "nedc", "--repeat", "1",
+                 "--steps", "100", "--out", str(out), "--json"]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["env"]["observation"] == "paper" and cfg["total_steps"] == 100
+    assert load_policy(out / "policy.npz").observation == "paper"
+    assert A.Config().env.observation == "trip" and E.EnvConfig().observation == "paper"
+    assert main(["simulate", "--strategy", "pdqn-td3", "--policy", str(out / "policy.npz"),
+                 "--cycle", "nedc", "--soc0", "0.5", "--json"]) == 0
+
+
