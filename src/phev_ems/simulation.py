@@ -220,7 +220,7 @@ def simulate(vehicle: Vehicle, cycle: DriveCycle, strategy: str | Strategy, soc0
     n_run = padded_length(n)
     strat = _pad_sequence(strat, n, n_run)
     # The trip's distance summed over the cycle's own steps, as an unpadded run sums it.
-    trip_m = _trip_total_jit(_pad(ca.speed_mps, n), ca.dt_s)
+    trip_m = _trip_total_jit(jnp.asarray(ca.speed_mps, jnp.float32), ca.dt_s)
     rec = _rollout_jit(vehicle, strat, *(_pad(x, n_run) for x in (
         ca.speed_mps, ca.accel_mps2, ca.wheel_speed_rad_per_s, ca.demand_torque_nm)), soc0, ca.dt_s,
         trip_m)

@@ -314,22 +314,27 @@ def solve_dp_each(vehicle: Vehicle, cycle: DriveCycle, soc0s, config: DPConfig |
     that of the shared pass, which the summary's ``wall_s`` counts in the first solution only."""
     cycle = check_inputs(vehicle, cycle)
     cfg = (config or DPConfig()).resolved(vehicle)
-    out, back = [], None
+    backs: dict[tuple, _Backward] = {}     # by (SOC points, terminal interval)
+
+    def solve(c: DPConfig, soc0, term):
+        key = (c.soc_points, term)
+        shared = key in backs
+        if not shared:
+            backs[key] = _backward_of(vehicle, cycle, c, term, progress)
+        return _solve(vehicle, cycle, soc0, c, backs[key], shared)
+
+    out = []
     for soc0 in soc0s:
         soc0 = check_soc0(soc0)
         term = cfg.validate(soc0)
-        shared = back is not None and back.term == term
-        if not shared:
-            back = _backward_of(vehicle, cycle, cfg, term, progress)
-        sol = _solve(vehicle, cycle, soc0, cfg, back, shared)
+        sol = solve(cfg, soc0, term)
         limit = cfg.refine_above_pct
         fine = cfg
         while (limit is not None and sol.result.summary["dp_replay_error_pct"] > limit
                and 2 * fine.soc_points - 1 <= MAX_REFINED_SOC_POINTS):
             fine = replace(fine, soc_points=2 * fine.soc_points - 1)
             try:
-                sol = _solve(vehicle, cycle, soc0, fine,
-                             _backward_of(vehicle, cycle, fine, term, progress))
+                sol = solve(fine, soc0, term)
             except InputError:      # the finer grid would not fit in memory: keep this one
                 break
         out.append(sol)
