@@ -198,6 +198,17 @@ def test_reproduction_spec_chain():
     assert spec.eval_cycles == (("wltc", 3),)
 
 
+def test_paper_observation_spec_is_the_defaults_but_the_observation():
+    """docs/results/heldout.md's second column: today's defaults with only the paper's
+    observation, on the five cycles of the issue's table."""
+    spec = load_spec(ROOT / "sweeps" / "paper_observation.toml")
+    (v,) = spec.variants
+    assert v.config == apply_overrides(Config(), dict(observation="paper"))
+    assert v.config.env.observation == "paper" and Config().env.observation == "trip"
+    assert spec.seeds == (0, 1, 2, 3, 4) and spec.eval_soc0 == (0.8, 0.3)
+    assert spec.eval_cycles == (("wltc", 3), ("nedc", 5), ("cltc", 3), ("udds", 2), ("hwfet", 2))
+
+
 def test_resume_reads_an_option_added_since_at_its_off_value(tmp_path):
     """A folder started before an option existed (its spec.json lacks the key) resumes when the
     option is at its off value (the dataclass field's default), even where the agent's Config
