@@ -20,6 +20,8 @@ class Batch(NamedTuple):
     reward: jax.Array   # (B,)
     next_obs: jax.Array
     done: jax.Array     # (B,) 1.0 at the episode's last step
+    teacher_k: jax.Array = None   # (B,) int32: the DP teacher's discrete action (None: no teacher)
+    teacher_x: jax.Array = None   # (B, 2): the teacher's parameters (that of teacher_k used)
 
 
 class Buffer(NamedTuple):
@@ -31,14 +33,18 @@ class Buffer(NamedTuple):
     done: jax.Array
     ptr: jax.Array
     size: jax.Array
+    teacher_k: jax.Array = None   # the teacher's labels (Config.teacher_weight > 0), else None
+    teacher_x: jax.Array = None
 
 
 def init_buffer(cfg) -> Buffer:
-    """An empty buffer of ``cfg.buffer_size`` transitions of ``cfg.obs_dim`` observations."""
+    """An empty buffer of ``cfg.buffer_size`` transitions of ``cfg.obs_dim`` observations (and
+    the teacher's labels with ``cfg.teacher``)."""
     n = cfg.buffer_size
     z = lambda *s: jnp.zeros((n, *s), jnp.float32)  # noqa: E731
+    labels = (jnp.zeros((n,), jnp.int32), z(PARAM_DIM)) if getattr(cfg, "teacher", False) else ()
     return Buffer(z(cfg.obs_dim), jnp.zeros((n,), jnp.int32), z(PARAM_DIM), z(), z(cfg.obs_dim),
-                  z(), jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
+                  z(), jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32), *labels)
 
 
 def buffer_add(b: Buffer, obs, k, x, r, next_obs, done) -> Buffer:
@@ -51,7 +57,9 @@ def buffer_add(b: Buffer, obs, k, x, r, next_obs, done) -> Buffer:
 
 def buffer_sample(b: Buffer, key, batch_size: int) -> Batch:
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(b.size, 1))
-    return Batch(b.obs[idx], b.k[idx], b.x[idx], b.reward[idx], b.next_obs[idx], b.done[idx])
+    labels = () if b.teacher_k is None else (b.teacher_k[idx], b.teacher_x[idx])
+    return Batch(b.obs[idx], b.k[idx], b.x[idx], b.reward[idx], b.next_obs[idx], b.done[idx],
+                 *labels)
 
 
 def buffer_sample_nstep(b: Buffer, key, batch_size: int, n: int, n_envs: int, gamma: float):
@@ -79,11 +87,14 @@ def buffer_sample_nstep(b: Buffer, key, batch_size: int, n: int, n_envs: int, ga
     return batch, gamma ** (last + 1).astype(jnp.float32)
 
 
-def buffer_add_many(b: Buffer, obs, k, x, r, next_obs, done) -> Buffer:
-    """Add a batch of transitions (leading axis) at the ring buffer's pointer."""
+def buffer_add_many(b: Buffer, obs, k, x, r, next_obs, done, labels=None) -> Buffer:
+    """Add a batch of transitions (leading axis) at the ring buffer's pointer (``labels``: the
+    teacher's (k, x) of each, for a buffer that keeps them)."""
     m = obs.shape[0]
     n = b.obs.shape[0]
     i = (b.ptr + jnp.arange(m)) % n
+    kept = () if labels is None else (b.teacher_k.at[i].set(labels[0]),
+                                      b.teacher_x.at[i].set(labels[1]))
     return Buffer(b.obs.at[i].set(obs), b.k.at[i].set(k), b.x.at[i].set(x),
                   b.reward.at[i].set(r), b.next_obs.at[i].set(next_obs),
-                  b.done.at[i].set(done), (b.ptr + m) % n, jnp.minimum(b.size + m, n))
+                  b.done.at[i].set(done), (b.ptr + m) % n, jnp.minimum(b.size + m, n), *kept)

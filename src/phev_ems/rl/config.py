@@ -119,12 +119,28 @@ class Config:
     n_step: int = 1
     """Steps of the return in the TD target (1: the paper's one-step target; see
     buffer_sample_nstep)."""
+    teacher_weight: float = 0.0
+    """Weight of the DP teacher's losses (0: off). With shaping ``dp`` the environment knows
+    DP's cost-to-go of the training cycle, so it can name the best of a grid of the agent's
+    actions at every state the agent visits (env.teacher_action; training only, never at
+    evaluation). The label is stored with each transition; the critics get a large-margin loss
+    that ranks the teacher's discrete action first (DQfD, Hester et al. 2018) and the actor a
+    squared error to the teacher's parameter of that action, both times this weight (see
+    pdqn_td3.teacher_losses)."""
+    teacher_points: int = 21
+    """Grid points per continuous parameter of the teacher's search (2 x points + 1 actions)."""
+    teacher_every: int = 10
+    """The teacher labels the states of this many vectorized steps at once, after the last of
+    them (one batched search instead of ten: on a CPU the search's cost is in its number of
+    operations, not their size); until then their transitions are unlabelled (no teacher
+    loss)."""
 
     def validate(self):
         if self.algo not in ALGOS:
             raise InputError(f"unknown algo '{self.algo}' (available: {', '.join(ALGOS)})")
         for name in ("total_steps", "buffer_size", "batch_size", "hidden", "chunk_steps",
-                     "policy_delay", "n_envs", "updates_per_step", "n_step"):
+                     "policy_delay", "n_envs", "updates_per_step", "n_step", "teacher_points",
+                     "teacher_every"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name} must be >= 1")
         self.env.validate()
@@ -140,7 +156,27 @@ class Config:
             raise InputError(f"unknown bound '{self.bound}' (available: {', '.join(BOUNDS)})")
         if self.action_modes not in MODE_PARAMS:
             raise InputError(f"action_modes must be 2 or 3, got {self.action_modes}")
+        if self.teacher_weight < 0:
+            raise InputError(f"teacher_weight must be >= 0, got {self.teacher_weight}")
+        if self.teacher:
+            if self.env.shaping != "dp":
+                raise InputError("teacher_weight > 0 needs shaping 'dp' (the teacher is DP's "
+                                 "cost-to-go of the training cycle)")
+            if self.action_modes != 3 or (self.n_envs == 1 and self.n_step == 1):
+                raise InputError("teacher_weight > 0 needs action_modes 3 and the vectorized "
+                                 "training (n_envs > 1)")
+            if self.n_step > 1:
+                raise InputError("teacher_weight > 0 needs one-step targets (n_step 1)")
+            if (self.chunk_steps // self.n_envs) % self.teacher_every:
+                raise InputError(f"the vectorized steps of a chunk ({self.chunk_steps} / "
+                                 f"{self.n_envs}) must be a multiple of teacher_every "
+                                 f"({self.teacher_every})")
         return self
+
+    @property
+    def teacher(self) -> bool:
+        """Whether the DP teacher's losses are on (teacher_weight > 0)."""
+        return self.teacher_weight > 0
 
     @property
     def obs_dim(self) -> int:

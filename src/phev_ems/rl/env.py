@@ -38,7 +38,13 @@ from ..powertrain import step as pt_step
 from ..runfolder import save_npz, verify_npz
 from ..simulation import check_soc0, cycle_arrays
 from ..vehicle import Vehicle
-from .actions import decode_action, decode_with_reserve, keep_charging, keep_running  # noqa: F401
+from .actions import (  # noqa: F401
+    decode_action,
+    decode_with_reserve,
+    keep_charging,
+    keep_running,
+    to_env_action,
+)
 
 SPEED_SCALE_MPS = 40.0
 """Observation scaling of the speed [m/s] (144 km/h -> 1)."""
@@ -508,6 +514,28 @@ def step(p: EnvParams, s: EnvState, k, x):
     info = dict(cost_cny=out.cost_cny, infeasible=infeasible, soc=soc_next,
                 engine_torque_nm=out.mech.engine_torque_nm, clutch=out.mech.clutch)
     return ns, _obs_at(p, t_next, soc_next, ns.engine_on, ns.d0, ns.end), reward, done, info
+
+
+def teacher_action(p: EnvParams, s: EnvState, points: int):
+    """The DP teacher's action at state ``s`` in the agent's 3-action space: (k, x) with k 0 EV,
+    1 series, 2 clutch engaged and x the 2 parameters (:func:`~phev_ems.rl.actions.to_env_action`),
+    the one of highest shaped reward (minus DP's advantage and the penalties, :func:`step`) among
+    EV, series on ``points`` levels of x_0 in [-1, 1] and clutched on ``points`` of x_1. Needs
+    shaping ``dp``: DP's cost-to-go of the training cycle, so the teacher exists in training
+    only. On 3xWLTC, acting with it gives 0.9 % above DP at 21 points (docs/pdqn_td3.md,
+    "DP teacher")."""
+    if p.potential_cny is None:
+        raise InputError("the DP teacher needs shaping 'dp' (DP's cost-to-go)")
+    grid = jnp.linspace(-1.0, 1.0, points, dtype=jnp.float32)
+    zeros = jnp.zeros_like(grid)
+    ks = jnp.concatenate([jnp.zeros(1, jnp.int32), jnp.full(points, 1, jnp.int32),
+                          jnp.full(points, 2, jnp.int32)])
+    xs = jnp.concatenate([jnp.zeros((1, 2), jnp.float32), jnp.stack([grid, zeros], 1),
+                          jnp.stack([zeros, grid], 1)])
+    k_env, x_env = to_env_action(3, ks, xs)
+    rewards = jax.vmap(lambda k, x: step(p, s, k, x)[2])(k_env, x_env)
+    best = jnp.argmax(rewards)
+    return ks[best], xs[best]
 
 
 # --------------------------------------------------------------------------- Gymnasium wrapper

@@ -10,6 +10,10 @@ updates (paper Sections 3-4, Algorithm 1, Table 2). Readable top to bottom; pure
   x~ = clip(x'(s') + clip(N(0, sigma), -c, c), -1, 1).
 * Both critics minimize the squared TD error; every ``policy_delay`` updates the actor minimizes
   -sum_k Q_1(s, k, x(s)) (mean over the batch) and the targets move by soft updates (tau).
+* ``teacher_weight`` > 0 (off by default): DP's best action of a grid at each visited state
+  (env.teacher_action, training only) labels each transition; the critics add a large-margin
+  loss ranking its discrete action first (:func:`teacher_margin_loss`) and the actor a squared
+  error to its parameter (:func:`teacher_bc_loss`).
 * ``algo="pdqn"``: one critic, no smoothing, delay 1. ``algo="mp-dqn"``: multi-pass Q, so that
   Q_k sees only x_k (the other parameter zeroed), with twin critics as pdqn-td3.
 
@@ -140,11 +144,42 @@ def td_target(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
     return batch.reward + g * (1.0 - batch.done) * q_next
 
 
+TEACHER_MARGIN = 0.05
+"""The large-margin loss's margin [reward units, the shaped reward times reward_scale]: a
+discrete action other than the teacher's must score this much less (DQfD's l(a_E, a))."""
+
+
+def teacher_margin_loss(q, teacher_k, weight: float):
+    """DQfD's large-margin loss on the critics' values ``q`` (n_critics, B, K) of the batch's
+    states at its stored parameters: ``weight`` x the mean over the labelled samples (k* >= 0;
+    -1 is unlabelled) of max_k [Q_i(s, k, x) + m 1(k != k*)] - Q_i(s, k*, x), summed over the
+    critics. Zero where every critic ranks the teacher's action k* first by the margin m."""
+    labelled = teacher_k >= 0
+    tk = jnp.maximum(teacher_k, 0)
+    margin = TEACHER_MARGIN * (jnp.arange(q.shape[-1])[None, :] != tk[:, None])
+    q_star = jnp.take_along_axis(q, tk[None, :, None], axis=-1)[..., 0]
+    viol = jnp.where(labelled[None], jnp.max(q + margin[None], axis=-1) - q_star, 0.0)
+    return weight * jnp.sum(viol) / jnp.maximum(jnp.sum(labelled), 1)
+
+
+def teacher_bc_loss(p, teacher_k, teacher_x, weight: float, n_modes: int):
+    """``weight`` x the mean squared error of the actor's parameters ``p`` (B, 2) against the
+    teacher's, on the parameter the teacher's action uses (MODE_PARAMS: series x_0, clutched
+    x_1, EV none) of the labelled samples."""
+    masks = jnp.asarray(MODE_PARAMS[n_modes], jnp.float32)
+    m = masks[jnp.maximum(teacher_k, 0)] * (teacher_k >= 0)[:, None]
+    return weight * jnp.sum(m * (p - teacher_x) ** 2) / jnp.maximum(jnp.sum(m), 1.0)
+
+
 def critic_loss(critics, cfg: Config, batch: Batch, y):
-    """Sum over critics of the mean squared TD error of the taken discrete action."""
+    """Sum over critics of the mean squared TD error of the taken discrete action (plus, with
+    the teacher, :func:`teacher_margin_loss` on the same forward pass)."""
     q = critics_apply(critics, batch.obs, batch.x, cfg.multipass)           # (n, B, 2)
     q_taken = jnp.take_along_axis(q, batch.k[None, :, None], axis=-1)[..., 0]  # (n, B)
-    return jnp.sum(jnp.mean((q_taken - y[None]) ** 2, axis=-1)), jnp.mean(q_taken)
+    loss = jnp.sum(jnp.mean((q_taken - y[None]) ** 2, axis=-1))
+    if cfg.teacher:
+        loss = loss + teacher_margin_loss(q, batch.teacher_k, cfg.teacher_weight)
+    return loss, jnp.mean(q_taken)
 
 
 def actor_loss(actor, critics, cfg: Config, obs):
@@ -154,7 +189,7 @@ def actor_loss(actor, critics, cfg: Config, obs):
     return -jnp.mean(jnp.sum(q1, axis=-1))
 
 
-def actor_loss_and_grad(actor, critics, cfg: Config, obs):
+def actor_loss_and_grad(actor, critics, cfg: Config, obs, batch: Batch | None = None):
     """The actor loss and its gradient. ``bound="inverting"``: Hausknecht & Stone's inverting
     gradients (2016) on the unsquashed parameters p: dQ/dp is scaled by (1 - p) / 2 where it
     pushes p up and by (p + 1) / 2 where it pushes p down, so that p approaches the bounds
@@ -163,8 +198,13 @@ def actor_loss_and_grad(actor, critics, cfg: Config, obs):
 
     ``actor_grad="own"``: every head Q_k still sees both parameters, but only those of action k
     (MODE_PARAMS) carry its gradient (the others pass through stop_gradient), so that the value
-    of EV or series does not move the clutched engine torque, and so on."""
-    if cfg.bound == "tanh" and cfg.actor_grad == "all":
+    of EV or series does not move the clutched engine torque, and so on.
+
+    With the teacher (``batch`` holds its labels), :func:`teacher_bc_loss` of the parameters p
+    (unclipped with inverting gradients, tanh's output otherwise) is added, its gradient to p
+    taken unscaled by the inverting factor."""
+    teach = cfg.teacher and batch is not None
+    if cfg.bound == "tanh" and cfg.actor_grad == "all" and not teach:
         return jax.value_and_grad(actor_loss)(actor, critics, cfg, obs)
     c1 = jax.tree_util.tree_map(lambda a: a[0], critics)
     if cfg.bound == "tanh":
@@ -181,14 +221,16 @@ def actor_loss_and_grad(actor, critics, cfg: Config, obs):
     else:
         q_sum = lambda x: jnp.sum(critic_apply(c1, obs, x, cfg.multipass))  # noqa: E731
     q, dq = jax.value_and_grad(q_sum)(p)
-    if cfg.bound == "tanh":
-        n = obs.shape[0]
-        (grads,) = vjp(-dq / n)
-        return -q / n, grads
-    scale = jnp.where(dq > 0, (1.0 - p) * 0.5, (p + 1.0) * 0.5)
     n = obs.shape[0]
-    (grads,) = vjp(-dq * scale / n)
-    return -q / n, grads
+    cot = -dq / n if cfg.bound == "tanh" else -dq * jnp.where(
+        dq > 0, (1.0 - p) * 0.5, (p + 1.0) * 0.5) / n
+    loss = -q / n
+    if teach:
+        bc, d_bc = jax.value_and_grad(teacher_bc_loss)(p, batch.teacher_k, batch.teacher_x,
+                                                       cfg.teacher_weight, cfg.action_modes)
+        cot, loss = cot + d_bc, loss + bc
+    (grads,) = vjp(cot)
+    return loss, grads
 
 
 def soft_update(target, online, tau):
@@ -207,7 +249,7 @@ def update(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
     n = agent.updates + 1
 
     def delayed(_):
-        a_loss, g = actor_loss_and_grad(agent.actor, critics, cfg, batch.obs)
+        a_loss, g = actor_loss_and_grad(agent.actor, critics, cfg, batch.obs, batch)
         u, a_state = a_opt.update(g, agent.actor_opt, agent.actor)
         actor = optax.apply_updates(agent.actor, u)
         return (actor, a_state, soft_update(agent.actor_target, actor, cfg.tau),
@@ -333,14 +375,27 @@ def train_chunk(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
     return jax.lax.scan(body, ts, None, length=n_steps)
 
 
+def label_pending(cfg: Config, params: E.EnvParams, buf: Buffer, pending: E.EnvState) -> Buffer:
+    """The teacher's labels of the last ``teacher_every`` vectorized steps' transitions, from
+    their states ``pending`` (leading axes: step, environment), written into the buffer where
+    :func:`~phev_ems.rl.buffer.buffer_add_many` stored them (the newest slots, step-major)."""
+    flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), pending)
+    k, x = jax.vmap(lambda s: E.teacher_action(params, s, cfg.teacher_points))(flat)
+    cap = buf.obs.shape[0]
+    i = (buf.ptr - k.shape[0] + jnp.arange(k.shape[0])) % cap
+    return buf._replace(teacher_k=buf.teacher_k.at[i].set(k), teacher_x=buf.teacher_x.at[i].set(x))
+
+
 def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
     """:func:`train_chunk` with ``cfg.n_envs`` environments stepped in parallel (vmap):
     ``n_steps`` environment steps in all, i.e. ``n_steps // n_envs`` vectorized steps, each
     followed by ``cfg.updates_per_step`` gradient updates. Per-step metrics have a leading
     axis of vectorized steps and one of environments."""
     m = cfg.n_envs
+    every = cfg.teacher_every
 
-    def body(ts: TrainState, _):
+    def body(carry, _):
+        ts, pending = carry
         key, k_act, k_upd, k_rst = jax.random.split(ts.key, 4)
         steps = ts.step + jnp.arange(m, dtype=jnp.int32)
         k, x = jax.vmap(lambda o, s, kk: explore(cfg, ts.agent, o, s, kk))(
@@ -348,7 +403,14 @@ def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: i
         ka, xa = to_env_action(cfg.action_modes, k, x)
         es, obs2, r, done, info = jax.vmap(lambda s, kk, xx: E.step(params, s, kk, xx))(
             ts.env_state, ka, xa)
-        buf = buffer_add_many(ts.buffer, ts.obs, k, x, r, obs2, done.astype(jnp.float32))
+        unlabelled = (jnp.full((m,), -1, jnp.int32), jnp.zeros((m, PARAM_DIM), jnp.float32))
+        buf = buffer_add_many(ts.buffer, ts.obs, k, x, r, obs2, done.astype(jnp.float32),
+                              unlabelled if cfg.teacher else None)
+        if cfg.teacher:   # the states of this group of steps, labelled after its last
+            j = (ts.step // m) % every
+            pending = jax.tree_util.tree_map(lambda p, a: p.at[j].set(a), pending, ts.env_state)
+            buf = jax.lax.cond(j == every - 1, lambda b: label_pending(cfg, params, b, pending),
+                               lambda b: b, buf)
         ep_cost, ep_return = es.ep_cost, es.ep_return
         es_reset, obs_reset = jax.vmap(lambda kk: E.reset(params, kk))(
             jax.random.split(k_rst, m))
@@ -372,9 +434,13 @@ def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: i
         agent, losses = jax.lax.cond(buf.size >= cfg.learning_starts, learn, _no_update, ts.agent)
         out = dict(reward=r, done=done, episode_cost=ep_cost, episode_return=ep_return,
                    infeasible=info["infeasible"], **{f"loss_{n}": v for n, v in losses.items()})
-        return TrainState(agent, buf, es, obs2, key, ts.step + m), out
+        return (TrainState(agent, buf, es, obs2, key, ts.step + m), pending), out
 
-    return jax.lax.scan(body, ts, None, length=n_steps // m)
+    # A chunk has whole groups of teacher_every steps (Config.validate): none spans two chunks.
+    pending = (jax.tree_util.tree_map(lambda a: jnp.zeros((every,) + a.shape, a.dtype),
+                                      ts.env_state) if cfg.teacher else None)
+    (ts, _), out = jax.lax.scan(body, (ts, pending), None, length=n_steps // m)
+    return ts, out
 
 
 def train_chunk_any(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):

@@ -1,0 +1,130 @@
+"""The DP teacher of PDQN-TD3 (Config.teacher_weight): its action, its labels in the replay
+buffer, its losses, and the settings it refuses."""
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phev_ems
+from phev_ems.rl import env as E
+from phev_ems.rl import pdqn_td3 as A
+from phev_ems.strategies.replay import ActionSequence
+
+SHORT = dict(cycle="nedc", repeat=1, total_steps=1200, chunk_steps=1200, learning_starts=256,
+             buffer_size=2000, epsilon_decay_steps=500)
+
+
+@pytest.fixture(scope="module")
+def veh():
+    return phev_ems.load_vehicle()
+
+
+def _teacher_run(p, soc0):
+    """The teacher acting on the whole cycle from ``soc0``: (engine torque [N m], clutch,
+    discrete labels) of every step."""
+    s, _ = E.reset(p, jax.random.PRNGKey(0), soc0)
+
+    def body(s, _):
+        k, x = E.teacher_action(p, s, 21)
+        s2, _, _, _, info = E.step(p, s, *A.to_env_action(3, k, x))
+        return s2, (info["engine_torque_nm"], info["clutch"], k)
+
+    _, out = jax.jit(lambda s: jax.lax.scan(body, s, None, length=p.n_steps))(s)
+    return [np.asarray(a) for a in out]
+
+
+def test_teacher_acts_close_to_dp_and_never_beats_it(veh):
+    """Acting with the teacher (DP's cost-to-go, the best of 43 of the agent's actions per step)
+    and replaying its actions through the common simulator costs no less than DP (DP is the
+    optimum of that problem; 0.1 % is DP's replay tolerance) and at most 3 % more (the grid and
+    the agent's action decoding), from a charge-sustaining and a blended SOC0."""
+    cyc = phev_ems.load_cycle("wltc")
+    p = E.make_env_params(veh, cyc, E.EnvConfig(shaping="dp", observation="trip"))
+    for soc0 in (0.32, 0.6):
+        torque, clutch, k = _teacher_run(p, soc0)
+        res = phev_ems.simulate(veh, cyc, ActionSequence.from_arrays(torque, clutch), soc0)
+        dp = phev_ems.solve_dp(veh, cyc, soc0).result.summary["cost_corrected_cny"]
+        cost = res.summary["cost_corrected_cny"]
+        assert res.summary["shortfall_s"] == 0
+        assert dp * (1 - 1e-3) <= cost <= dp * 1.03, (soc0, cost, dp)
+        if soc0 < 0.5:   # sustaining charge, it uses all three actions
+            assert set(np.unique(k).tolist()) == {0, 1, 2}
+
+
+def test_teacher_labels_stored_with_each_transition(veh):
+    """With teacher_weight > 0 the buffer keeps the teacher's label of every stored transition
+    (labelled in groups of teacher_every steps, so a whole chunk ends labelled): those of the
+    first vectorized step are the teacher's actions at the initial states; without it the
+    training state has no label arrays (the same checkpoints as before)."""
+    cfg = A.configure(A.Config(), **SHORT, teacher_weight=1.0, teacher_points=11)
+    from phev_ems.rl.train import env_params_of
+
+    p = env_params_of(cfg, veh, phev_ems.load_cycle("nedc"))
+    ts0 = A.init_train_state(cfg, p)
+    k0, x0 = jax.vmap(lambda s: E.teacher_action(p, s, 11))(ts0.env_state)
+    ts, m = A.train_chunk_jit(cfg, p, ts0, cfg.chunk_steps)
+    b = ts.buffer
+    n = int(b.size)
+    assert n == cfg.chunk_steps
+    np.testing.assert_array_equal(np.asarray(b.teacher_k[:4]), np.asarray(k0))
+    np.testing.assert_array_equal(np.asarray(b.teacher_x[:4]), np.asarray(x0))
+    labels = np.asarray(b.teacher_k[:n])
+    assert set(np.unique(labels).tolist()) == {0, 1, 2}    # all labelled, every action
+    assert np.isfinite(np.asarray(m["loss_actor"])[-1]).all()
+    plain = A.init_train_state(replace(cfg, teacher_weight=0.0), p)
+    assert plain.buffer.teacher_k is None and plain.buffer.teacher_x is None
+
+
+def test_teacher_losses_by_hand():
+    """The margin loss is zero where every critic ranks the teacher's action first by the
+    margin and grows by the violation otherwise, unlabelled samples (-1) left out; the actor's
+    term is the squared error of the parameter the teacher's action uses (none for EV), and the
+    actor's gradient gains exactly that term's gradient."""
+    rng = np.random.default_rng(0)
+    q = jnp.asarray(rng.normal(0, 0.1, (2, 6, 3)), jnp.float32)
+    tk = jnp.asarray([0, 1, 2, 1, 0, -1], jnp.int32)
+    m = A.TEACHER_MARGIN
+    expect = sum(max(float(q[i, b, j]) + (m if j != int(tk[b]) else 0.0) for j in range(3))
+                 - float(q[i, b, int(tk[b])]) for i in range(2) for b in range(5))
+    got = float(A.teacher_margin_loss(q, tk, 2.0))
+    assert got == pytest.approx(2.0 * expect / 5, rel=1e-5) and got > 0
+    ranked = q.at[:, jnp.arange(6), jnp.maximum(tk, 0)].add(1.0)   # k* first by > m
+    assert float(A.teacher_margin_loss(ranked, tk, 2.0)) == 0.0
+    p = jnp.asarray(rng.uniform(-1, 1, (6, 2)), jnp.float32)
+    tx = jnp.asarray(rng.uniform(-1, 1, (6, 2)), jnp.float32)
+    used = [(b, int(tk[b]) - 1) for b in range(5) if int(tk[b]) > 0]   # series x_0, clutch x_1
+    bc = np.mean([(float(p[b, j]) - float(tx[b, j])) ** 2 for b, j in used])
+    assert float(A.teacher_bc_loss(p, tk, tx, 2.0, 3)) == pytest.approx(2.0 * bc, rel=1e-5)
+    assert float(A.teacher_bc_loss(p, tk, p, 2.0, 3)) == 0.0
+
+    cfg = replace(A.Config(), teacher_weight=2.0)
+    agent = A.init_agent(cfg, jax.random.PRNGKey(3))
+    obs = jnp.asarray(rng.uniform(0, 1, (6, cfg.obs_dim)), jnp.float32)
+    batch = A.Batch(obs, tk, p, jnp.zeros(6), obs, jnp.zeros(6), tk, tx)
+    l0, g0 = A.actor_loss_and_grad(agent.actor, agent.critics, cfg, obs)
+    l1, g1 = A.actor_loss_and_grad(agent.actor, agent.critics, cfg, obs, batch)
+    l_bc, g_bc = jax.value_and_grad(
+        lambda a: A.teacher_bc_loss(A.mlp(a, obs), tk, tx, 2.0, 3))(agent.actor)
+    assert float(l1) == pytest.approx(float(l0) + float(l_bc), rel=1e-5)
+    for a, b, c in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g0),
+                       jax.tree_util.tree_leaves(g_bc)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b) + np.asarray(c), atol=1e-6)
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(shaping="none"), "needs shaping 'dp'"),
+    (dict(action_modes=2), "action_modes 3"),
+    (dict(n_envs=1), "vectorized"),
+    (dict(n_step=3), "one-step"),
+    (dict(teacher_points=0), "teacher_points must be >= 1"),
+    (dict(chunk_steps=1180), "multiple of teacher_every"),
+])
+def test_teacher_refuses_settings_it_cannot_serve(change, match):
+    cfg = A.configure(A.Config(), teacher_weight=1.0, **change)
+    with pytest.raises(phev_ems.InputError, match=match):
+        cfg.validate()
+    with pytest.raises(phev_ems.InputError, match="teacher_weight must be >= 0"):
+        replace(A.Config(), teacher_weight=-1.0).validate()
