@@ -159,3 +159,14 @@ def test_console_module_via_subprocess(tmp_path):
     assert bad.returncode == 2
     assert "Traceback" not in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and "soc0" in bad.stderr
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--teacher-weight", "1", "--shaping", "none"], "needs shaping 'dp'"),
+    (["--teacher-weight", "-1"], "teacher_weight must be >= 0"),
+    (["--teacher-weight", "x"], "--teacher-weight"),
+])
+def test_train_teacher_settings_refused_in_one_line(tmp_path, capsys, argv, fragment):
+    code, out, err = run_cli(["train", "--out", str(tmp_path / "run"), *argv], capsys)
+    assert_one_line_error(code, err, fragment)
+    assert not (tmp_path / "run").exists()

@@ -65,19 +65,20 @@ def _cmd_train(args) -> int:
     from .runfolder import check_out_dir, dumps
     from .vehicle import load_vehicle
 
-    out = args.out or f"runs/{args.algo}"
-    check_out_dir(out)
     seeds = seed_list(args.seeds)
     extra = {} if args.observation is None else dict(observation=args.observation)
     if args.shaping is not None:
         extra["shaping"] = args.shaping
     if args.charge_band is not None:
         extra["charge_band"] = args.charge_band
+    if args.teacher_weight is not None:
+        extra["teacher_weight"] = args.teacher_weight
     if args.steps is not None:
         extra["total_steps"] = args.steps
     cfg = configure(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
                     **extra).validate()
     out = args.out or f"runs/{args.algo}"
+    check_out_dir(out)     # after the settings are checked: a refused run leaves no folder
     veh = load_vehicle(args.vehicle)
     summary = train(cfg, seeds, out, veh=veh, resume=args.resume, progress=not args.json,
                     overwrite=args.overwrite, vehicle_file=args.vehicle)
@@ -224,6 +225,11 @@ def add_commands(sub):
                    help="charging hysteresis: a running engine below the charge reserve plus "
                         "this much SOC keeps charging at its most efficient series power (0: "
                         "off); default: the Config's (0.005)")
+    t.add_argument("--teacher-weight", type=float, default=None, metavar="W",
+                   help="weight of the DP teacher's losses (a margin on the critics, a squared "
+                        "error on the actor, from DP's best action of a grid at each visited "
+                        "state of the training cycle; needs shaping dp; 0: off); default: the "
+                        "Config's")
     t.set_defaults(func=_cmd_train)
 
     d = sub.add_parser("dp-study", help="DP cost and time over SOC and torque grids")
