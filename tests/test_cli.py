@@ -162,7 +162,7 @@ def test_console_module_via_subprocess(tmp_path):
 
 
 @pytest.mark.parametrize("argv, fragment", [
-    (["--teacher-weight", "1", "--shaping", "none"], "needs shaping 'dp'"),
+    (["--teacher-weight", "1", "--shaping", "none"], "teacher needs shaping 'dp'"),
     (["--teacher-weight", "-1"], "teacher_weight must be >= 0"),
     (["--teacher-weight", "x"], "--teacher-weight"),
 ])

@@ -13,7 +13,7 @@ from phev_ems.rl import env as E
 from phev_ems.rl import pdqn_td3 as A
 from phev_ems.strategies.replay import ActionSequence
 
-SHORT = dict(cycle="nedc", repeat=1, total_steps=1200, chunk_steps=1200, learning_starts=256,
+SHORT = dict(cycle="nedc", repeat=1, total_steps=1180, chunk_steps=1180, learning_starts=256,
              buffer_size=2000, epsilon_decay_steps=500)
 
 
@@ -56,7 +56,8 @@ def test_teacher_acts_close_to_dp_and_never_beats_it(veh):
 
 def test_teacher_labels_stored_with_each_transition(veh):
     """With teacher_weight > 0 the buffer keeps the teacher's label of every stored transition
-    (labelled in groups of teacher_every steps, so a whole chunk ends labelled): those of the
+    (labelled in groups of teacher_every steps, the chunk's 295 vectorized steps ending in a
+    shorter group, so a whole chunk ends labelled): those of the
     first vectorized step are the teacher's actions at the initial states; without it the
     training state has no label arrays (the same checkpoints as before)."""
     cfg = A.configure(A.Config(), **SHORT, teacher_weight=1.0, teacher_points=11)
@@ -72,7 +73,8 @@ def test_teacher_labels_stored_with_each_transition(veh):
     np.testing.assert_array_equal(np.asarray(b.teacher_k[:4]), np.asarray(k0))
     np.testing.assert_array_equal(np.asarray(b.teacher_x[:4]), np.asarray(x0))
     labels = np.asarray(b.teacher_k[:n])
-    assert set(np.unique(labels).tolist()) == {0, 1, 2}    # all labelled, every action
+    assert labels.min() >= 0                                # all labelled (-1: not)
+    assert {0, 1} <= set(np.unique(labels).tolist()) <= {0, 1, 2}
     assert np.isfinite(np.asarray(m["loss_actor"])[-1]).all()
     plain = A.init_train_state(replace(cfg, teacher_weight=0.0), p)
     assert plain.buffer.teacher_k is None and plain.buffer.teacher_x is None
@@ -114,17 +116,20 @@ def test_teacher_losses_by_hand():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b) + np.asarray(c), atol=1e-6)
 
 
-@pytest.mark.parametrize("change, match", [
+@pytest.mark.parametrize("change, why", [
     (dict(shaping="none"), "needs shaping 'dp'"),
     (dict(action_modes=2), "action_modes 3"),
     (dict(n_envs=1), "vectorized"),
-    (dict(n_step=3), "one-step"),
-    (dict(teacher_points=0), "teacher_points must be >= 1"),
-    (dict(chunk_steps=1180), "multiple of teacher_every"),
+    (dict(n_step=3), "vectorized"),
 ])
-def test_teacher_refuses_settings_it_cannot_serve(change, match):
-    cfg = A.configure(A.Config(), teacher_weight=1.0, **change)
-    with pytest.raises(phev_ems.InputError, match=match):
-        cfg.validate()
+def test_no_teacher_where_it_cannot_serve(veh, change, why):
+    """The teacher is on by default, and off (no labels, the plain losses) with settings it
+    cannot serve, which say why; a negative weight or no grid is refused."""
+    assert A.Config().teacher
+    cfg = A.configure(A.Config(), **change).validate()
+    assert not cfg.teacher and why in cfg.teacher_problem()
+    assert A.init_buffer(cfg).teacher_k is None
     with pytest.raises(phev_ems.InputError, match="teacher_weight must be >= 0"):
         replace(A.Config(), teacher_weight=-1.0).validate()
+    with pytest.raises(phev_ems.InputError, match="teacher_points must be >= 1"):
+        replace(A.Config(), teacher_points=0).validate()

@@ -77,6 +77,8 @@ def _cmd_train(args) -> int:
         extra["total_steps"] = args.steps
     cfg = configure(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
                     **extra).validate()
+    if (args.teacher_weight or 0) > 0 and not cfg.teacher:   # asked for, and cannot serve
+        raise InputError(f"--teacher-weight: {cfg.teacher_problem()}")
     out = args.out or f"runs/{args.algo}"
     check_out_dir(out)     # after the settings are checked: a refused run leaves no folder
     veh = load_vehicle(args.vehicle)

@@ -119,21 +119,25 @@ class Config:
     n_step: int = 1
     """Steps of the return in the TD target (1: the paper's one-step target; see
     buffer_sample_nstep)."""
-    teacher_weight: float = 0.0
-    """Weight of the DP teacher's losses (0: off). With shaping ``dp`` the environment knows
+    teacher_weight: float = 1.0
+    """Weight of the DP teacher's losses (0: off; 1 since stop 22, docs/pdqn_td3.md, "DP
+    teacher"). With shaping ``dp`` the environment knows
     DP's cost-to-go of the training cycle, so it can name the best of a grid of the agent's
     actions at every state the agent visits (env.teacher_action; training only, never at
     evaluation). The label is stored with each transition; the critics get a large-margin loss
     that ranks the teacher's discrete action first (DQfD, Hester et al. 2018) and the actor a
     squared error to the teacher's parameter of that action, both times this weight (see
-    pdqn_td3.teacher_losses)."""
-    teacher_points: int = 21
-    """Grid points per continuous parameter of the teacher's search (2 x points + 1 actions)."""
+    pdqn_td3.teacher_margin_loss, teacher_bc_loss). Only with the settings it can serve
+    (``teacher``): with shaping ``none``, the paper's 2 actions or one environment there is no
+    teacher."""
+    teacher_points: int = 11
+    """Grid points per continuous parameter of the teacher's search (2 x points + 1 actions;
+    21 was measured too: no better, and slower)."""
     teacher_every: int = 10
     """The teacher labels the states of this many vectorized steps at once, after the last of
-    them (one batched search instead of ten: on a CPU the search's cost is in its number of
-    operations, not their size); until then their transitions are unlabelled (no teacher
-    loss)."""
+    them (one batched search instead of ten: on a CPU the search's cost is mostly in its number
+    of operations, not their size); until then their transitions are unlabelled (no teacher
+    loss). Groups start at each chunk's start; a shorter last group is labelled at its end."""
 
     def validate(self):
         if self.algo not in ALGOS:
@@ -158,25 +162,25 @@ class Config:
             raise InputError(f"action_modes must be 2 or 3, got {self.action_modes}")
         if self.teacher_weight < 0:
             raise InputError(f"teacher_weight must be >= 0, got {self.teacher_weight}")
-        if self.teacher:
-            if self.env.shaping != "dp":
-                raise InputError("teacher_weight > 0 needs shaping 'dp' (the teacher is DP's "
-                                 "cost-to-go of the training cycle)")
-            if self.action_modes != 3 or (self.n_envs == 1 and self.n_step == 1):
-                raise InputError("teacher_weight > 0 needs action_modes 3 and the vectorized "
-                                 "training (n_envs > 1)")
-            if self.n_step > 1:
-                raise InputError("teacher_weight > 0 needs one-step targets (n_step 1)")
-            if (self.chunk_steps // self.n_envs) % self.teacher_every:
-                raise InputError(f"the vectorized steps of a chunk ({self.chunk_steps} / "
-                                 f"{self.n_envs}) must be a multiple of teacher_every "
-                                 f"({self.teacher_every})")
         return self
 
     @property
     def teacher(self) -> bool:
-        """Whether the DP teacher's losses are on (teacher_weight > 0)."""
-        return self.teacher_weight > 0
+        """Whether the DP teacher is on: teacher_weight > 0 where it can serve, i.e. with
+        shaping ``dp`` (its DP cost-to-go), 3 action modes, the vectorized training (n_envs >
+        1) and one-step targets. Elsewhere (the paper's settings, the unshaped reward) there is
+        no teacher, whatever the weight (``teacher_problem`` says why)."""
+        return self.teacher_weight > 0 and self.teacher_problem() is None
+
+    def teacher_problem(self) -> str | None:
+        """Why the DP teacher cannot serve these settings, or None."""
+        if self.env.shaping != "dp":
+            return "the DP teacher needs shaping 'dp' (DP's cost-to-go of the training cycle)"
+        if self.action_modes != 3:
+            return "the DP teacher needs action_modes 3 (EV, series, clutch engaged)"
+        if self.n_envs == 1 or self.n_step > 1:
+            return "the DP teacher needs the vectorized training (n_envs > 1, n_step 1)"
+        return None
 
     @property
     def obs_dim(self) -> int:

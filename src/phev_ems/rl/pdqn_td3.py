@@ -394,7 +394,7 @@ def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: i
     m = cfg.n_envs
     every = cfg.teacher_every
 
-    def body(carry, _):
+    def body(carry, i):
         ts, pending = carry
         key, k_act, k_upd, k_rst = jax.random.split(ts.key, 4)
         steps = ts.step + jnp.arange(m, dtype=jnp.int32)
@@ -407,7 +407,7 @@ def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: i
         buf = buffer_add_many(ts.buffer, ts.obs, k, x, r, obs2, done.astype(jnp.float32),
                               unlabelled if cfg.teacher else None)
         if cfg.teacher:   # the states of this group of steps, labelled after its last
-            j = (ts.step // m) % every
+            j = i % every
             pending = jax.tree_util.tree_map(lambda p, a: p.at[j].set(a), pending, ts.env_state)
             buf = jax.lax.cond(j == every - 1, lambda b: label_pending(cfg, params, b, pending),
                                lambda b: b, buf)
@@ -436,10 +436,16 @@ def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: i
                    infeasible=info["infeasible"], **{f"loss_{n}": v for n, v in losses.items()})
         return (TrainState(agent, buf, es, obs2, key, ts.step + m), pending), out
 
-    # A chunk has whole groups of teacher_every steps (Config.validate): none spans two chunks.
+    # Groups of teacher_every steps from the chunk's start; a last, shorter group is labelled
+    # at the chunk's end, so every transition of a chunk leaves it labelled.
+    n_vec = n_steps // m
     pending = (jax.tree_util.tree_map(lambda a: jnp.zeros((every,) + a.shape, a.dtype),
                                       ts.env_state) if cfg.teacher else None)
-    (ts, _), out = jax.lax.scan(body, (ts, pending), None, length=n_steps // m)
+    (ts, pending), out = jax.lax.scan(body, (ts, pending), jnp.arange(n_vec))
+    rest = n_vec % every if cfg.teacher else 0
+    if rest:
+        last = jax.tree_util.tree_map(lambda p: p[:rest], pending)
+        ts = ts._replace(buffer=label_pending(cfg, params, ts.buffer, last))
     return ts, out
 
 
