@@ -228,6 +228,24 @@ def test_resume_reads_an_option_added_since_at_its_off_value(tmp_path):
         _check_out(on, tmp_path, resume=True)
 
 
+def test_resume_reads_an_option_turned_on_since_at_its_off_value(tmp_path):
+    """The DP teacher was added off and turned on by default later (sweep.TURNED_ON): a folder
+    whose spec.json lacks teacher_weight ran without it, so it resumes with the variant at 0
+    and is refused with the variant at today's default."""
+    from phev_ems.sweep import TURNED_ON, _check_out
+
+    assert TURNED_ON == {"teacher_weight": 0.0} and Config().teacher_weight > 0
+    off = load_spec(_spec(tmp_path, TINY.replace("steps = 1180\n",
+                                                 "steps = 1180\nteacher_weight = 0.0\n")))
+    old = off.as_dict()
+    for v in old["variants"]:
+        del v["config"]["teacher_weight"]
+    (tmp_path / "spec.json").write_text(json.dumps(old))
+    _check_out(off, tmp_path, resume=True)
+    with pytest.raises(InputError, match="more than added variants"):
+        _check_out(load_spec(_spec(tmp_path, TINY, "t2.toml")), tmp_path, resume=True)
+
+
 def test_compile_cache_dir_choice(monkeypatch, tmp_path):
     """PHEV_EMS_JAX_CACHE wins, then JAX's own variable, then ~/.cache; ``off`` turns it off."""
     from phev_ems.runner import compile_cache_dir

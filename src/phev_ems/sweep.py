@@ -284,6 +284,11 @@ def baselines(spec: Spec, veh, out: Path, progress: bool = True) -> dict:
     return cache
 
 
+TURNED_ON = {"teacher_weight": 0.0}
+"""Options added off and turned on by default later, with their off value: a trial that
+started before they existed ran without them (the DP teacher, on since stop 22)."""
+
+
 def _check_out(spec: Spec, out: Path, resume: bool):
     """A new sweep needs a fresh folder. ``--resume`` accepts the spec the folder was started
     with, or one that only adds variants: every variant already there must have the same
@@ -307,7 +312,7 @@ def _check_out(spec: Spec, out: Path, resume: bool):
     from .rl.pdqn_td3 import Config
 
     default = {**as_flat_dict(Config()),
-               **{f"env.{k}": v for k, v in as_flat_dict(EnvConfig()).items()}}
+               **{f"env.{k}": v for k, v in as_flat_dict(EnvConfig()).items()}, **TURNED_ON}
     def as_now(v):  # an old variant's config, with the options added since at their off value
         return {**{k: default[k] for k in now[v["name"]] if k not in v["config"]}, **v["config"]}
 
