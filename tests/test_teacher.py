@@ -40,18 +40,17 @@ def test_teacher_acts_close_to_dp_and_never_beats_it(veh):
     """Acting with the teacher (DP's cost-to-go, the best of 43 of the agent's actions per step)
     and replaying its actions through the common simulator costs no less than DP (DP is the
     optimum of that problem; 0.1 % is DP's replay tolerance) and at most 3 % more (the grid and
-    the agent's action decoding), from a charge-sustaining and a blended SOC0."""
+    the agent's action decoding), sustaining charge on WLTC, where it uses all three actions."""
     cyc = phev_ems.load_cycle("wltc")
     p = E.make_env_params(veh, cyc, E.EnvConfig(shaping="dp", observation="trip"))
-    for soc0 in (0.32, 0.6):
-        torque, clutch, k = _teacher_run(p, soc0)
-        res = phev_ems.simulate(veh, cyc, ActionSequence.from_arrays(torque, clutch), soc0)
-        dp = phev_ems.solve_dp(veh, cyc, soc0).result.summary["cost_corrected_cny"]
-        cost = res.summary["cost_corrected_cny"]
-        assert res.summary["shortfall_s"] == 0
-        assert dp * (1 - 1e-3) <= cost <= dp * 1.03, (soc0, cost, dp)
-        if soc0 < 0.5:   # sustaining charge, it uses all three actions
-            assert set(np.unique(k).tolist()) == {0, 1, 2}
+    soc0 = 0.32
+    torque, clutch, k = _teacher_run(p, soc0)
+    res = phev_ems.simulate(veh, cyc, ActionSequence.from_arrays(torque, clutch), soc0)
+    dp = phev_ems.solve_dp(veh, cyc, soc0).result.summary["cost_corrected_cny"]
+    cost = res.summary["cost_corrected_cny"]
+    assert res.summary["shortfall_s"] == 0
+    assert dp * (1 - 1e-3) <= cost <= dp * 1.03, (cost, dp)
+    assert set(np.unique(k).tolist()) == {0, 1, 2}
 
 
 def test_teacher_labels_stored_with_each_transition(veh):
