@@ -335,9 +335,10 @@ def train_config(cfg: CompareConfig):
 
     name, repeat = cfg.experiments[0]
     tcfg = configure(Config(), total_steps=cfg.steps, cycle=name, repeat=repeat)
-    if cfg.quick:
+    if cfg.quick:   # and no DP teacher: its search compiles for longer than this training runs
         tcfg = configure(tcfg, total_steps=2 * 1180, chunk_steps=1180, cycle="nedc", repeat=1,
-                         learning_starts=256, buffer_size=10_000, epsilon_decay_steps=1000)
+                         learning_starts=256, buffer_size=10_000, epsilon_decay_steps=1000,
+                         teacher_weight=0.0)
     return tcfg
 
 

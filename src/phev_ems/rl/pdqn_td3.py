@@ -177,7 +177,7 @@ def critic_loss(critics, cfg: Config, batch: Batch, y):
     q = critics_apply(critics, batch.obs, batch.x, cfg.multipass)           # (n, B, 2)
     q_taken = jnp.take_along_axis(q, batch.k[None, :, None], axis=-1)[..., 0]  # (n, B)
     loss = jnp.sum(jnp.mean((q_taken - y[None]) ** 2, axis=-1))
-    if cfg.teacher:
+    if cfg.teacher and batch.teacher_k is not None:   # a batch without labels: none
         loss = loss + teacher_margin_loss(q, batch.teacher_k, cfg.teacher_weight)
     return loss, jnp.mean(q_taken)
 
@@ -203,7 +203,7 @@ def actor_loss_and_grad(actor, critics, cfg: Config, obs, batch: Batch | None = 
     With the teacher (``batch`` holds its labels), :func:`teacher_bc_loss` of the parameters p
     (unclipped with inverting gradients, tanh's output otherwise) is added, its gradient to p
     taken unscaled by the inverting factor."""
-    teach = cfg.teacher and batch is not None
+    teach = cfg.teacher and batch is not None and batch.teacher_k is not None
     if cfg.bound == "tanh" and cfg.actor_grad == "all" and not teach:
         return jax.value_and_grad(actor_loss)(actor, critics, cfg, obs)
     c1 = jax.tree_util.tree_map(lambda a: a[0], critics)
