@@ -13,7 +13,7 @@ from phev_ems.rl import env as E
 from phev_ems.rl import pdqn_td3 as A
 from phev_ems.strategies.replay import ActionSequence
 
-SHORT = dict(cycle="nedc", repeat=1, total_steps=1180, chunk_steps=1180, learning_starts=256,
+SHORT = dict(cycle="nedc", repeat=1, total_steps=1200, chunk_steps=1200, learning_starts=256,
              buffer_size=2000, epsilon_decay_steps=500)
 
 
@@ -55,8 +55,8 @@ def test_teacher_acts_close_to_dp_and_never_beats_it(veh):
 
 def test_teacher_labels_stored_with_each_transition(veh):
     """With teacher_weight > 0 the buffer keeps the teacher's label of every stored transition
-    (labelled in groups of teacher_every steps, the chunk's 295 vectorized steps ending in a
-    shorter group, so a whole chunk ends labelled): those of the
+    (labelled in groups of teacher_every steps, so a whole chunk ends labelled; 1180-step chunks,
+    which end in a shorter group, are trained by test_rl_training.py): those of the
     first vectorized step are the teacher's actions at the initial states; without it the
     training state has no label arrays (the same checkpoints as before)."""
     cfg = A.configure(A.Config(), **SHORT, teacher_weight=1.0, teacher_points=11)

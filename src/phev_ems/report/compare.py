@@ -46,7 +46,8 @@ class CompareConfig:
     seeds: tuple = TRAIN_SEEDS
     steps: int = TRAIN_STEPS
     quick: bool = False
-    """Tiny budgets (short training, coarse DP): the same pipeline, for tests."""
+    """Tiny budgets (short training without the DP teacher, coarse DP): the same pipeline, for
+    tests."""
     progress: bool = True
     max_concurrent: int | None = None
     """Seeds trained at once, in separate processes (rl.train.train; same results). None: the
