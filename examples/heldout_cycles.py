@@ -47,6 +47,13 @@ def policy_costs(veh, cyc, soc0: float, policies: dict) -> tuple[list, float]:
     return [r[KEY] for r in runs], max(r["shortfall_s"] for r in runs)
 
 
+def _add_beside(row: dict, veh, cyc, soc0: float, beside: dict) -> None:
+    """The second training's costs on one case into its row (the shortfall: the largest of
+    both trainings)."""
+    row["beside"], short = policy_costs(veh, cyc, soc0, beside)
+    row["shortfall_s"] = max(row["shortfall_s"], short)
+
+
 def held_out_rows(veh, policies: dict, beside: dict | None = None) -> dict:
     """{case: {"dp": CNY, baseline: CNY, "pdqn-td3": [CNY per seed], "shortfall_s": max}} (and
     "beside": [CNY per seed] of the second training, if given; the shortfall is then the
@@ -60,8 +67,7 @@ def held_out_rows(veh, policies: dict, beside: dict | None = None) -> dict:
                 row[b] = phev_ems.simulate(veh, cyc, b, soc0).summary[KEY]
             row["pdqn-td3"], row["shortfall_s"] = policy_costs(veh, cyc, soc0, policies)
             if beside:
-                row["beside"], short = policy_costs(veh, cyc, soc0, beside)
-                row["shortfall_s"] = max(row["shortfall_s"], short)
+                _add_beside(row, veh, cyc, soc0, beside)
             rows[f"{cyc.label} (held out)@{soc0}"] = row
             print(f"{cyc.label} SOC0 {soc0}: done", flush=True)
     return rows
@@ -74,9 +80,7 @@ def add_beside(veh, rows: dict, summary: dict, beside: dict) -> None:
         n, name = label.split("x", 1)
         cyc = phev_ems.load_cycle(name, int(n))
         for soc0 in by_soc:
-            row = rows[f"{label}@{soc0}"]
-            row["beside"], short = policy_costs(veh, cyc, float(soc0), beside)
-            row["shortfall_s"] = max(row["shortfall_s"], short)
+            _add_beside(rows[f"{label}@{soc0}"], veh, cyc, float(soc0), beside)
 
 
 def compare_rows(summary: dict) -> dict:

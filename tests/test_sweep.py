@@ -210,18 +210,24 @@ def test_paper_observation_spec_is_the_defaults_but_the_observation():
     assert spec.eval_cycles == (("wltc", 3), ("nedc", 5), ("cltc", 3), ("udds", 2), ("hwfet", 2))
 
 
+def _started_before(tmp_path, line: str, key: str):
+    """TINY's spec with ``line`` added, and in ``tmp_path`` the spec.json of a sweep started
+    before the option ``key`` existed (the key missing from every variant's config)."""
+    spec = load_spec(_spec(tmp_path, TINY.replace("steps = 1180\n", f"steps = 1180\n{line}\n")))
+    old = spec.as_dict()
+    for v in old["variants"]:
+        del v["config"][key]
+    (tmp_path / "spec.json").write_text(json.dumps(old))
+    return spec
+
+
 def test_resume_reads_an_option_added_since_at_its_off_value(tmp_path):
     """A folder started before an option existed (its spec.json lacks the key) resumes when the
     option is at its off value (the dataclass field's default), even where the agent's Config
     sets it otherwise; a variant that sets it on is a changed variant and is refused."""
     from phev_ems.sweep import _check_out
 
-    off = load_spec(_spec(tmp_path, TINY.replace("steps = 1180\n",
-                                                 "steps = 1180\ntrip_start_max = 0.0\n")))
-    old = off.as_dict()
-    for v in old["variants"]:
-        del v["config"]["env.trip_start_max"]
-    (tmp_path / "spec.json").write_text(json.dumps(old))
+    off = _started_before(tmp_path, "trip_start_max = 0.0", "env.trip_start_max")
     _check_out(off, tmp_path, resume=True)
     on = load_spec(_spec(tmp_path, TINY + "trip_start_max = 0.5\n", "t2.toml"))
     with pytest.raises(InputError, match="more than added variants"):
@@ -235,12 +241,7 @@ def test_resume_reads_an_option_turned_on_since_at_its_off_value(tmp_path):
     from phev_ems.sweep import TURNED_ON, _check_out
 
     assert TURNED_ON == {"teacher_weight": 0.0} and Config().teacher_weight > 0
-    off = load_spec(_spec(tmp_path, TINY.replace("steps = 1180\n",
-                                                 "steps = 1180\nteacher_weight = 0.0\n")))
-    old = off.as_dict()
-    for v in old["variants"]:
-        del v["config"]["teacher_weight"]
-    (tmp_path / "spec.json").write_text(json.dumps(old))
+    off = _started_before(tmp_path, "teacher_weight = 0.0", "teacher_weight")
     _check_out(off, tmp_path, resume=True)
     with pytest.raises(InputError, match="more than added variants"):
         _check_out(load_spec(_spec(tmp_path, TINY, "t2.toml")), tmp_path, resume=True)

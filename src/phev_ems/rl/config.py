@@ -121,9 +121,9 @@ class Config:
     buffer_sample_nstep)."""
     teacher_weight: float = 1.0
     """Weight of the DP teacher's losses (0: off; 1 since stop 22, docs/pdqn_td3.md, "DP
-    teacher"). With shaping ``dp`` the environment knows
-    DP's cost-to-go of the training cycle, so it can name the best of a grid of the agent's
-    actions at every state the agent visits (env.teacher_action; training only, never at
+    teacher"). With shaping ``dp`` the environment knows DP's cost-to-go of the training
+    cycle, so it can name the best of a grid of the agent's actions at every state the agent
+    visits (env.teacher_action; training only, never at
     evaluation). The label is stored with each transition; the critics get a large-margin loss
     that ranks the teacher's discrete action first (DQfD, Hester et al. 2018) and the actor a
     squared error to the teacher's parameter of that action, both times this weight (see

@@ -10,7 +10,7 @@ updates (paper Sections 3-4, Algorithm 1, Table 2). Readable top to bottom; pure
   x~ = clip(x'(s') + clip(N(0, sigma), -c, c), -1, 1).
 * Both critics minimize the squared TD error; every ``policy_delay`` updates the actor minimizes
   -sum_k Q_1(s, k, x(s)) (mean over the batch) and the targets move by soft updates (tau).
-* ``teacher_weight`` > 0 (off by default): DP's best action of a grid at each visited state
+* ``teacher_weight`` > 0 (1 by default; 0 off): DP's best action of a grid at each visited state
   (env.teacher_action, training only) labels each transition; the critics add a large-margin
   loss ranking its discrete action first (:func:`teacher_margin_loss`) and the actor a squared
   error to its parameter (:func:`teacher_bc_loss`).
@@ -171,13 +171,19 @@ def teacher_bc_loss(p, teacher_k, teacher_x, weight: float, n_modes: int):
     return weight * jnp.sum(m * (p - teacher_x) ** 2) / jnp.maximum(jnp.sum(m), 1.0)
 
 
+def _taught(cfg: Config, batch: Batch | None) -> bool:
+    """Whether the teacher's losses apply to ``batch``: the teacher is on and the batch holds
+    its labels (a batch without them, e.g. built by hand, has none)."""
+    return cfg.teacher and batch is not None and batch.teacher_k is not None
+
+
 def critic_loss(critics, cfg: Config, batch: Batch, y):
     """Sum over critics of the mean squared TD error of the taken discrete action (plus, with
     the teacher, :func:`teacher_margin_loss` on the same forward pass)."""
     q = critics_apply(critics, batch.obs, batch.x, cfg.multipass)           # (n, B, 2)
     q_taken = jnp.take_along_axis(q, batch.k[None, :, None], axis=-1)[..., 0]  # (n, B)
     loss = jnp.sum(jnp.mean((q_taken - y[None]) ** 2, axis=-1))
-    if cfg.teacher and batch.teacher_k is not None:   # a batch without labels: none
+    if _taught(cfg, batch):
         loss = loss + teacher_margin_loss(q, batch.teacher_k, cfg.teacher_weight)
     return loss, jnp.mean(q_taken)
 
@@ -203,7 +209,7 @@ def actor_loss_and_grad(actor, critics, cfg: Config, obs, batch: Batch | None = 
     With the teacher (``batch`` holds its labels), :func:`teacher_bc_loss` of the parameters p
     (unclipped with inverting gradients, tanh's output otherwise) is added, its gradient to p
     taken unscaled by the inverting factor."""
-    teach = cfg.teacher and batch is not None and batch.teacher_k is not None
+    teach = _taught(cfg, batch)
     if cfg.bound == "tanh" and cfg.actor_grad == "all" and not teach:
         return jax.value_and_grad(actor_loss)(actor, critics, cfg, obs)
     c1 = jax.tree_util.tree_map(lambda a: a[0], critics)
