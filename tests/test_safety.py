@@ -188,6 +188,8 @@ import sys
 import phev_ems
 from phev_ems.rl import pdqn_td3 as A
 from phev_ems.rl.train import train_seed
+from phev_ems.runner import enable_compile_cache
+enable_compile_cache()   # as the CLI does: the session's cache holds ref_run's programs
 cfg = A.configure(A.Config(), **{tiny!r})
 train_seed(cfg, phev_ems.load_vehicle(), __import__("pathlib").Path(sys.argv[1]), progress=False)
 """

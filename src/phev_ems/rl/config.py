@@ -119,9 +119,9 @@ class Config:
     n_step: int = 1
     """Steps of the return in the TD target (1: the paper's one-step target; see
     buffer_sample_nstep)."""
-    teacher_weight: float = 1.0
-    """Weight of the DP teacher's losses (0: off; 1 since stop 22, docs/pdqn_td3.md, "DP
-    teacher"). With shaping ``dp`` the environment knows DP's cost-to-go of the training
+    teacher_weight: float = 3.0
+    """Weight of the DP teacher's losses (0: off; 1 in stop 22, 3 since stop 23: 3 and 10 gave
+    2.5-2.8 / 3.4-3.5 % on 3xWLTC against 1's 3.2 / 3.7, docs/pdqn_td3.md, "DP teacher"). With shaping ``dp`` the environment knows DP's cost-to-go of the training
     cycle, so it can name the best of a grid of the agent's actions at every state the agent
     visits (env.teacher_action; training only, never at
     evaluation). The label is stored with each transition; the critics get a large-margin loss
@@ -133,11 +133,13 @@ class Config:
     teacher_points: int = 11
     """Grid points per continuous parameter of the teacher's search (2 x points + 1 actions;
     21 was measured too: no better, and slower)."""
-    teacher_every: int = 10
+    teacher_every: int = 30
     """The teacher labels the states of this many vectorized steps at once, after the last of
-    them (one batched search instead of ten: on a CPU the search's cost is mostly in its number
+    them (one batched search instead of 30: on a CPU the search's cost is mostly in its number
     of operations, not their size); until then their transitions are unlabelled (no teacher
-    loss). Groups start at each chunk's start; a shorter last group is labelled at its end."""
+    loss). Groups start at each chunk's start; a shorter last group is labelled at its end.
+    10 in stop 22; 30 trains ~15 % faster and measured the same (docs/pdqn_td3.md, "DP
+    teacher")."""
 
     def validate(self):
         if self.algo not in ALGOS:

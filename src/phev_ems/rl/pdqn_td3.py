@@ -10,7 +10,7 @@ updates (paper Sections 3-4, Algorithm 1, Table 2). Readable top to bottom; pure
   x~ = clip(x'(s') + clip(N(0, sigma), -c, c), -1, 1).
 * Both critics minimize the squared TD error; every ``policy_delay`` updates the actor minimizes
   -sum_k Q_1(s, k, x(s)) (mean over the batch) and the targets move by soft updates (tau).
-* ``teacher_weight`` > 0 (1 by default; 0 off): DP's best action of a grid at each visited state
+* ``teacher_weight`` > 0 (3 by default; 0 off): DP's best action of a grid at each visited state
   (env.teacher_action, training only) labels each transition; the critics add a large-margin
   loss ranking its discrete action first (:func:`teacher_margin_loss`) and the actor a squared
   error to its parameter (:func:`teacher_bc_loss`).
