@@ -87,9 +87,9 @@ def test_cli_train_observation_flag_reaches_config_and_policy(tmp_path):
 
     from phev_ems.cli import main
 
-    out = tmp_path / "run"
+    out = tmp_path / "run"   # without the teacher, whose search would compile for ~20 s more
     assert main(["train", "--observation", "paper", "--cycle", "nedc", "--repeat", "1",
-                 "--steps", "100", "--out", str(out), "--json"]) == 0
+                 "--steps", "100", "--teacher-weight", "0", "--out", str(out), "--json"]) == 0
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["env"]["observation"] == "paper" and cfg["total_steps"] == 100
     assert load_policy(out / "policy.npz").observation == "paper"
