@@ -4,6 +4,7 @@ the training runs evenly)."""
 
 from dataclasses import replace
 
+import jax
 import numpy as np
 import pytest
 from test_rl import SHORT
@@ -12,7 +13,7 @@ import phev_ems
 from phev_ems.rl import env as E
 from phev_ems.rl import pdqn_td3 as A
 from phev_ems.rl.policy import load_policy, save_policy
-from phev_ems.rl.train import train_seed
+from phev_ems.rl.train import env_params_of, train_seed
 
 
 @pytest.fixture(scope="module")
@@ -61,15 +62,19 @@ def test_resume_checks_config_and_damage(veh, tmp_path):
         train_seed(cfg, veh, tmp_path / "r", resume=True, progress=False)
 
 
+LEARN = dict(cycle="nedc", repeat=1, total_steps=8 * 1180, chunk_steps=1180, learning_starts=512,
+             buffer_size=20_000, epsilon_decay_steps=4000, seed=1)
+"""The learning check's training (the defaults, DP teacher included, on NEDC); the teacher-label
+test trains one chunk of it, so the two share one compiled chunk."""
+
+
 def test_short_training_learns(veh, tmp_path):
     """A real learning check: ~10k steps on NEDC cut the deterministic evaluation score (cost plus
     unmet demand and SOC-below-window penalties) clearly below the untrained policy's."""
     from phev_ems.rl.train import evaluate, policy_of, selection_score
 
-    cfg = A.configure(A.Config(), cycle="nedc", repeat=1, total_steps=8 * 1180, chunk_steps=1180,
-                      learning_starts=512, buffer_size=20_000, epsilon_decay_steps=4000, seed=1)
+    cfg = A.configure(A.Config(), **LEARN)
     cyc = phev_ems.load_cycle("nedc")
-    from phev_ems.rl.train import env_params_of
     params = env_params_of(cfg, veh, cyc)
     untrained = evaluate(veh, policy_of(cfg, A.init_train_state(cfg, params)), cyc)
     before = np.mean([selection_score(untrained[s]) for s in (0.8, 0.3)])
@@ -78,6 +83,32 @@ def test_short_training_learns(veh, tmp_path):
     after = np.mean([selection_score(trained[s]) for s in (0.8, 0.3)])
     assert after < 0.8 * before, (before, after)
     assert all(trained[s]["shortfall_s"] == 0 for s in (0.8, 0.3))
+
+
+def test_teacher_labels_stored_with_each_transition(veh):
+    """With the teacher on (the defaults) the buffer keeps the teacher's label of every stored
+    transition: labelled in groups of teacher_every vectorized steps, and the chunk's last,
+    shorter group (1180 steps: 295 vectorized steps) at its end, so a whole chunk ends
+    labelled; those of the first vectorized step are the teacher's actions at the initial
+    states. Without it the training state has no label arrays (the same checkpoints as before)."""
+    cfg = A.configure(A.Config(), **dict(LEARN, seed=0))   # the seed: not in the compiled chunk
+    assert cfg.teacher and (cfg.chunk_steps // cfg.n_envs) % cfg.teacher_every  # a short group
+    p = env_params_of(cfg, veh, phev_ems.load_cycle("nedc"))
+    ts0 = A.init_train_state(cfg, p)
+    k0, x0 = jax.jit(jax.vmap(lambda s: E.teacher_action(p, s, cfg.teacher_points)))(
+        ts0.env_state)
+    ts, m = A.train_chunk_jit(cfg, p, ts0, cfg.chunk_steps)
+    b = ts.buffer
+    n = int(b.size)
+    assert n == cfg.chunk_steps
+    np.testing.assert_array_equal(np.asarray(b.teacher_k[:4]), np.asarray(k0))
+    np.testing.assert_array_equal(np.asarray(b.teacher_x[:4]), np.asarray(x0))
+    labels = np.asarray(b.teacher_k[:n])
+    assert labels.min() >= 0                                # all labelled (-1: not)
+    assert {0, 1} <= set(np.unique(labels).tolist()) <= {0, 1, 2}
+    assert np.isfinite(np.asarray(m["loss_actor"])[-1]).all()
+    plain = A.init_train_state(replace(cfg, teacher_weight=0.0), p)
+    assert plain.buffer.teacher_k is None and plain.buffer.teacher_x is None
 
 
 def test_cli_train_observation_flag_reaches_config_and_policy(tmp_path):

@@ -1,5 +1,6 @@
-"""The DP teacher of PDQN-TD3 (Config.teacher_weight): its action, its labels in the replay
-buffer, its losses, and the settings it refuses."""
+"""The DP teacher of PDQN-TD3 (Config.teacher_weight): its action, its losses, and the settings
+it refuses (its labels in the replay buffer: test_rl_training.py, which shares the compiled
+training chunk with its learning test)."""
 
 from dataclasses import replace
 
@@ -12,9 +13,6 @@ import phev_ems
 from phev_ems.rl import env as E
 from phev_ems.rl import pdqn_td3 as A
 from phev_ems.strategies.replay import ActionSequence
-
-SHORT = dict(cycle="nedc", repeat=1, total_steps=1200, chunk_steps=1200, learning_starts=256,
-             buffer_size=2000, epsilon_decay_steps=500)
 
 
 @pytest.fixture(scope="module")
@@ -51,32 +49,6 @@ def test_teacher_acts_close_to_dp_and_never_beats_it(veh):
     assert res.summary["shortfall_s"] == 0
     assert dp * (1 - 1e-3) <= cost <= dp * 1.03, (cost, dp)
     assert set(np.unique(k).tolist()) == {0, 1, 2}
-
-
-def test_teacher_labels_stored_with_each_transition(veh):
-    """With teacher_weight > 0 the buffer keeps the teacher's label of every stored transition
-    (labelled in groups of teacher_every steps, so a whole chunk ends labelled; 1180-step chunks,
-    which end in a shorter group, are trained by test_rl_training.py): those of the
-    first vectorized step are the teacher's actions at the initial states; without it the
-    training state has no label arrays (the same checkpoints as before)."""
-    cfg = A.configure(A.Config(), **SHORT, teacher_weight=1.0, teacher_points=11)
-    from phev_ems.rl.train import env_params_of
-
-    p = env_params_of(cfg, veh, phev_ems.load_cycle("nedc"))
-    ts0 = A.init_train_state(cfg, p)
-    k0, x0 = jax.vmap(lambda s: E.teacher_action(p, s, 11))(ts0.env_state)
-    ts, m = A.train_chunk_jit(cfg, p, ts0, cfg.chunk_steps)
-    b = ts.buffer
-    n = int(b.size)
-    assert n == cfg.chunk_steps
-    np.testing.assert_array_equal(np.asarray(b.teacher_k[:4]), np.asarray(k0))
-    np.testing.assert_array_equal(np.asarray(b.teacher_x[:4]), np.asarray(x0))
-    labels = np.asarray(b.teacher_k[:n])
-    assert labels.min() >= 0                                # all labelled (-1: not)
-    assert {0, 1} <= set(np.unique(labels).tolist()) <= {0, 1, 2}
-    assert np.isfinite(np.asarray(m["loss_actor"])[-1]).all()
-    plain = A.init_train_state(replace(cfg, teacher_weight=0.0), p)
-    assert plain.buffer.teacher_k is None and plain.buffer.teacher_x is None
 
 
 def test_teacher_losses_by_hand():
