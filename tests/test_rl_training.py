@@ -7,7 +7,6 @@ from dataclasses import replace
 import jax
 import numpy as np
 import pytest
-from test_rl import SHORT
 
 import phev_ems
 from phev_ems.rl import env as E
@@ -21,8 +20,17 @@ def veh():
     return phev_ems.load_vehicle()
 
 
+LEARN = dict(cycle="nedc", repeat=1, total_steps=8 * 1180, chunk_steps=1180, learning_starts=512,
+             buffer_size=20_000, epsilon_decay_steps=4000, seed=1)
+"""The learning check's training (the defaults, DP teacher included, on NEDC). Every training
+of this file is one of it, shorter or with another seed, so all share one compiled chunk
+(pdqn_td3.train_chunk_jit: neither the seed nor the run's length is compiled in)."""
+RUN = dict(LEARN, total_steps=4 * 1180)
+"""4 chunks of LEARN: the determinism and resume tests."""
+
+
 def test_seeded_determinism_save_load_and_resume(veh, tmp_path):
-    cfg = A.configure(A.Config(), **SHORT)
+    cfg = A.configure(A.Config(), **RUN)
     a = train_seed(cfg, veh, tmp_path / "a", progress=False)
     # Interrupted after 2 chunks, resumed: the numbers of the uninterrupted run (which a
     # training that is not deterministic for its seed would not give either).
@@ -46,7 +54,7 @@ def test_seeded_determinism_save_load_and_resume(veh, tmp_path):
 def test_resume_checks_config_and_damage(veh, tmp_path):
     """A checkpoint is resumed only by the run that wrote it: other settings, another car or a
     damaged file are refused with a clear message naming the problem."""
-    cfg = A.configure(A.Config(), **SHORT)
+    cfg = A.configure(A.Config(), **RUN)
     train_seed(cfg, veh, tmp_path / "r", progress=False, stop_after_chunks=1)
     with pytest.raises(phev_ems.InputError, match="gamma"):
         train_seed(replace(cfg, gamma=0.9), veh, tmp_path / "r", resume=True, progress=False)
@@ -60,12 +68,6 @@ def test_resume_checks_config_and_damage(veh, tmp_path):
     ckpt.write_bytes(bytes(data[: len(data) // 2]))
     with pytest.raises(phev_ems.InputError, match="damaged checkpoint"):
         train_seed(cfg, veh, tmp_path / "r", resume=True, progress=False)
-
-
-LEARN = dict(cycle="nedc", repeat=1, total_steps=8 * 1180, chunk_steps=1180, learning_starts=512,
-             buffer_size=20_000, epsilon_decay_steps=4000, seed=1)
-"""The learning check's training (the defaults, DP teacher included, on NEDC); the teacher-label
-test trains one chunk of it, so the two share one compiled chunk."""
 
 
 def test_short_training_learns(veh, tmp_path):

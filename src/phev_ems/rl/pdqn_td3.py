@@ -469,5 +469,7 @@ _train_chunk_jit = jax.jit(train_chunk_any, static_argnums=(0, 3), donate_argnum
 def train_chunk_jit(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
     """:func:`train_chunk_any` compiled once for all seeds (the seed only draws the initial
     state, :func:`init_train_state`; with it in the static config every seed compiled the chunk
-    again, ~10 s)."""
-    return _train_chunk_jit(replace(cfg, seed=0), params, ts, n_steps)
+    again, ~10 s) and, with constant learning rates, for every run length (``total_steps``
+    only sets the length of the learning-rate decay, :func:`optimizers`)."""
+    same = dict(seed=0) if cfg.lr_final_fraction != 1.0 else dict(seed=0, total_steps=1)
+    return _train_chunk_jit(replace(cfg, **same), params, ts, n_steps)
