@@ -186,7 +186,7 @@ def test_reproduction_spec_chain():
         v["trip-starts"].config, dict(soc0_low=0.8, soc0_high=0.8))
     assert v["trip-starts"].config == apply_overrides(
         Config(), dict(shaping="none", reward_scale=10.0, trip_ends=1, charge_band=0.0,
-                       teacher_weight=0.0, teacher_every=10))
+                       teacher_weight=0.0))
     # One departure per row, each on the row above, but for the side branch measured and not
     # kept (a row nothing extends), which the next row skips.
     names = [x.name for x in spec.variants]
@@ -245,6 +245,26 @@ def test_resume_reads_an_option_turned_on_since_at_its_off_value(tmp_path):
     _check_out(off, tmp_path, resume=True)
     with pytest.raises(InputError, match="more than added variants"):
         _check_out(load_spec(_spec(tmp_path, TINY, "t2.toml")), tmp_path, resume=True)
+
+
+def test_resume_ignores_the_settings_of_an_option_that_is_off(tmp_path):
+    """A trial with the teacher off is the same trial whatever its teacher grid and batches
+    (sweep.IDLE_WHEN_OFF): a folder that recorded other values resumes; with the teacher on
+    they matter, and a changed one is refused."""
+    from phev_ems.sweep import _check_out
+
+    for weight, ok in (("0.0", True), ("1.0", False)):
+        text = TINY.replace("steps = 1180\n", f"steps = 1180\nteacher_weight = {weight}\n")
+        spec = load_spec(_spec(tmp_path, text, f"t{weight}.toml"))
+        old = spec.as_dict()
+        for v in old["variants"]:
+            v["config"]["teacher_every"] = Config().teacher_every + 7
+        (tmp_path / "spec.json").write_text(json.dumps(old))
+        if ok:
+            _check_out(spec, tmp_path, resume=True)
+        else:
+            with pytest.raises(InputError, match="more than added variants"):
+                _check_out(spec, tmp_path, resume=True)
 
 
 def test_compile_cache_dir_choice(monkeypatch, tmp_path):

@@ -288,6 +288,11 @@ TURNED_ON = {"teacher_weight": 0.0}
 """Options added off and turned on by default later, with their off value: a trial that
 started before they existed ran without them (the DP teacher, on since stop 22)."""
 
+IDLE_WHEN_OFF = {"teacher_weight": ("teacher_points", "teacher_every")}
+"""Options that change nothing while the option they serve is 0 (off): a trial with the
+teacher off is the same trial whatever its grid and batch settings (their defaults changed
+in stop 23)."""
+
 
 def _check_out(spec: Spec, out: Path, resume: bool):
     """A new sweep needs a fresh folder. ``--resume`` accepts the spec the folder was started
@@ -314,7 +319,12 @@ def _check_out(spec: Spec, out: Path, resume: bool):
     default = {**as_flat_dict(Config()),
                **{f"env.{k}": v for k, v in as_flat_dict(EnvConfig()).items()}, **TURNED_ON}
     def as_now(v):  # an old variant's config, with the options added since at their off value
-        return {**{k: default[k] for k in now[v["name"]] if k not in v["config"]}, **v["config"]}
+        cfg = {**{k: default[k] for k in now[v["name"]] if k not in v["config"]}, **v["config"]}
+        new = now[v["name"]]
+        for key, idle in IDLE_WHEN_OFF.items():   # and today's values of what it left idle
+            if cfg.get(key) == 0 and new.get(key) == 0:
+                cfg.update({k: new[k] for k in idle if k in new})
+        return cfg
 
     kept = all(v["name"] in now and now[v["name"]] == as_now(v) for v in old["variants"])
     if not (same_frame and kept):
