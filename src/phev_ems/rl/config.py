@@ -121,12 +121,13 @@ class Config:
     buffer_sample_nstep)."""
     teacher_weight: float = 3.0
     """Weight of the DP teacher's losses (0: off; 1 in stop 22, 3 since stop 23: 3 and 10 gave
-    2.5-2.8 / 3.4-3.5 % on 3xWLTC against 1's 3.2 / 3.7, docs/pdqn_td3.md, "DP teacher"). With shaping ``dp`` the environment knows DP's cost-to-go of the training
-    cycle, so it can name the best of a grid of the agent's actions at every state the agent
-    visits (env.teacher_action; training only, never at
-    evaluation). The label is stored with each transition; the critics get a large-margin loss
-    that ranks the teacher's discrete action first (DQfD, Hester et al. 2018) and the actor a
-    squared error to the teacher's parameter of that action, both times this weight (see
+    2.5-2.8 / 3.4-3.5 % on 3xWLTC against 1's 3.2 / 3.7, and the same elsewhere;
+    docs/pdqn_td3.md, "DP teacher"). With shaping ``dp`` the environment knows DP's cost-to-go
+    of the training cycle, so it can name the best of a grid of the agent's actions at every
+    state the agent visits (env.teacher_action; training only, never at evaluation). The label
+    is stored with each transition; the critics get a large-margin loss that ranks the
+    teacher's discrete action first (DQfD, Hester et al. 2018) and the actor a squared error to
+    the teacher's parameter of that action, both times this weight (see
     pdqn_td3.teacher_margin_loss, teacher_bc_loss). Only with the settings it can serve
     (``teacher``): with shaping ``none``, the paper's 2 actions or one environment there is no
     teacher."""
