@@ -596,7 +596,7 @@ def test_vectorized_training_chunk_counts_and_buffer(veh):
     """n_envs environments in the training chunk: chunk_steps environment steps in all, every
     transition stored once, the step counter at chunk_steps."""
     cfg = A.configure(A.Config(), **SHORT, observation="trip", trip_gain=5.0, n_envs=4,
-                      updates_per_step=2, teacher_weight=0.0)   # the teacher: test_teacher.py
+                      updates_per_step=2, teacher_weight=0.0)   # its labels: test_rl_training.py
     cyc = phev_ems.load_cycle("nedc")
     from phev_ems.rl.train import env_params_of
     p = env_params_of(cfg, veh, cyc)

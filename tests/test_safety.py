@@ -26,8 +26,8 @@ from phev_ems.rl.train import train, train_seed
 TINY = dict(cycle="nedc", repeat=1, total_steps=3 * 1180, chunk_steps=1180, learning_starts=256,
             buffer_size=10_000, epsilon_decay_steps=1000, teacher_weight=0.0)
 """Interruption and resume machinery, not learning: without the DP teacher, whose search
-compiles for ~30 s (tests/test_teacher.py covers it; the resume tests of test_rl_training.py
-train with it)."""
+compiles for ~30 s (tests/test_teacher.py covers it, and test_rl_training.py trains and
+resumes with it)."""
 
 
 @pytest.fixture(scope="module")

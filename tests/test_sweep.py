@@ -210,15 +210,22 @@ def test_paper_observation_spec_is_the_defaults_but_the_observation():
     assert spec.eval_cycles == (("wltc", 3), ("nedc", 5), ("cltc", 3), ("udds", 2), ("hwfet", 2))
 
 
-def _started_before(tmp_path, line: str, key: str):
-    """TINY's spec with ``line`` added, and in ``tmp_path`` the spec.json of a sweep started
-    before the option ``key`` existed (the key missing from every variant's config)."""
-    spec = load_spec(_spec(tmp_path, TINY.replace("steps = 1180\n", f"steps = 1180\n{line}\n")))
+def _saved_as(tmp_path, line: str, edit):
+    """TINY's spec with ``line`` added, and in ``tmp_path`` the spec.json of a sweep that ran
+    it with ``edit`` applied to every variant's config (a dict)."""
+    spec = load_spec(_spec(tmp_path, TINY.replace("steps = 1180\n", f"steps = 1180\n{line}\n"),
+                           f"{line.split()[0]}.toml"))
     old = spec.as_dict()
     for v in old["variants"]:
-        del v["config"][key]
+        edit(v["config"])
     (tmp_path / "spec.json").write_text(json.dumps(old))
     return spec
+
+
+def _started_before(tmp_path, line: str, key: str):
+    """:func:`_saved_as` by a sweep started before the option ``key`` existed (the key missing
+    from every variant's config)."""
+    return _saved_as(tmp_path, line, lambda config: config.pop(key))
 
 
 def test_resume_reads_an_option_added_since_at_its_off_value(tmp_path):
@@ -254,12 +261,8 @@ def test_resume_ignores_the_settings_of_an_option_that_is_off(tmp_path):
     from phev_ems.sweep import _check_out
 
     for weight, ok in (("0.0", True), ("1.0", False)):
-        text = TINY.replace("steps = 1180\n", f"steps = 1180\nteacher_weight = {weight}\n")
-        spec = load_spec(_spec(tmp_path, text, f"t{weight}.toml"))
-        old = spec.as_dict()
-        for v in old["variants"]:
-            v["config"]["teacher_every"] = Config().teacher_every + 7
-        (tmp_path / "spec.json").write_text(json.dumps(old))
+        spec = _saved_as(tmp_path, f"teacher_weight = {weight}",
+                         lambda config: config.update(teacher_every=Config().teacher_every + 7))
         if ok:
             _check_out(spec, tmp_path, resume=True)
         else:
