@@ -64,6 +64,8 @@ TRIP_SCALE_M = 100_000.0
 """Observation scaling of the trip distances [m] (100 km -> 1)."""
 ENERGY_PER_KM_SCALE_KWH = 0.2
 """Observation scaling of the battery energy per remaining km [kWh/km]."""
+HISTORY_WINDOWS_S = (60.0, 300.0)
+"""Windows of the ``history`` observation's past mean speeds [s] (one and five minutes)."""
 MAX_TRIP_ENDS = 24
 """Most trip ends of EnvConfig.trip_ends (each costs a DP solve with shaping ``dp``)."""
 MIN_REMAINING_KM = 1.0
@@ -129,6 +131,7 @@ class EnvState(NamedTuple):
     engine_on_s: jax.Array = 0.0  # time the engine has run since its last start [s]
     d0: jax.Array = 0.0           # distance of the cycle before the trip's start [m]
     end: jax.Array = 0            # index of the trip's end in EnvParams.trip_end_steps (0: the cycle's)
+    t0: jax.Array = 0             # step where the car started (the ``history`` observation's past)
 
 
 @dataclass(frozen=True)
@@ -432,17 +435,46 @@ def observe_trip(veh: Vehicle, speed_mps, demand_torque_nm, soc, distance_m, tri
     return jnp.clip(o, TRIP_OBS_LOW, TRIP_OBS_HIGH)
 
 
+HISTORY_OBS_LOW = np.concatenate([TRIP_OBS_LOW, np.zeros(len(HISTORY_WINDOWS_S), np.float32)])
+HISTORY_OBS_HIGH = np.concatenate([TRIP_OBS_HIGH,
+                                   np.full(len(HISTORY_WINDOWS_S), 2.5, np.float32)])
+
+
+def past_mean_speed_mps(distance_m, t, start, window_s, dt_s):
+    """Mean speed of the steps ``max(start, t + 1 - window_s / dt_s) .. t`` [m/s]: the last
+    ``window_s`` [s] of driving up to and including step ``t`` (never before ``start``, the step
+    where the car started), from ``distance_m`` [m], the distance driven before each step
+    (``n_steps + 1`` values). What the car has driven, never its future."""
+    n = jnp.maximum(1, jnp.round(window_s / jnp.asarray(dt_s, jnp.float32))).astype(jnp.int32)
+    w0 = jnp.maximum(jnp.asarray(start, jnp.int32), t + 1 - n)
+    return (distance_m[t + 1] - distance_m[w0]) / ((t + 1 - w0).astype(jnp.float32) * dt_s)
+
+
+def observe_history(trip_obs, past_mps):
+    """History observation: :func:`observe_trip`'s seven plus the past mean speeds
+    (:func:`past_mean_speed_mps` over HISTORY_WINDOWS_S, ``past_mps`` [m/s], last axis) / 40 m/s,
+    clipped to [HISTORY_OBS_LOW, HISTORY_OBS_HIGH]."""
+    past = jnp.asarray(past_mps, jnp.float32) / SPEED_SCALE_MPS
+    o = jnp.concatenate([trip_obs, jnp.broadcast_to(past, trip_obs.shape[:-1] + past.shape[-1:])],
+                        axis=-1)
+    return jnp.clip(o, HISTORY_OBS_LOW, HISTORY_OBS_HIGH)
+
+
 def obs_dim(observation: str) -> int:
     """Length of the observation vector of ``observation`` (OBSERVATIONS)."""
-    return {"paper": 3, "trip": 7}[observation]
+    return {"paper": 3, "trip": 7, "history": 7 + len(HISTORY_WINDOWS_S)}[observation]
 
 
-def _obs_at(p: EnvParams, t, soc, engine_on=False, d0=0.0, end=0):
+def _obs_at(p: EnvParams, t, soc, engine_on=False, d0=0.0, end=0, t0=0):
     i = jnp.minimum(t, p.n_steps - 1)
-    if p.observation == "trip":
-        return observe_trip(p.vehicle, p.speed_mps[i], p.demand_torque_nm[i], soc,
-                            p.distance_m[t] - d0, p.distance_m[end_step(p, end)] - d0,
-                            engine_on)
+    if p.observation in ("trip", "history"):
+        o = observe_trip(p.vehicle, p.speed_mps[i], p.demand_torque_nm[i], soc,
+                         p.distance_m[t] - d0, p.distance_m[end_step(p, end)] - d0, engine_on)
+        if p.observation == "trip":
+            return o
+        past = jnp.stack([past_mean_speed_mps(p.distance_m, i, t0, w, p.dt_s)
+                          for w in HISTORY_WINDOWS_S])
+        return observe_history(o, past)
     return observe(p.speed_mps[i], p.demand_torque_nm[i], soc)
 
 
@@ -469,8 +501,8 @@ def reset(p: EnvParams, key, soc0=None):
     t0 = jnp.where(p.trip_start_max > 0, t0, 0).astype(jnp.int32)
     d0 = p.distance_m[t0] if p.distance_m is not None else jnp.float32(0.0)
     s = EnvState(t0, soc0, jnp.float32(0.0), jnp.float32(0.0), jnp.asarray(False),
-                 jnp.float32(0.0), jnp.asarray(d0, jnp.float32), end)
-    return s, _obs_at(p, s.t, soc0, s.engine_on, s.d0, s.end)
+                 jnp.float32(0.0), jnp.asarray(d0, jnp.float32), end, t0)
+    return s, _obs_at(p, s.t, soc0, s.engine_on, s.d0, s.end, s.t0)
 
 
 def step(p: EnvParams, s: EnvState, k, x):
@@ -510,10 +542,11 @@ def step(p: EnvParams, s: EnvState, k, x):
     done = t_next >= end_step(p, s.end)
     on_s = jnp.where(out.mech.engine_on, s.engine_on_s + p.dt_s, 0.0).astype(jnp.float32)
     ns = EnvState(t_next, soc_next, s.ep_cost + out.cost_cny, s.ep_return + reward,
-                  out.mech.engine_on, on_s, s.d0, s.end)
+                  out.mech.engine_on, on_s, s.d0, s.end, s.t0)
     info = dict(cost_cny=out.cost_cny, infeasible=infeasible, soc=soc_next,
                 engine_torque_nm=out.mech.engine_torque_nm, clutch=out.mech.clutch)
-    return ns, _obs_at(p, t_next, soc_next, ns.engine_on, ns.d0, ns.end), reward, done, info
+    return (ns, _obs_at(p, t_next, soc_next, ns.engine_on, ns.d0, ns.end, ns.t0), reward, done,
+            info)
 
 
 def teacher_action(p: EnvParams, s: EnvState, points: int):
@@ -638,7 +671,8 @@ class DMiEnv(gym.Env):
                              trip_gain=trip_gain, floor_gain=floor_gain, min_on_s=min_on_s,
                              shaping=shaping, charge_band=charge_band)
         self.params = make_env_params(veh, cyc, settings)
-        lo, hi = (OBS_LOW, OBS_HIGH) if observation == "paper" else (TRIP_OBS_LOW, TRIP_OBS_HIGH)
+        lo, hi = {"paper": (OBS_LOW, OBS_HIGH), "trip": (TRIP_OBS_LOW, TRIP_OBS_HIGH),
+                  "history": (HISTORY_OBS_LOW, HISTORY_OBS_HIGH)}[observation]
         self.observation_space = spaces.Box(low=lo, high=hi, dtype=np.float32)
         self.action_space = spaces.Tuple(
             (spaces.Discrete(2), spaces.Box(-1.0, 1.0, (2,), np.float32)))

@@ -343,8 +343,9 @@ def reset_staggered(params: E.EnvParams, key, n_envs: int):
     states, _ = jax.vmap(lambda k: E.reset(params, k))(jax.random.split(key, n_envs))
     t0 = jnp.arange(n_envs, dtype=jnp.int32) * params.n_steps // n_envs
     d0 = jnp.where(params.trip_start_max > 0, params.distance_m[t0], 0.0).astype(jnp.float32)
-    states = states._replace(t=t0, d0=d0, end=jnp.zeros(n_envs, jnp.int32))  # to the cycle's end
-    obs = jax.vmap(lambda t, soc, on, d: E._obs_at(params, t, soc, on, d))(
+    states = states._replace(t=t0, d0=d0, end=jnp.zeros(n_envs, jnp.int32),  # to the cycle's end
+                             t0=t0)
+    obs = jax.vmap(lambda t, soc, on, d: E._obs_at(params, t, soc, on, d, 0, t))(
         t0, states.soc, states.engine_on, states.d0)
     return states, obs
 

@@ -26,7 +26,15 @@ from .actions import (
     keep_running,
     to_env_action,
 )
-from .env import OBSERVATIONS, obs_dim, observe, observe_trip
+from .env import (
+    HISTORY_WINDOWS_S,
+    OBSERVATIONS,
+    obs_dim,
+    observe,
+    observe_history,
+    observe_trip,
+    past_mean_speed_mps,
+)
 from .pdqn_td3 import BOUNDS, actor_apply, critic_apply, n_modes
 
 FORMAT = "phev-ems-pdqn-policy-v3"
@@ -56,15 +64,23 @@ class PolicyStrategy(Strategy):
     def prepare(self, veh, obs: Observation):
         """``trip``: the distance driven before each step and the trip's total [m], from the
         whole cycle's step-mean speeds (what a navigation system knows of the trip)."""
-        if self.observation != "trip":
+        if self.observation == "paper":
             return None
         done_m, trip_m = trip_distances_m(obs)
-        return dict(distance_m=done_m, trip_m=trip_m)
+        prep = dict(distance_m=done_m, trip_m=trip_m)
+        if self.observation == "history":
+            dist = jnp.concatenate([done_m, done_m[-1:] + obs.speed_mps[-1:] * obs.dt_s])
+            t = jnp.arange(done_m.shape[0])
+            prep["past_mps"] = jnp.stack([past_mean_speed_mps(dist, t, 0, w, obs.dt_s)
+                                          for w in HISTORY_WINDOWS_S], axis=-1)
+        return prep
 
     def act(self, veh, state, obs: Observation):
-        if self.observation == "trip":
+        if self.observation in ("trip", "history"):
             o = observe_trip(veh, obs.speed_mps, obs.demand_torque_nm, obs.soc,
                              obs.prep["distance_m"], obs.prep["trip_m"], obs.engine_on)
+            if self.observation == "history":
+                o = observe_history(o, obs.prep["past_mps"])
         else:
             o = observe(obs.speed_mps, obs.demand_torque_nm, obs.soc)
         x = actor_apply(self.actor, o, self.bound)
