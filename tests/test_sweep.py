@@ -404,6 +404,34 @@ def test_first_job_runs_alone_until_it_has_compiled(tmp_path, monkeypatch):
     assert status[1] != 0 and not b.exists()
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2 if hasattr(os, "sched_getaffinity")
+                    else True, reason="needs 2 CPUs and CPU affinity")
+def test_process_workers_run_pinned_to_a_cpu_each(tmp_path, monkeypatch):
+    """The process backend pins each of its workers to a CPU of its own (runner.PIN_WORKERS):
+    two jobs running at once see one CPU each, different ones; a lead job runs unpinned."""
+    from phev_ems.runner import run_jobs
+
+    monkeypatch.setenv("PHEV_EMS_JAX_CACHE", str(tmp_path / "cache"))
+    cpus = sorted(os.sched_getaffinity(0))
+
+    def jobs(tag):   # each writes the CPUs it may run on, then waits for the other (<= 10 s)
+        f = [tmp_path / f"{tag}{i}" for i in range(2)]
+        return [f"grep Cpus_allowed_list /proc/self/status | cut -f2 > {f[i]}.tmp; "
+                f"mv {f[i]}.tmp {f[i]}; for i in $(seq 100); do [ -e {f[1 - i]} ] && break; "
+                f"sleep 0.1; done" for i in range(2)], f
+
+    todo, files = jobs("pinned")
+    assert run_jobs(os.system, todo, backend="process", max_concurrent=2) == [0, 0]
+    seen = sorted(int(f.read_text()) for f in files)
+    assert seen == cpus[:2]
+    todo, files = jobs("lead")
+    lead = files[1].exists       # the first job leads until the second one has started
+    assert run_jobs(os.system, todo, backend="process", max_concurrent=2, lead=lead) == [0, 0]
+    first, second = (f.read_text().strip() for f in files)
+    assert "-" in first or "," in first            # the lead: every CPU (e.g. "0-1")
+    assert second.isdigit() and int(second) in cpus
+
+
 def test_sweep_report_table(process_run, tmp_path):
     src, _, _ = process_run
     text = write_reproduction(src, tmp_path / "docs" / "reproduction.md")

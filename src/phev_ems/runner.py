@@ -6,7 +6,8 @@ Backends (``run_jobs``):
   or, without one, on a Ray instance started on this machine for the run and stopped after it.
   With a multi-node cluster every node needs phev-ems installed and the output folder at the same
   path (a shared file system).
-* ``process``: a pool of ``spawn``-ed processes (JAX does not survive ``fork``).
+* ``process``: a pool of ``spawn``-ed processes (JAX does not survive ``fork``), each pinned
+  to a CPU of its own when there are no more of them than CPUs (:data:`PIN_WORKERS`).
 * ``serial``: one after another in this process.
 * ``auto``: ``ray`` when ray is importable or an address is given, else ``process``.
 
@@ -102,6 +103,49 @@ def background_worker_init() -> None:
     enable_compile_cache()
 
 
+PIN_WORKERS = True
+"""Pin each worker of the process backend to one CPU of this process's set (round robin, when
+the workers are 2 or more and no more than the CPUs). Two trainings on a 2-core machine ran at
+2,260 + 2,270 env steps/s unpinned and 3,130 + 3,220 pinned: unpinned, the XLA runtime threads
+of the two processes contend for both cores. The numbers are the same to the bit (the programs
+are the same). A lead job (``run_jobs``'s ``lead``) stays unpinned while it runs, so that it
+compiles on every core while the others wait."""
+
+_worker_cpu: int | None = None
+"""The CPU of this worker process (None: not pinned; set by :func:`_pinned_worker_init`)."""
+
+
+def _pinned_worker_init(counter, cpus) -> None:
+    """Initializer of a process-backend worker: take the next CPU of ``cpus`` (None: none) by
+    the shared ``counter``, and turn on the compilation cache."""
+    global _worker_cpu
+    if cpus:
+        with counter.get_lock():
+            i = counter.value
+            counter.value += 1
+        _worker_cpu = cpus[i % len(cpus)]
+    enable_compile_cache()
+
+
+def _run_pinned(fn: Callable, job, pin: bool):
+    """``fn(job)`` in a worker, first pinned to the worker's CPU if ``pin``."""
+    if pin and _worker_cpu is not None:
+        try:
+            os.sched_setaffinity(0, {_worker_cpu})
+        except OSError:
+            pass
+    return fn(job)
+
+
+def _worker_cpus(n: int) -> list[int] | None:
+    """The CPUs to pin ``n`` workers to, or None (not pinned: one worker, more workers than
+    CPUs, no affinity on this system, or PIN_WORKERS off)."""
+    if not PIN_WORKERS or n < 2 or not hasattr(os, "sched_getaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    return cpus if n <= len(cpus) else None
+
+
 LEAD_POLL_S = 0.25
 """How often :func:`run_jobs` checks whether its first job has compiled its programs [s]."""
 
@@ -131,15 +175,17 @@ def run_jobs(fn: Callable, jobs: list, backend: str = "auto", address: str | Non
         for i, job in enumerate(jobs):
             done(i, fn(job))
     elif backend == "process":
-        with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn"),
-                                 initializer=enable_compile_cache) as pool:
+        ctx = get_context("spawn")
+        with ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_pinned_worker_init,
+                                 initargs=(ctx.Value("i", 0), _worker_cpus(n))) as pool:
             futures, rest = {}, 0
             if lead is not None and n > 1 and compile_cache_dir() is not None:
-                first = pool.submit(fn, jobs[0])
+                first = pool.submit(_run_pinned, fn, jobs[0], False)
                 futures, rest = {first: 0}, 1
                 while not first.done() and not lead():
                     time.sleep(LEAD_POLL_S)
-            futures.update({pool.submit(fn, jobs[i]): i for i in range(rest, len(jobs))})
+            futures.update({pool.submit(_run_pinned, fn, jobs[i], True): i
+                            for i in range(rest, len(jobs))})
             for fut in as_completed(futures):
                 done(futures[fut], fut.result())
     else:
@@ -200,15 +246,20 @@ def train_seeds(train_seed, cfg, seeds, out: Path, veh, resume: bool = False,
             print(f"  seed {seeds[i]} trained after {time.perf_counter() - t0:.0f} s "
                   f"(final policy {costs} CNY)", flush=True)
 
-    first = Path(jobs[0]["out"]) / "metrics.csv" if jobs else None
+    lead = first_chunk_written(Path(jobs[0]["out"])) if jobs else None
+    return run_jobs(_train_job, jobs, backend, None, max_concurrent, report, lead=lead)
+
+
+def first_chunk_written(folder: Path) -> Callable[[], bool]:
+    """``run_jobs``'s ``lead`` for trainings: true once the training in ``folder`` has written
+    the metrics of its first chunk from now on (after compiling the training chunk and the
+    evaluation, so they are in the compilation cache)."""
+    metrics, t_wall = Path(folder) / "metrics.csv", time.time()
 
     def compiled() -> bool:
-        """The first seed has written the metrics of its first chunk (after compiling the
-        training chunk and the evaluation, so they are in the compilation cache)."""
         try:
-            return first.stat().st_mtime >= t_wall
+            return metrics.stat().st_mtime >= t_wall
         except OSError:
             return False
 
-    t_wall = time.time()
-    return run_jobs(_train_job, jobs, backend, None, max_concurrent, report, lead=compiled)
+    return compiled

@@ -338,7 +338,7 @@ def run_sweep(spec: Spec, out, backend: str = "auto", address: str | None = None
     """Run every unfinished trial of ``spec`` into ``out``, then write summary.json and
     summary.md. Returns the summary. ``stop_after_chunks`` interrupts each trial (tests)."""
     from . import sweep_report
-    from .runner import choose_backend, run_jobs
+    from .runner import choose_backend, first_chunk_written, run_jobs
     from .vehicle import load_vehicle
 
     out = Path(out).resolve()
@@ -369,7 +369,9 @@ def run_sweep(spec: Spec, out, backend: str = "auto", address: str | None = None
             print(f"[{n_done[0]}/{len(jobs)} {time.perf_counter() - t0:.0f} s] "
                   + sweep_report.trial_line(rec), flush=True)
 
-    run_jobs(run_trial, jobs, backend, address, max_concurrent, finished)
+    lead = first_chunk_written(Path(jobs[0]["out"])) if jobs else None  # the others load its
+    # compiled programs
+    run_jobs(run_trial, jobs, backend, address, max_concurrent, finished, lead=lead)
     return dict(sweep_report.write_summary(spec, out, base), failed=failed)
 
 
