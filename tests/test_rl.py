@@ -497,81 +497,64 @@ def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh, min_on_s, cha
 def test_history_observation_is_the_mean_speed_of_the_past_minutes(veh):
     """observation="history": the trip observation's seven, then the mean step speed of the last
     60 and 300 s up to and including the step (never before the trip's start), / 40 m/s; a trip
-    started inside the cycle has no past before its start; the simulator's PolicyStrategy builds
-    the same means from the whole cycle."""
+    started inside the cycle has no past before its start. A history policy (series while the
+    last minute's mean speed is above 36 km/h, EV below) takes the same actions through the
+    environment and through simulate(), whose PolicyStrategy builds the means from the whole
+    cycle: the same SOC trace, cost and engine starts."""
     cyc = phev_ems.load_cycle("wltc")
-    p = E.make_env_params(veh, cyc, E.EnvConfig(observation="history"))
+    cfg = A.configure(A.Config(), observation="history", trip_start_max=0.0)
+    p = E.make_env_params(veh, cyc, cfg.env)
     v = np.asarray(p.speed_mps, float)
 
     def past(t, window, start=0):
         return v[max(start, t + 1 - window):t + 1].mean() / 40.0
 
     assert E.HISTORY_WINDOWS_S == (60.0, 300.0) and E.obs_dim("history") == 9
+    actor = [dict(w=jnp.zeros((9, 2)), b=jnp.array([0.5, 0.0]))]
+    w = jnp.zeros((11, 3)).at[7].set(jnp.array([-1.0, 1.0, 0.0]))   # index 7: the last minute
+    pol = PolicyStrategy(actor, [dict(w=w, b=jnp.array([0.0, -0.25, -10.0]))],
+                         observation="history")
+
+    @jax.jit
+    def act_and_step(s, o):
+        k, x = A.greedy(cfg, pol.actor, pol.critic, o)
+        return E.step(p, s, *X.to_env_action(cfg.action_modes, k, x))
+
     state, obs = E.reset(p, jax.random.PRNGKey(0), 0.6)
-    stepf = jax.jit(E.step)
-    trip = E.make_env_params(veh, cyc, E.EnvConfig(observation="trip"))
-    seen = {}
-    for t in range(1200):
+    seen, soc, cost, on = {}, [], 0.0, []
+    for t in range(p.n_steps):
         if t in (0, 1, 59, 60, 61, 299, 300, 1100):
             seen[t] = np.asarray(obs)
-        state, obs, *_ = stepf(p, state, 0, jnp.asarray([-1.0, 0.0]))
+        state, obs, _, _, info = act_and_step(state, obs)
+        soc.append(float(info["soc"]))
+        cost += float(info["cost_cny"])
+        on.append(bool(state.engine_on))
     for t, o in seen.items():
         assert o.shape == (9,)
         assert_allclose(o[7:], [past(t, 60), past(t, 300)], rtol=2e-5, atol=1e-6)
     assert seen[1100][7] != pytest.approx(seen[1100][8], rel=0.05)   # two different windows
     # The first seven are the trip observation's.
-    s_t, o_t = E.reset(trip, jax.random.PRNGKey(0), 0.6)
-    assert_allclose(seen[0][:7], np.asarray(o_t), rtol=1e-6)
+    trip = E.make_env_params(veh, cyc, E.EnvConfig(observation="trip"))
+    assert_allclose(seen[0][:7], np.asarray(E.reset(trip, jax.random.PRNGKey(0), 0.6)[1]),
+                    rtol=1e-6)
     # A trip started at step 900: its past begins there.
     s900 = state._replace(t=jnp.asarray(900), t0=jnp.asarray(900),
-                          d0=jnp.float32(p.distance_m[900]))
+                          d0=jnp.float32(p.distance_m[900]), engine_on=jnp.asarray(False))
+    o900 = E._obs_at(p, s900.t, s900.soc, False, s900.d0, 0, s900.t0)
+    assert_allclose(np.asarray(o900[7:]), [v[900] / 40, v[900] / 40], rtol=2e-5)
     for _ in range(30):
-        s900, o900, *_ = stepf(p, s900, 0, jnp.asarray([-1.0, 0.0]))
+        s900, o900, *_ = act_and_step(s900, o900)
     assert_allclose(np.asarray(o900[7:]), [past(930, 60, 900), past(930, 300, 900)], rtol=2e-5)
-    # The policy at simulation time: the same means from prepare().
-    cfg = A.configure(A.Config(), observation="history")
-    ag = A.init_agent(cfg, jax.random.PRNGKey(0))
-    pol = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="history")
-    from phev_ems.simulation import cycle_arrays
-    from phev_ems.strategies import Observation
-    ca = cycle_arrays(veh, cyc)
-    whole = Observation(jnp.arange(ca.speed_mps.shape[0]), jnp.asarray(ca.speed_mps, jnp.float32),
-                        None, None, None, None, None, ca.dt_s)
-    prep = np.asarray(pol.prepare(veh, whole)["past_mps"])
-    for t, o in seen.items():
-        assert_allclose(prep[t] / 40.0, o[7:], rtol=2e-5, atol=1e-6)
+    # The simulator: the same means from prepare(), the same actions.
+    res = phev_ems.simulate(veh, cyc, pol, 0.6)
+    assert_allclose(np.asarray(soc), np.asarray(res.trajectory["soc_next"]), atol=1e-5)
+    assert cost == pytest.approx(res.summary["cost_cny"], rel=1e-4)
+    starts = int(np.sum(np.diff(np.concatenate([[0], np.asarray(on).astype(int)])) == 1))
+    assert starts == res.summary["engine_starts"] and 3 <= starts < 100
+    assert 0.2 < float(np.mean(on)) < 0.8
     env = E.DMiEnv(cycle="nedc", repeat=1, observation="history")
     o, _ = env.reset(seed=0)
     assert env.observation_space.shape == (9,) and env.observation_space.contains(o)
-
-
-def test_history_policy_in_the_simulator_sees_what_the_env_shows(veh):
-    """A history policy that runs series while the last minute's mean speed is above 36 km/h and
-    EV below takes the same actions through the environment and through simulate(): the same
-    SOC trace, cost and engine starts; and it does start and stop the engine."""
-    cyc = phev_ems.load_cycle("wltc")
-    cfg = A.configure(A.Config(), observation="history", trip_start_max=0.0)
-    actor = [dict(w=jnp.zeros((9, 2)), b=jnp.array([0.5, 0.0]))]
-    w = jnp.zeros((11, 3)).at[7].set(jnp.array([-1.0, 1.0, 0.0]))   # index 7: the last minute
-    critic = [dict(w=w, b=jnp.array([0.0, -0.25, -10.0]))]
-    pol = PolicyStrategy(actor, critic, observation="history")
-    p = E.make_env_params(veh, cyc, cfg.env)
-
-    def run(carry, _):
-        s, o = carry
-        k, x = A.greedy(cfg, pol.actor, pol.critic, o)
-        s, o, _, _, info = E.step(p, s, *X.to_env_action(cfg.action_modes, k, x))
-        return (s, o), (info["soc"], info["cost_cny"], s.engine_on)
-
-    s0, o0 = E.reset(p, jax.random.PRNGKey(0), 0.6)
-    _, (soc, cost, on) = jax.jit(lambda c: jax.lax.scan(run, c, None, length=p.n_steps))((s0, o0))
-    res = phev_ems.simulate(veh, cyc, pol, 0.6)
-    assert_allclose(np.asarray(soc), np.asarray(res.trajectory["soc_next"]), atol=1e-5)
-    assert float(np.sum(cost)) == pytest.approx(res.summary["cost_cny"], rel=1e-4)
-    starts = int(np.sum(np.diff(np.concatenate([[0], np.asarray(on).astype(int)])) == 1))
-    assert starts == res.summary["engine_starts"] and 3 <= starts < 100
-    on_share = float(np.mean(np.asarray(on)))
-    assert 0.2 < on_share < 0.8
 
 
 def test_charge_level_is_the_least_fuel_per_generated_kwh(veh):

@@ -62,10 +62,11 @@ class Config:
     less noisy TD targets; 0.3 and 0.7 were no better (docs/pdqn_td3.md has the measurements)."""
     tau: float = 0.001
     """Soft target update rate (Table 2)."""
-    actor_lr: float = 1e-4
-    """Actor learning rate, Adam (Table 2)."""
-    critic_lr: float = 1e-3
-    """Critic learning rate, Adam (Table 2)."""
+    actor_lr: float = 2e-4
+    """Actor learning rate, Adam (Table 2: 1e-4; doubled with one update per vectorized step,
+    updates_per_step)."""
+    critic_lr: float = 2e-3
+    """Critic learning rate, Adam (Table 2: 1e-3; doubled as actor_lr)."""
     buffer_size: int = 200_000
     """Replay buffer capacity in transitions (Table 2)."""
     batch_size: int = 128
@@ -107,9 +108,11 @@ class Config:
     n_envs: int = 4
     """Environments stepped in parallel (vmap), started at evenly spaced points of the cycle;
     each chunk still has chunk_steps environment steps in all."""
-    updates_per_step: int = 2
-    """Gradient updates per (vectorized) step of the n_envs environments (default: 2 per 4
-    environment steps, an update-to-data ratio of 0.5)."""
+    updates_per_step: int = 1
+    """Gradient updates per (vectorized) step of the n_envs environments (default: 1 per 4
+    environment steps, an update-to-data ratio of 0.25). Stop 24: with both learning rates
+    doubled, 1 instead of 2 trained ~30 % faster and no worse (5 seeds: 3xWLTC 2.6 / 3.1 %
+    against 2.8 / 3.3 %, the ten cases of issue #12 4.0 against 4.2 %; docs/pdqn_td3.md)."""
     actor_grad: str = "all"
     """Which critic heads move which parameter in the actor update: ``all`` (P-DQN: every
     parameter by the gradient of sum_k Q_k) or ``own`` (each parameter only by the heads of the
