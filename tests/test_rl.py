@@ -502,8 +502,8 @@ def test_history_observation_is_the_mean_speed_of_the_past_minutes(veh):
     environment and through simulate(), whose PolicyStrategy builds the means from the whole
     cycle: the same SOC trace, cost and engine starts."""
     cyc = phev_ems.load_cycle("wltc")
-    cfg = A.configure(A.Config(), observation="history", trip_start_max=0.0)
-    p = E.make_env_params(veh, cyc, cfg.env)
+    cfg = A.configure(A.Config(), observation="history")     # the agent's actions
+    p = E.make_env_params(veh, cyc, E.EnvConfig(observation="history"))   # the whole cycle
     v = np.asarray(p.speed_mps, float)
 
     def past(t, window, start=0):
