@@ -425,7 +425,7 @@ def test_process_workers_run_pinned_to_a_cpu_each(tmp_path, monkeypatch):
     seen = sorted(int(f.read_text()) for f in files)
     assert seen == cpus[:2]
     todo, files = jobs("lead")
-    lead = files[1].exists       # the first job leads until the second one has started
+    lead = files[0].exists       # the first job leads until it has written its file
     assert run_jobs(os.system, todo, backend="process", max_concurrent=2, lead=lead) == [0, 0]
     first, second = (f.read_text().strip() for f in files)
     assert "-" in first or "," in first            # the lead: every CPU (e.g. "0-1")
