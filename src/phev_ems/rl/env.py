@@ -100,7 +100,7 @@ class EnvParams:
     floor_gain: float = 0.0
     """Extra electricity weight per unit of SOC below equivalence_soc_low (0: none)."""
     observation: str = field(default="paper", metadata=dict(static=True))
-    """``paper`` or ``trip`` (OBSERVATIONS)."""
+    """``paper``, ``trip`` or ``history`` (OBSERVATIONS)."""
     min_on_s: float = 0.0
     """Minimum engine on-time [s] (actions.keep_running; 0: none)."""
     trip_start_max: float = 0.0
@@ -162,7 +162,8 @@ class EnvConfig:
     observation: str = "paper"
     """What the agent observes (OBSERVATIONS): ``paper`` (speed, demand torque, SOC; eq. (24))
     or ``trip`` (plus trip distance, distance so far, battery energy per remaining km and
-    whether the engine ran on the previous step; :func:`observe_trip`)."""
+    whether the engine ran on the previous step; :func:`observe_trip`) or ``history`` (``trip``
+    plus the mean speeds of the last 60 and 300 s driven; :func:`observe_history`)."""
     trip_gain: float = 0.0
     """Trip-based electricity weight of the reward (:func:`trip_electricity_weight`): the weight
     falls by this much per kWh/km of battery energy above equivalence_soc_low per remaining km;
@@ -601,6 +602,8 @@ class DMiEnv(gym.Env):
     | 4 | distance driven so far (trip only) | m | / 100 km |
     | 5 | battery energy above SOC 0.3 per remaining km (trip only; remaining >= 1 km) | kWh/km | / 0.2 |
     | 6 | engine on before this step, 0/1 (trip only; a start costs fuel) | - | none |
+    | 7 | mean speed of the last 60 s (``history`` only: shape (9,)) | m/s | / 40 |
+    | 8 | mean speed of the last 300 s (``history`` only) | m/s | / 40 |
 
     ## Action Space
     ``Tuple(Discrete(2), Box(-1, 1, (2,), float32))``: the clutch k (0 open: EV or series;
@@ -643,7 +646,8 @@ class DMiEnv(gym.Env):
     ``cycle="wltc"``, ``repeat=3``, ``soc0=None`` (fixed SOC0) or ``soc0_range=(0.3, 0.8)``,
     ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=10``,
     ``equivalence_factor=1.0``, ``equivalence_soc=(0.31, 0.8)``, ``trip_gain=0.0`` and
-    ``floor_gain=0.0`` (the electricity weight), ``observation="paper"`` or ``"trip"``,
+    ``floor_gain=0.0`` (the electricity weight), ``observation="paper"``, ``"trip"`` or
+    ``"history"``,
     ``min_on_s=0.0`` (minimum engine on-time [s]), ``shaping="none"`` or ``"dp"``,
     ``charge_band=0.0`` (the charging hysteresis [-], :func:`~phev_ems.rl.actions.keep_charging`).
 
