@@ -369,8 +369,8 @@ def run_sweep(spec: Spec, out, backend: str = "auto", address: str | None = None
             print(f"[{n_done[0]}/{len(jobs)} {time.perf_counter() - t0:.0f} s] "
                   + sweep_report.trial_line(rec), flush=True)
 
-    lead = first_chunk_written(Path(jobs[0]["out"])) if jobs else None  # the others load its
-    # compiled programs
+    # The first trial compiles alone; the others then load its programs from the cache.
+    lead = first_chunk_written(Path(jobs[0]["out"])) if jobs else None
     run_jobs(run_trial, jobs, backend, address, max_concurrent, finished, lead=lead)
     return dict(sweep_report.write_summary(spec, out, base), failed=failed)
 

@@ -63,7 +63,9 @@ class PolicyStrategy(Strategy):
 
     def prepare(self, veh, obs: Observation):
         """``trip``: the distance driven before each step and the trip's total [m], from the
-        whole cycle's step-mean speeds (what a navigation system knows of the trip)."""
+        whole cycle's step-mean speeds (what a navigation system knows of the trip);
+        ``history`` also the past mean speeds of each step [m/s] (env.past_mean_speed_mps over
+        HISTORY_WINDOWS_S, from the trip's start at step 0)."""
         if self.observation == "paper":
             return None
         done_m, trip_m = trip_distances_m(obs)
