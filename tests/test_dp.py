@@ -26,22 +26,26 @@ def veh():
 def _brute_force(veh, cyc, soc0, torque_points=4):
     """Cost (eq. 26, engine starts included), SOC_N and lowest SOC of every action sequence on a
     short cycle (cost inf when a step is infeasible), by stepping the common step with the
-    engine state carried exactly as the simulator does."""
+    engine state carried exactly as the simulator does (one scanned step, compiled once)."""
     torque, clutch = control_grid(veh, torque_points)
     ca = cycle_arrays(veh, cyc)
     n = ca.speed_mps.size
     seqs = np.array(list(itertools.product(range(torque.size), repeat=n)))
+    torque, clutch = jnp.asarray(torque), jnp.asarray(clutch)
+    xs = (jnp.asarray(ca.wheel_speed_rad_per_s), jnp.asarray(ca.demand_torque_nm))
 
     def total(seq):
-        soc, on = jnp.float32(soc0), jnp.asarray(False)
-        cost, ok, soc_min = 0.0, True, soc
-        for k in range(n):
-            o = step(veh, soc, ca.wheel_speed_rad_per_s[k], ca.demand_torque_nm[k],
-                     jnp.asarray(torque)[seq[k]], jnp.asarray(clutch)[seq[k]], 1.0, on)
-            cost = cost + o.cost_cny
-            ok = ok & o.feasible
-            soc, on = o.batt.soc_next, o.mech.engine_on
-            soc_min = jnp.minimum(soc_min, soc)
+        def body(carry, x):
+            soc, on, cost, ok, soc_min = carry
+            (w, td), u = x
+            o = step(veh, soc, w, td, torque[u], clutch[u], 1.0, on)
+            soc = o.batt.soc_next
+            return (soc, o.mech.engine_on, cost + o.cost_cny, ok & o.feasible,
+                    jnp.minimum(soc_min, soc)), None
+
+        soc = jnp.float32(soc0)
+        init = (soc, jnp.asarray(False), jnp.float32(0.0), jnp.asarray(True), soc)
+        (soc, _, cost, ok, soc_min), _ = jax.lax.scan(body, init, (xs, seq))
         return jnp.where(ok, cost, jnp.inf), soc, soc_min
 
     costs, soc_end, soc_min = jax.jit(jax.vmap(total))(jnp.asarray(seqs))
@@ -49,6 +53,8 @@ def _brute_force(veh, cyc, soc0, torque_points=4):
 
 
 TINY = dict(time_s=np.arange(5.0), speed_kmh=[50.0, 56.0, 62.0, 66.0, 68.0])
+_TINY_BRUTE: dict = {}
+"""The brute force of the tiny problem by start cost: the same for every terminal and objective."""
 
 
 @pytest.mark.parametrize("start_fuel_g", [0.0, 1.0, 5.0])
@@ -62,7 +68,9 @@ def test_dp_equals_brute_force_on_tiny_problem(veh, start_fuel_g, quantile, obje
 
     v = replace(veh, engine=replace(veh.engine, start_fuel_g=start_fuel_g))
     cyc = cycle_from_arrays("tiny", TINY["time_s"], TINY["speed_kmh"])
-    costs, soc_end, _ = _brute_force(v, cyc, 0.5)
+    if start_fuel_g not in _TINY_BRUTE:
+        _TINY_BRUTE[start_fuel_g] = _brute_force(v, cyc, 0.5)
+    costs, soc_end, _ = _TINY_BRUTE[start_fuel_g]
     # A binding terminal constraint: SOC_N >= about a quantile of the feasible sequences' SOC_N,
     # placed in a gap between their end SOCs (no sequence ends within the tolerances of it).
     terminal = "free"
