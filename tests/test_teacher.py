@@ -66,6 +66,16 @@ def test_teacher_losses_by_hand():
     assert got == pytest.approx(2.0 * expect / 5, rel=1e-5) and got > 0
     ranked = q.at[:, jnp.arange(6), jnp.maximum(tk, 0)].add(1.0)   # k* first by > m
     assert float(A.teacher_margin_loss(ranked, tk, 2.0)) == 0.0
+    # A wider margin where the engine state differs from the teacher's (EV off; series and
+    # clutched on): series against clutched keeps m, EV against either gets the switch margin.
+    ms, on = 0.3, (0, 1, 1)
+    wide = sum(max(float(q[i, b, j]) + (0.0 if j == int(tk[b]) else
+                                        ms if on[j] != on[int(tk[b])] else m) for j in range(3))
+               - float(q[i, b, int(tk[b])]) for i in range(2) for b in range(5))
+    got_wide = float(A.teacher_margin_loss(q, tk, 2.0, ms))
+    assert got_wide == pytest.approx(2.0 * wide / 5, rel=1e-5) and got_wide > got
+    assert float(A.teacher_margin_loss(q, tk, 2.0, m)) == pytest.approx(got, rel=1e-6)
+    assert float(A.teacher_margin_loss(ranked, tk, 2.0, 1.5)) > 0.0   # ranked first by 1.0 < 1.5
     p = jnp.asarray(rng.uniform(-1, 1, (6, 2)), jnp.float32)
     tx = jnp.asarray(rng.uniform(-1, 1, (6, 2)), jnp.float32)
     used = [(b, int(tk[b]) - 1) for b in range(5) if int(tk[b]) > 0]   # series x_0, clutch x_1

@@ -16,15 +16,19 @@ TORQUE_GRIDS = (61, 121, 241)
 
 def dp_study(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_grids=SOC_GRIDS,
              torque_grids=TORQUE_GRIDS, terminal: str = "min", interpolation: str = "quadratic",
-             progress: bool = True) -> list[dict]:
-    """Solve DP on every (SOC grid, torque grid) pair; one row per pair.
+             progress: bool = True, pairs=None, timed: bool = True) -> list[dict]:
+    """Solve DP on every (SOC grid, torque grid) pair (``pairs``, default every SOC grid with
+    every torque grid); one row per pair.
 
     Each row: soc_points, torque_points, cost_cny (replayed), dp_cost_cny (backward value),
-    dp_replay_error_pct, fuel_l, soc_end, clutch_engaged_pct, solve_s (after compile),
-    cost_vs_finest_pct (replayed cost relative to the finest grid's).
+    dp_replay_error_pct, fuel_l, soc_end, clutch_engaged_pct, solve_s (backward and forward
+    passes after compilation [s]; None unless ``timed``: each grid is then solved once, its
+    compilation included, at half the work), cost_vs_finest_pct (replayed cost relative to the
+    finest grid's).
     """
     rows = []
-    pairs = [(s, t) for s in soc_grids for t in torque_grids]
+    pairs = list(pairs) if pairs is not None else [(s, t) for s in soc_grids
+                                                   for t in torque_grids]
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -33,14 +37,15 @@ def dp_study(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_grids=SOC_GRI
     for ns, nt in pairs:
         cfg = DPConfig(soc_points=ns, torque_points=nt, terminal=terminal,
                        interpolation=interpolation, refine_above_pct=None)  # this grid only
-        solve_dp(vehicle, cycle, soc0, config=cfg)  # compile for these shapes
-        sol = solve_dp(vehicle, cycle, soc0, config=cfg)
+        sol = solve_dp(vehicle, cycle, soc0, config=cfg)   # compiles for these shapes
+        if timed:
+            sol = solve_dp(vehicle, cycle, soc0, config=cfg)
         s = sol.result.summary
         rows.append(dict(
             soc_points=ns, torque_points=nt, cost_cny=s["cost_cny"], dp_cost_cny=s["dp_cost_cny"],
             dp_replay_error_pct=s["dp_replay_error_pct"], fuel_l=s["fuel_l"],
             soc_end=s["soc_end"], clutch_engaged_pct=s["clutch_engaged_pct"],
-            solve_s=sol.backward_s + sol.forward_s,
+            solve_s=sol.backward_s + sol.forward_s if timed else None,
         ))
         if bar is not None:
             bar.update(1)
@@ -63,7 +68,8 @@ def format_study(rows: list[dict], title: str = "") -> str:
             f"| {r['soc_points']} | {r['torque_points']} | {r['cost_cny']:.4f} | "
             f"{r['dp_cost_cny']:.4f} | {r['dp_replay_error_pct']:.3f} | "
             f"{r['cost_vs_finest_pct']:+.3f} | {r['fuel_l']:.4f} | {r['soc_end']:.4f} | "
-            f"{r['clutch_engaged_pct']:.1f} | {r['solve_s']:.2f} |")
+            f"{r['clutch_engaged_pct']:.1f} | "
+            f"{'n/a' if r['solve_s'] is None else format(r['solve_s'], '.2f')} |")
     return "\n".join(lines)
 
 

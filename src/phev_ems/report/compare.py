@@ -105,6 +105,14 @@ def _experiments(cfg: CompareConfig):
 
 
 KINDS = ("main", "no-start", "calibrated")
+
+STUDY = ((61, 121), (121, 121), (241, 121), (241, 61))
+"""The grid study's (SOC points, torque points): the SOC grid halved twice at the default 121
+torque points, and the torque grid halved at the default 241 SOC points. Each is solved once
+and not timed (compilation would dominate; ``python benchmarks/bench.py`` times DP, and
+``phev-ems dp-study`` times any grid). Six pairs, each solved twice, took 66 CPU-s of the
+compare run; these four, ~35."""
+STUDY_QUICK = ((31, 31), (61, 31))
 """The vehicles of a compare run: the vehicle itself (every table), the same at start cost 0
 (the starts table) and the built-in calibrated to the paper (DP only, the calibration row)."""
 
@@ -128,9 +136,8 @@ def _baseline_jobs(cfg: CompareConfig, dp_cfg: DPConfig) -> list[dict]:
     The cycles of a job share its compiled programs (their shapes are the same); jobs stay small
     enough for the two background processes to finish together."""
     specs = _experiment_specs(cfg)
-    grids = ((31, 61), (31,)) if cfg.quick else ((61, 121, 241), (61, 121))
     study = dict(vehicle=cfg.vehicle, kind="dp-study", cycle=("wltc", 1 if cfg.quick else 3),
-                 grids=grids)
+                 pairs=STUDY_QUICK if cfg.quick else STUDY)
     by_length: dict[int, list] = {}
     for spec in specs:
         by_length.setdefault(load_cycle(*spec).time_s.size, []).append(spec)
@@ -146,7 +153,7 @@ def baseline_job(job: dict) -> dict:
     t0 = time.perf_counter()
     if job["kind"] == "dp-study":  # DP's grid convergence on 3xWLTC from 0.8
         rows = dp_study(load_vehicle(job["vehicle"]), load_cycle(*job["cycle"]), 0.8,
-                        *job["grids"], progress=False)
+                        pairs=job["pairs"], timed=False, progress=False)
         return dict(rows=rows, wall_s=time.perf_counter() - t0)
     veh = _vehicle_of(job["kind"], job["vehicle"])
     cases = [_baseline_case(veh, job["kind"], load_cycle(*spec), job["dp"],

@@ -215,5 +215,10 @@ def make_tables(doc: dict) -> str:
     if doc.get("calibration"):
         lines += calibration_table(summary, doc["calibration"])
     lines += compute_table(meta["timings"], 2 * meta["ecms"]["torque_points"])
-    lines += ["### DP grid study (convergence evidence)", "", format_study(doc["dp_study"])]
+    lines += ["### DP grid study (convergence evidence)", "",
+              "DP on the first cycle of Table 3 from SOC0 0.8 on several grids (in the full run "
+              "the default 241 x 121, its SOC grid halved twice and its torque grid once): how "
+              "far the reference cost moves with the grid. Each grid is solved once; "
+              "`phev-ems dp-study` also times them.", "",
+              format_study(doc["dp_study"])]
     return "\n".join(lines)

@@ -5,6 +5,7 @@ environment's (:class:`~phev_ems.rl.env.EnvConfig`) inside as ``Config.env``."""
 from __future__ import annotations
 
 import difflib
+import math
 from dataclasses import dataclass, field, fields, replace
 
 from ..defaults import ALGOS, TRAIN_STEPS
@@ -134,6 +135,11 @@ class Config:
     pdqn_td3.teacher_margin_loss, teacher_bc_loss). Only with the settings it can serve
     (``teacher``): with shaping ``none``, the paper's 2 actions or one environment there is no
     teacher."""
+    teacher_switch_margin: float | None = None
+    """The teacher's margin [reward units] for a discrete action whose engine state (on or off)
+    differs from the teacher's action's, so that the critics learn the start and stop
+    decisions by a wider margin (None: pdqn_td3.TEACHER_MARGIN, 0.05, as for every action).
+    Measured in stop 25 (docs/pdqn_td3.md)."""
     teacher_points: int = 11
     """Grid points per continuous parameter of the teacher's search (2 x points + 1 actions;
     21 was measured too: no better, and slower)."""
@@ -168,6 +174,10 @@ class Config:
             raise InputError(f"action_modes must be 2 or 3, got {self.action_modes}")
         if self.teacher_weight < 0:
             raise InputError(f"teacher_weight must be >= 0, got {self.teacher_weight}")
+        m = self.teacher_switch_margin
+        if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float))
+                              or not (math.isfinite(m) and m >= 0)):
+            raise InputError(f"teacher_switch_margin must be a number >= 0 or None, got {m!r}")
         return self
 
     @property

@@ -149,14 +149,25 @@ TEACHER_MARGIN = 0.05
 discrete action other than the teacher's must score this much less (DQfD's l(a_E, a))."""
 
 
-def teacher_margin_loss(q, teacher_k, weight: float):
+ENGINE_ON_OF_MODE = (0, 1, 1)
+"""Whether each of the 3 discrete actions runs the engine (EV, series, clutch engaged)."""
+
+
+def teacher_margin_loss(q, teacher_k, weight: float, switch_margin: float | None = None):
     """DQfD's large-margin loss on the critics' values ``q`` (n_critics, B, K) of the batch's
     states at its stored parameters: ``weight`` x the mean over the labelled samples (k* >= 0;
-    -1 is unlabelled) of max_k [Q_i(s, k, x) + m 1(k != k*)] - Q_i(s, k*, x), summed over the
-    critics. Zero where every critic ranks the teacher's action k* first by the margin m."""
+    -1 is unlabelled) of max_k [Q_i(s, k, x) + m(k) 1(k != k*)] - Q_i(s, k*, x), summed over the
+    critics. Zero where every critic ranks the teacher's action k* first by the margin m(k):
+    TEACHER_MARGIN, or ``switch_margin`` (None: the same) for an action whose engine state
+    (ENGINE_ON_OF_MODE, with 3 actions) is not the teacher's: the start and stop decisions."""
     labelled = teacher_k >= 0
     tk = jnp.maximum(teacher_k, 0)
-    margin = TEACHER_MARGIN * (jnp.arange(q.shape[-1])[None, :] != tk[:, None])
+    other = jnp.arange(q.shape[-1])[None, :] != tk[:, None]
+    margin = TEACHER_MARGIN * other
+    if switch_margin is not None and q.shape[-1] == len(ENGINE_ON_OF_MODE):
+        on = jnp.asarray(ENGINE_ON_OF_MODE)
+        switch = on[None, :] != on[tk][:, None]
+        margin = jnp.where(switch, jnp.float32(switch_margin), margin)
     q_star = jnp.take_along_axis(q, tk[None, :, None], axis=-1)[..., 0]
     viol = jnp.where(labelled[None], jnp.max(q + margin[None], axis=-1) - q_star, 0.0)
     return weight * jnp.sum(viol) / jnp.maximum(jnp.sum(labelled), 1)
@@ -184,7 +195,8 @@ def critic_loss(critics, cfg: Config, batch: Batch, y):
     q_taken = jnp.take_along_axis(q, batch.k[None, :, None], axis=-1)[..., 0]  # (n, B)
     loss = jnp.sum(jnp.mean((q_taken - y[None]) ** 2, axis=-1))
     if _taught(cfg, batch):
-        loss = loss + teacher_margin_loss(q, batch.teacher_k, cfg.teacher_weight)
+        loss = loss + teacher_margin_loss(q, batch.teacher_k, cfg.teacher_weight,
+                                          cfg.teacher_switch_margin)
     return loss, jnp.mean(q_taken)
 
 
