@@ -30,14 +30,6 @@ def _compile_cache(tmp_path_factory):
     cache.mkdir(exist_ok=True)
     mp = pytest.MonkeyPatch()
     mp.setenv("PHEV_EMS_JAX_CACHE", str(cache))
-    # Every program, not only those that compile for over 1 s (JAX's default): the tests' many
-    # processes each trace the same small programs too.
-    mp.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-    mp.setenv("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-    import jax
-
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     from phev_ems.runner import enable_compile_cache
 
     enable_compile_cache()

@@ -286,6 +286,21 @@ def test_compile_cache_dir_choice(monkeypatch, tmp_path):
     assert compile_cache_dir() is None
 
 
+def test_compile_cache_keeps_small_programs(tmp_path):
+    """The cache keeps every compiled program, however fast it compiled (JAX's default keeps
+    only those over 1 s): a fresh process building the vehicle writes its small programs, and
+    the next one loads them."""
+    cache = tmp_path / "cache"
+    code = ("from phev_ems.runner import enable_compile_cache; enable_compile_cache(); "
+            "from phev_ems.vehicle import load_vehicle; print(load_vehicle().fingerprint)")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_PERSISTENT_CACHE")}
+    env["PHEV_EMS_JAX_CACHE"] = str(cache)
+    runs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                           text=True, check=True).stdout for _ in range(2)]
+    assert runs[0] == runs[1]
+    assert len([f for f in cache.rglob("*") if f.is_file()]) >= 20
+
+
 # --------------------------------------------------------------------------- running
 
 

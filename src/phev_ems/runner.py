@@ -78,9 +78,10 @@ def compile_cache_dir() -> Path | None:
 
 
 def enable_compile_cache() -> None:
-    """Turn on JAX's persistent compilation cache (:func:`compile_cache_dir`) in this process:
-    the second seed, worker or run loads a compiled program instead of compiling it again
-    (~15 s per training process). Results are the same: the cache holds the same executables."""
+    """Turn on JAX's persistent compilation cache (:func:`compile_cache_dir`) in this process, for
+    every program however small: the second seed, worker or run loads a compiled program
+    instead of compiling it again (~15 s per training process). Results are the same: the cache
+    holds the same executables."""
     where = compile_cache_dir()
     if where is None:
         return
@@ -91,6 +92,10 @@ def enable_compile_cache() -> None:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", str(where))
+    # Every program, not only those that compile for over 1 s (JAX's default): a process also
+    # compiles many small ones (building the vehicle alone compiles ~50, ~3 s; ~1.3 s loaded).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def background_worker_init() -> None:
