@@ -22,9 +22,9 @@ def dp_study(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_grids=SOC_GRI
 
     Each row: soc_points, torque_points, cost_cny (replayed), dp_cost_cny (backward value),
     dp_replay_error_pct, fuel_l, soc_end, clutch_engaged_pct, solve_s (backward and forward
-    passes after compilation [s]; None unless ``timed``: each grid is then solved once, its
-    compilation included, at half the work), cost_vs_finest_pct (replayed cost relative to the
-    finest grid's).
+    passes after compilation [s]; with ``timed`` each grid is solved twice, the first time to
+    compile it; without, once, and solve_s is None), cost_vs_finest_pct (replayed cost
+    relative to the finest grid's).
     """
     rows = []
     pairs = list(pairs) if pairs is not None else [(s, t) for s in soc_grids

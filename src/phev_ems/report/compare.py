@@ -105,16 +105,17 @@ def _experiments(cfg: CompareConfig):
 
 
 KINDS = ("main", "no-start", "calibrated")
+"""The vehicles of a compare run: the vehicle itself (every table), the same at start cost 0
+(the starts table) and the built-in calibrated to the paper (DP only, the calibration row)."""
 
 STUDY = ((61, 121), (121, 121), (241, 121), (241, 61))
 """The grid study's (SOC points, torque points): the SOC grid halved twice at the default 121
 torque points, and the torque grid halved at the default 241 SOC points. Each is solved once
 and not timed (compilation would dominate; ``python benchmarks/bench.py`` times DP, and
-``phev-ems dp-study`` times any grid). Six pairs, each solved twice, took 66 CPU-s of the
-compare run; these four, ~35."""
+``phev-ems dp-study`` times any grid). Alone on an empty compilation cache, the six pairs
+solved twice each of stop 24 took 70 CPU-s, these four 47."""
 STUDY_QUICK = ((31, 31), (61, 31))
-"""The vehicles of a compare run: the vehicle itself (every table), the same at start cost 0
-(the starts table) and the built-in calibrated to the paper (DP only, the calibration row)."""
+"""The grid study of ``--quick`` (its DP is 31 x 31)."""
 
 
 def _no_start(veh: Vehicle) -> Vehicle:
