@@ -12,8 +12,9 @@ from .train import env_params_of
 
 
 def rl_rows(veh, quick: bool = False):
-    """Environment steps per second of the default training (Config(): 4 environments, 2
-    gradient updates per 4 environment steps), after compile."""
+    """Environment steps per second of the default training (Config(): 4 environments, 1
+    gradient update per 4 environment steps, the DP teacher), after compile: the best of 3
+    chunks (1 with ``quick``)."""
     cfg = Config()
     params = env_params_of(cfg, veh, load_cycle("wltc", 3))
     ts = init_train_state(cfg, params)
