@@ -13,7 +13,7 @@ from numpy.testing import assert_allclose
 import phev_ems
 from phev_ems.cycles import cycle_from_arrays
 from phev_ems.dp import DPConfig, solve_dp, solve_dp_each
-from phev_ems.powertrain import step
+from phev_ems.powertrain import start_cost_cny, step
 from phev_ems.powertrain.controls import control_grid
 from phev_ems.simulation import cycle_arrays
 
@@ -102,7 +102,10 @@ def test_start_cost_zero_gives_the_model_without_starts(veh):
     cyc = phev_ems.load_cycle("nedc")
     v0 = replace(veh, engine=replace(veh.engine, start_fuel_g=0.0))
     a = solve_dp(v0, cyc, 0.4).result
+    programs = _program_counts()
     b = solve_dp(veh, cyc, 0.4).result
+    # The start's fuel is traced in every compiled program: nothing compiled again for it.
+    assert _program_counts() == programs
     assert a.summary["engine_starts"] > b.summary["engine_starts"] > 0
     assert b.summary["cost_corrected_cny"] > a.summary["cost_corrected_cny"]
     # With 0 g the start flag changes nothing: replay the same actions with and without it.
@@ -111,6 +114,23 @@ def test_start_cost_zero_gives_the_model_without_starts(veh):
     again = phev_ems.simulate(v0, cyc, seq, 0.4).summary
     assert again["cost_cny"] == a.summary["cost_cny"]
     assert again["fuel_l"] == a.summary["fuel_l"]
+    # The same actions with 1 g per start: the same run, each start charged; DP does better.
+    charged = phev_ems.simulate(veh, cyc, seq, 0.4).summary
+    starts = a.summary["engine_starts"]
+    assert charged["engine_starts"] == starts
+    assert_allclose(charged["cost_cny"] - a.summary["cost_cny"], starts * start_cost_cny(veh),
+                    rtol=1e-4)
+    assert b.summary["cost_corrected_cny"] < charged["cost_corrected_cny"]
+
+
+def _program_counts() -> list[int]:
+    """How many programs DP's compiled passes and the simulation hold."""
+    from phev_ems.dp import solver
+    from phev_ems.simulation import rollout_compiled
+
+    return [f._cache_size() for f in (solver._cycle_table_jit, solver._last_step_values_jit,
+                                      solver._backward_chunk_jit, solver._forward_jit,
+                                      rollout_compiled)]
 
 
 def test_replay_error_small_and_shrinking_bounds_hold(veh):

@@ -383,9 +383,9 @@ def test_padding_to_length_buckets_changes_no_number(veh, monkeypatch):
     assert simulate(veh, part, seq, 0.32).summary["cost_cny"] == padded.summary["cost_cny"]
     # 5 x NEDC (5,900 steps) after 3 x WLTC (5,400): no new program.
     simulate(veh, phev_ems.load_cycle("wltc", 3), "cdcs", 0.8)
-    compiled = S._rollout_jit._cache_size()
+    compiled = S.rollout_compiled._cache_size()
     simulate(veh, phev_ems.load_cycle("nedc", 5), "cdcs", 0.8)
-    assert S._rollout_jit._cache_size() == compiled
+    assert S.rollout_compiled._cache_size() == compiled
     with pytest.raises(InputError, match="has 3 steps, the cycle 700"):
         simulate(veh, part, ActionSequence.from_arrays(np.zeros(3), np.zeros(3)), 0.8)
 

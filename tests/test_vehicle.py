@@ -27,7 +27,7 @@ from numpy.testing import assert_allclose
 
 import phev_ems
 from phev_ems import InputError, load_vehicle
-from phev_ems.powertrain import wheel_demand
+from phev_ems.powertrain import start_cost_cny, wheel_demand
 from phev_ems.vehicle import Body
 
 TOML = resources.files("phev_ems") / "data" / "vehicles" / "byd_dmi.toml"
@@ -189,12 +189,12 @@ def test_missing_vehicle_file():
 def test_vehicles_compare_by_content_and_share_compiled_programs(veh):
     """A vehicle loaded again (or rebuilt with the same values) equals the first and reuses its
     compiled simulation; any changed value (a parameter, one map entry, the name) is another
-    vehicle, compiled for itself."""
+    vehicle, compiled for itself, except for the start's fuel (traced)."""
     from dataclasses import replace
 
     import jax.numpy as jnp
 
-    from phev_ems.simulation import _rollout_jit
+    from phev_ems.simulation import rollout_compiled
 
     again = load_vehicle()
     assert again is not veh and again == veh and hash(again) == hash(veh)
@@ -208,10 +208,21 @@ def test_vehicles_compare_by_content_and_share_compiled_programs(veh):
         assert other != veh
     cyc = phev_ems.load_cycle("nedc")
     a = phev_ems.simulate(veh, cyc, "cdcs", 0.6).summary
-    size = _rollout_jit._cache_size()
+    size = rollout_compiled._cache_size()
     b = phev_ems.simulate(again, cyc, "cdcs", 0.6).summary
-    assert _rollout_jit._cache_size() == size           # nothing compiled for the second load
+    assert rollout_compiled._cache_size() == size           # nothing compiled for the second load
     assert b["cost_cny"] == a["cost_cny"]
     c = phev_ems.simulate(one_entry, cyc, "cdcs", 0.6).summary
-    assert _rollout_jit._cache_size() == size + 1
+    assert rollout_compiled._cache_size() == size + 1
     assert np.isfinite(c["cost_cny"])
+    # Except the start's fuel, which the compiled simulation takes traced: the same program,
+    # and the same run (CD-CS does not look at it) with each start charged at the new price.
+    cheap = replace(veh, engine=replace(veh.engine, start_fuel_g=0.25))
+    low = phev_ems.simulate(veh, cyc, "cdcs", 0.32).summary
+    size = rollout_compiled._cache_size()
+    d = phev_ems.simulate(cheap, cyc, "cdcs", 0.32).summary
+    assert rollout_compiled._cache_size() == size
+    starts = low["engine_starts"]
+    assert d["engine_starts"] == starts > 0
+    assert_allclose(low["cost_cny"] - d["cost_cny"],
+                    starts * (start_cost_cny(veh) - start_cost_cny(cheap)), rtol=1e-4)

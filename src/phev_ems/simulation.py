@@ -13,7 +13,14 @@ import numpy as np
 from .cycles import DriveCycle
 from .defaults import POWER_TOL_W, TORQUE_TOL_NM
 from .errors import InputError
-from .powertrain import MODE_NAMES, end_soc_credit_cny, step, wheel_demand
+from .powertrain import (
+    MODE_NAMES,
+    end_soc_credit_cny,
+    join_start_fuel,
+    split_start_fuel,
+    step,
+    wheel_demand,
+)
 from .runfolder import write_json
 from .strategies import ActionSequence, Observation, Strategy, get_strategy
 from .strategies.base import trip_total_m
@@ -126,17 +133,39 @@ def _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched, trip_
 
 UNROLL = 1
 
-_rollout_jit = jax.jit(rollout, static_argnums=0)
+
+def _rollout_split(base, start_fuel_g, strategy, speed, accel, wheel, demand, soc0, dt_s,
+                   trip_m=None):
+    return rollout(join_start_fuel(base, start_fuel_g), strategy, speed, accel, wheel, demand,
+                   soc0, dt_s, trip_m)
+
+
+def _batch_split(base, start_fuel_g, strategy, speed, accel, wheel, demand, soc0s, dt_s):
+    return _scan(join_start_fuel(base, start_fuel_g), strategy, speed, accel, wheel, demand,
+                 soc0s, dt_s, batched=True)
+
+
+rollout_compiled = jax.jit(_rollout_split, static_argnums=0)
+"""The compiled :func:`rollout`: the vehicle without its start fuel static, the start fuel
+traced (:func:`~phev_ems.powertrain.split_start_fuel`; one program for a vehicle at any start
+cost)."""
+batch_compiled = jax.jit(_batch_split, static_argnums=0)
+"""The compiled :func:`batch_rollout`, as :data:`rollout_compiled`."""
 _trip_total_jit = jax.jit(trip_total_m)
 
 
-def _batch(veh, strategy, speed, accel, wheel, demand, soc0s, dt_s):
-    return _scan(veh, strategy, speed, accel, wheel, demand, soc0s, dt_s, batched=True)
+def _rollout_jit(veh, strategy, *args):
+    """:func:`rollout`, compiled (:data:`rollout_compiled`)."""
+    base, start_fuel_g = split_start_fuel(veh)
+    return rollout_compiled(base, jnp.float32(start_fuel_g), strategy, *args)
 
 
-batch_rollout = jax.jit(_batch, static_argnums=0)
-""":func:`rollout` over a batch of initial SOC values (shape (B,)): a dict of (B, n_steps)
-arrays, the same numbers as B separate rollouts."""
+def batch_rollout(veh, strategy, speed, accel, wheel, demand, soc0s, dt_s):
+    """:func:`rollout` over a batch of initial SOC values (shape (B,)), compiled: a dict of
+    (B, n_steps) arrays, the same numbers as B separate rollouts."""
+    base, start_fuel_g = split_start_fuel(veh)
+    return batch_compiled(base, jnp.float32(start_fuel_g), strategy, speed, accel, wheel,
+                          demand, soc0s, dt_s)
 
 
 @dataclass

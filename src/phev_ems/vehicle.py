@@ -164,7 +164,9 @@ class Vehicle:
     constants, which XLA:CPU folds into the step (about 20x faster scans than passing them as
     traced arguments). It is compared and hashed by its content (every parameter, map value and
     the name; :attr:`fingerprint`), so a vehicle loaded or rebuilt again with the same values
-    reuses what was compiled for the first one instead of compiling everything again.
+    reuses what was compiled for the first one instead of compiling everything again. The
+    simulation and DP take the start's fuel apart, traced (:attr:`without_start_fuel`), so a
+    vehicle that differs only in it reuses them too.
     """
 
     body: Body
@@ -181,6 +183,12 @@ class Vehicle:
         """SHA-256 of the vehicle's content, layout included (the structure and every leaf's
         dtype and shape): what it is compared and hashed by (computed once per object)."""
         return self.digest(layout=True)
+
+    @cached_property
+    def without_start_fuel(self) -> Vehicle:
+        """This vehicle with ``engine.start_fuel_g`` 0 (computed once per object; see
+        :func:`phev_ems.powertrain.split_start_fuel`)."""
+        return replace(self, engine=replace(self.engine, start_fuel_g=0.0))
 
     def digest(self, layout: bool) -> str:
         """SHA-256 (hex) of the name and every leaf's bytes; with ``layout`` also of the

@@ -360,22 +360,26 @@ def cost_to_go(vehicle: Vehicle, cycle: DriveCycle, config: DPConfig | None = No
     values = []
     for e in ends:
         part = table if e == n else jax.tree_util.tree_map(lambda t: t[:e], table)
-        values.append(np.asarray(_backward(vehicle, cfg, part, grid, dt, window, term, off_idx,
-                                           start_cny, False)[0], float))
+        values.append(np.asarray(_backward(vehicle.without_start_fuel, cfg, part, grid, dt,
+                                           window, term, off_idx, start_cny, False)[0], float))
     return np.asarray(grid, float), values
 
 
 def _cycle_table_of(vehicle, cycle, cfg: DPConfig):
     """The control table of ``cycle`` and the grid: (table, grid, dt, window, off_idx,
-    start_cny, (torque, clutch) of the controls)."""
+    start_cny, (torque, clutch) of the controls).
+
+    Every compiled DP program takes the vehicle without its start fuel as its static argument
+    (:attr:`~phev_ems.vehicle.Vehicle.without_start_fuel`) and the start's cost as the traced
+    ``start_cny``: vehicles that differ only in it (compare's starts table) share the programs."""
     ca = cycle_arrays(vehicle, cycle)
     _check_memory(ca.speed_mps.size, cfg)
     dt = ca.dt_s
     torque, clutch = control_grid(vehicle, cfg.torque_points)
     grid = jnp.linspace(cfg.soc_low, cfg.soc_high, cfg.soc_points, dtype=jnp.float32)
     window = (cfg.soc_low, cfg.soc_high)
-    table = _cycle_table_jit(vehicle, ca.wheel_speed_rad_per_s, ca.demand_torque_nm, torque,
-                             clutch, dt)
+    table = _cycle_table_jit(vehicle.without_start_fuel, ca.wheel_speed_rad_per_s,
+                             ca.demand_torque_nm, torque, clutch, dt)
     off_idx = tuple(int(i) for i in np.flatnonzero(torque == 0.0))
     return table, grid, dt, window, off_idx, float(start_cost_cny(vehicle)), (torque, clutch)
 
@@ -402,8 +406,8 @@ def _backward_of(vehicle, cycle, cfg: DPConfig, term, progress) -> _Backward:
     """The control table of ``cycle`` and the backward pass to the terminal interval ``term``."""
     t0 = time.perf_counter()
     table, grid, dt, window, off_idx, start_cny, controls = _cycle_table_of(vehicle, cycle, cfg)
-    value, bound, bounded = _backward(vehicle, cfg, table, grid, dt, window, term, off_idx,
-                                      start_cny, progress)
+    value, bound, bounded = _backward(vehicle.without_start_fuel, cfg, table, grid, dt, window,
+                                      term, off_idx, start_cny, progress)
     return _Backward(term, table, grid, dt, window, off_idx, start_cny, controls, value, bound,
                      bounded, time.perf_counter() - t0)
 
@@ -414,7 +418,7 @@ def _solve(vehicle, cycle, soc0, cfg: DPConfig, b: _Backward, shared=False) -> D
     t_start = time.perf_counter() - (0.0 if shared else b.seconds)
     torque, clutch = b.controls
     t1 = time.perf_counter()
-    u, _ = _forward_jit(vehicle, cfg.interpolation == "quadratic", b.bounded,
+    u, _ = _forward_jit(vehicle.without_start_fuel, cfg.interpolation == "quadratic", b.bounded,
                         cfg.objective == "corrected", b.off_idx, b.grid, b.value, b.bound,
                         b.table, soc0, b.dt, b.window, b.term, b.start_cny)
     u = np.asarray(u)

@@ -21,8 +21,11 @@ from .step import (
                    StepOut,
                    engine_limits,
                    hold_reserve,
+                   join_start_fuel,
                    mechanics,
                    regen_allowed,
+                   split_start_fuel,
+                   start_cost_cny,
                    step,
                    step_cost_cny,
 )
@@ -31,4 +34,5 @@ __all__ = [
     "wheel_demand", "mechanics", "battery", "power_limits", "stored_energy_kwh", "end_soc_credit_cny", "step", "step_cost_cny",
     "engine_limits", "hold_reserve", "regen_allowed", "Mechanics", "StepOut", "BatteryStep", "MODE_NAMES", "EV",
     "SERIES", "PARALLEL", "ENGINE_DIRECT", "REGEN", "MECH_BRAKE",
+    "split_start_fuel", "join_start_fuel", "start_cost_cny",
 ]

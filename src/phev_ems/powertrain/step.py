@@ -16,6 +16,7 @@ Speeds in rad/s, torques in N m, powers in W, SOC in [0, 1], time in s.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import NamedTuple
 
 import jax
@@ -286,9 +287,26 @@ def _pick(use, a, b):
 
 
 def start_cost_cny(veh: Vehicle):
-    """Cost of one engine start: ``start_fuel_g`` at the fuel price [CNY]."""
+    """Cost of one engine start: ``start_fuel_g`` at the fuel price [CNY] (traced or not: the
+    price per gram is a constant, times the start's fuel)."""
     e = veh.engine
-    return veh.cost.fuel_price_cny_per_l * e.start_fuel_g / G_PER_KG / e.fuel_density_kg_per_l
+    return e.start_fuel_g * (veh.cost.fuel_price_cny_per_l / G_PER_KG / e.fuel_density_kg_per_l)
+
+
+def split_start_fuel(veh: Vehicle) -> tuple[Vehicle, float]:
+    """(``veh`` with ``start_fuel_g`` 0, its ``start_fuel_g`` [g]): what a jitted function takes
+    as its static vehicle and as a traced number (:func:`join_start_fuel` puts them together
+    inside), so that vehicles that differ only in the start's fuel (compare's starts table at
+    0 g) share their compiled programs. The numbers are the same to the bit: the start cost is
+    the start's fuel times the same constant price per gram, in float32 either way."""
+    return veh.without_start_fuel, float(veh.engine.start_fuel_g)
+
+
+def join_start_fuel(base: Vehicle, start_fuel_g) -> Vehicle:
+    """``base`` (of :func:`split_start_fuel`) with its start fuel [g] (a traced float32 inside a
+    jitted function). The result holds a tracer: it is never hashed (it is no static argument
+    and no cache key)."""
+    return replace(base, engine=replace(base.engine, start_fuel_g=start_fuel_g))
 
 
 def step(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_torque_nm, clutch,

@@ -76,10 +76,16 @@ def keep_charging(veh: Vehicle, engine_on, soc, charge_band):
     return jnp.asarray(engine_on, bool) & (soc < top) & (charge_band > 0)
 
 
-@functools.lru_cache(maxsize=16)
 def charge_level(veh: Vehicle) -> float:
     """The series level (:func:`series_torque_nm`) of the least fuel per kWh of generator output
     at standstill (the built-in DM-i: level 0.49, 40.5 kW, 234 g/kWh), on 101 levels."""
+    # Cached by the vehicle without its start fuel, which plays no part here: inside a
+    # simulation the vehicle holds it traced (phev_ems.powertrain.join_start_fuel), unhashable.
+    return _charge_level(veh.without_start_fuel)
+
+
+@functools.lru_cache(maxsize=16)
+def _charge_level(veh: Vehicle) -> float:
     with jax.ensure_compile_time_eval():
         levels = jnp.linspace(0.0, 1.0, 101)
         t = series_torque_nm(veh, levels)
