@@ -35,9 +35,15 @@ def bounds_newton(veh, lo1, hi1, s_lo, s_hi, table: ControlTable, dt_s, window):
 
 def _window_binds(veh, table: ControlTable, dt_s, window):
     """Whether the feasible interval can leave the window edges on some step (tables of shape
-    (N, U)). It cannot if on every step, started at the lower (upper) edge, some feasible control
-    keeps the SOC within ``EDGE_TOL`` below (above) it: then, with the terminal interval equal to
-    the window, every step's feasible interval is the window and the bounds need no tracking.
+    (N, U)): :func:`window_binds_each` on any step."""
+    return jnp.any(_window_binds_each(veh, table, dt_s, window))
+
+
+def _window_binds_each(veh, table: ControlTable, dt_s, window):
+    """Whether the feasible interval can leave the window edges, step by step (N,). It cannot
+    if on every step, started at the lower (upper) edge, some feasible control keeps the SOC
+    within ``EDGE_TOL`` below (above) it: then, with the terminal interval equal to the window,
+    every step's feasible interval is the window and the bounds need no tracking.
 
     Cheap: per step only the most-charging (most-discharging) control that the battery accepts
     with a margin (its power limits, :func:`~phev_ems.powertrain.battery.power_limits`) is
@@ -59,8 +65,9 @@ def _window_binds(veh, table: ControlTable, dt_s, window):
         bs = battery(veh, s, jnp.where(ok_cand, cand, 0.0), dt_s)
         inside = (bs.soc_next >= window[0] - SOC_TOL) & (bs.soc_next <= window[1] + SOC_TOL)
         holds = (bs.soc_next >= s - EDGE_TOL) if charging else (bs.soc_next <= s + EDGE_TOL)
-        binds.append(jnp.any(~(ok_cand & bs.ok & inside & holds)))
+        binds.append(~(ok_cand & bs.ok & inside & holds))
     return binds[0] | binds[1]
 
 
 window_binds = jax.jit(_window_binds, static_argnums=0)
+window_binds_each = jax.jit(_window_binds_each, static_argnums=0)

@@ -51,7 +51,7 @@ from ..powertrain.step import start_cost_cny
 from ..simulation import SimResult, check_inputs, check_soc0, cycle_arrays, simulate
 from ..strategies import ActionSequence
 from ..vehicle import Vehicle
-from .boundary import bounds_newton, window_binds
+from .boundary import bounds_newton, window_binds, window_binds_each
 from .interp import interp_value, value_at
 from .problem import BIG, EDGE_TOL, SOC_TOL, DPConfig
 
@@ -213,42 +213,47 @@ _last_step_values_jit = jax.jit(_last_step_values, static_argnums=(0, 1, 2))
 
 
 def _backward(veh, cfg: DPConfig, table: ControlTable, grid, dt, window, term, off_idx,
-              start_cny, progress):
+              start_cny, progress, binds: bool | None = None):
     """The whole backward pass: cost-to-go (n + 1, 2, S) by (step, engine off/on, SOC) and the
     feasible intervals (lower bound (n + 1,), its values (n + 1, 2), upper bound, its values);
-    also whether bounds were tracked."""
+    also whether bounds were tracked. ``binds``: :func:`window_binds` of ``table`` if known.
+
+    The table is cut into chunks and the results joined on the host (NumPy): copies, the same
+    numbers, and no small program compiled for every table length (trip ends)."""
     term_lo, term_hi = term
+    table = ControlTable(*(np.asarray(t) for t in table))
     n = table.fuel_cny.shape[0]
     quad = cfg.interpolation == "quadratic"
     corrected = cfg.objective == "corrected"
     # Last step: exact terminal cost at the continuous next SOC. Every step also carries its
     # exact feasible SOC interval and the cost-to-go at its ends (boundary-line method).
-    last = jax.tree_util.tree_map(lambda t: t[n - 1], table)
+    last = ControlTable(*(t[n - 1] for t in table))
     v_last, b_last = _last_step_values_jit(veh, corrected, off_idx, grid, last, dt, window,
                                            term_lo, term_hi, start_cny)
     terminal = _terminal_fn(veh, term_lo, term_hi, corrected)
-    v_terminal = jnp.stack([terminal(grid)] * 2)
+    v_terminal = np.stack([np.asarray(terminal(grid))] * 2)
     t_lo, t_hi = max(term_lo, cfg.soc_low), min(term_hi, cfg.soc_high)
-    b_terminal = (t_lo, jnp.stack([terminal(jnp.float32(t_lo))] * 2), t_hi,
-                  jnp.stack([terminal(jnp.float32(t_hi))] * 2))
+    b_terminal = (t_lo, np.stack([np.asarray(terminal(jnp.float32(t_lo)))] * 2), t_hi,
+                  np.stack([np.asarray(terminal(jnp.float32(t_hi)))] * 2))
     # Track the feasible interval only if it can differ from the window (the default problem
     # never needs it: its terminal bound is the window edge, which every step can hold).
-    bounded = (t_lo > cfg.soc_low + EDGE_TOL or t_hi < cfg.soc_high - EDGE_TOL
-               or bool(window_binds(veh, table, dt, window)))
+    if binds is None:
+        binds = bool(window_binds(veh, table, dt, window))
+    bounded = t_lo > cfg.soc_low + EDGE_TOL or t_hi < cfg.soc_high - EDGE_TOL or binds
 
     # Steps n-2 .. 0 in chunks of CHUNK steps; the first chunk is padded at its start with
     # neutral steps (zero power, zero cost, feasible) whose values are discarded.
     m = n - 1
     n_chunks = max(1, math.ceil(m / CHUNK)) if m > 0 else 0
     pad = n_chunks * CHUNK - m
-    neutral = ControlTable(*(jnp.zeros((pad, t.shape[1]), t.dtype) for t in table))
+    neutral = ControlTable(*(np.zeros((pad, t.shape[1]), t.dtype) for t in table))
     neutral = neutral._replace(engine_ok=~neutral.engine_ok)
-    padded = jax.tree_util.tree_map(lambda a, t: jnp.concatenate([a, t[: n - 1]]), neutral, table)
+    padded = ControlTable(*(np.concatenate([a, t[: n - 1]]) for a, t in zip(neutral, table)))
     values, bounds = [None] * n_chunks, [None] * n_chunks
     v, bnd = v_last, b_last
     bar = _progress(n_chunks, progress, cfg)
     for j in reversed(range(n_chunks)):
-        chunk = jax.tree_util.tree_map(lambda t: t[j * CHUNK:(j + 1) * CHUNK], padded)
+        chunk = ControlTable(*(t[j * CHUNK:(j + 1) * CHUNK] for t in padded))
         (v, bnd), vs, bs = _backward_chunk_jit(veh, quad, bounded, off_idx, grid, chunk, v, bnd,
                                                dt, window, start_cny)
         values[j], bounds[j] = vs, bs
@@ -256,16 +261,18 @@ def _backward(veh, cfg: DPConfig, table: ControlTable, grid, dt, window, term, o
             bar.update(1)
     if bar is not None:
         bar.close()
-    tail = [jnp.stack([jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)])
+    tail = [np.stack([np.asarray(x, np.float32), np.asarray(y, np.float32)])
             for x, y in zip(b_last, b_terminal)]
+    v_last = np.asarray(v_last)
     if n_chunks:
-        value = jnp.concatenate([jnp.concatenate(values)[pad:], v_last[None], v_terminal[None]])
-        bound = tuple(jnp.concatenate([jnp.concatenate([bs[i] for bs in bounds])[pad:], tail[i]])
-                      for i in range(4))
+        value = np.concatenate([np.concatenate([np.asarray(v) for v in values])[pad:],
+                                v_last[None], v_terminal[None]])
+        bound = tuple(np.concatenate([np.concatenate([np.asarray(bs[i]) for bs in bounds])[pad:],
+                                      tail[i]]) for i in range(4))
     else:
-        value = jnp.stack([v_last, v_terminal])
+        value = np.stack([v_last, v_terminal])
         bound = tuple(tail)
-    return jax.block_until_ready(value), bound, bounded
+    return value, bound, bounded
 
 
 def _check_memory(n_steps: int, cfg: DPConfig):
@@ -357,11 +364,14 @@ def cost_to_go(vehicle: Vehicle, cycle: DriveCycle, config: DPConfig | None = No
     if not all(1 <= e <= n for e in ends):
         raise InputError(f"trip ends must lie in [1, {n}] steps, got {ends}")
     table, grid, dt, window, off_idx, start_cny, _ = _cycle_table_of(vehicle, cycle, cfg)
+    table = ControlTable(*(np.asarray(t) for t in table))
+    veh = vehicle.without_start_fuel
+    binds = np.asarray(window_binds_each(veh, table, dt, window))   # once for every trip end
     values = []
     for e in ends:
-        part = table if e == n else jax.tree_util.tree_map(lambda t: t[:e], table)
-        values.append(np.asarray(_backward(vehicle.without_start_fuel, cfg, part, grid, dt,
-                                           window, term, off_idx, start_cny, False)[0], float))
+        part = ControlTable(*(t[:e] for t in table))
+        values.append(np.asarray(_backward(veh, cfg, part, grid, dt, window, term, off_idx,
+                                           start_cny, False, bool(binds[:e].any()))[0], float))
     return np.asarray(grid, float), values
 
 
@@ -396,7 +406,7 @@ class _Backward:
     off_idx: tuple
     start_cny: float
     controls: tuple
-    value: jax.Array
+    value: np.ndarray
     bound: tuple
     bounded: bool
     seconds: float
