@@ -108,6 +108,11 @@ KINDS = ("main", "no-start", "calibrated")
 """The vehicles of a compare run: the vehicle itself (every table), the same at start cost 0
 (the starts table) and the built-in calibrated to the paper (DP only, the calibration row)."""
 
+JOB_ORDER = ("main", "calibrated", "no-start")
+"""The order of the background jobs by kind, the largest first (alone on an empty cache, 3xWLTC
+and 3xCLTC: main 38 CPU-s, calibrated 28, no-start 12 (main's programs serve it); 5xNEDC:
+15, 7 and 5)."""
+
 STUDY = ((61, 121), (121, 121), (241, 121), (241, 61))
 """The grid study's (SOC points, torque points): the SOC grid halved twice at the default 121
 torque points, and the torque grid halved at the default 241 SOC points. Each is solved once
@@ -135,7 +140,8 @@ def _baseline_jobs(cfg: CompareConfig, dp_cfg: DPConfig) -> list[dict]:
     length, over the cycles of that length: DP (and the paper's DP on the vehicle itself) and
     the causal baselines at every SOC0, the trajectories of the first cycle for the figures.
     The cycles of a job share its compiled programs (their shapes are the same); jobs stay small
-    enough for the two background processes to finish together."""
+    enough for the two background processes to finish together. The largest jobs go first
+    (:data:`JOB_ORDER`), so that what is left when the training ends is small jobs for both."""
     specs = _experiment_specs(cfg)
     study = dict(vehicle=cfg.vehicle, kind="dp-study", cycle=("wltc", 1 if cfg.quick else 3),
                  pairs=STUDY_QUICK if cfg.quick else STUDY)
@@ -144,7 +150,8 @@ def _baseline_jobs(cfg: CompareConfig, dp_cfg: DPConfig) -> list[dict]:
         by_length.setdefault(load_cycle(*spec).time_s.size, []).append(spec)
     return [study] + [dict(vehicle=cfg.vehicle, kind=kind, cycles=group, dp=dp_cfg,
                            trajectories=kind == "main" and group[0] == specs[0])
-                      for kind in KINDS for group in by_length.values()]
+                      for kind in JOB_ORDER
+                      for group in sorted(by_length.values(), key=len, reverse=True)]
 
 
 def baseline_job(job: dict) -> dict:
