@@ -1,6 +1,7 @@
 """`phev-ems compare --quick` end to end: files, keys, tables, figures, DP cheapest."""
 
 import json
+import os
 import re
 
 import numpy as np
@@ -149,21 +150,22 @@ def test_soc_figure_draws_ecms_dashed(tmp_path, monkeypatch):
 
 
 def test_background_baseline_job_gives_the_inline_numbers(quick_run):
-    """compare runs DP and the baselines in low-priority spawned processes while the agent
-    trains: a job run there (picklable, module level) gives the numbers the quick run computed
-    inline for the same job (its calibration rows on 1xNEDC; the quick run's job held 1xWLTC
-    too)."""
+    """compare runs DP and the baselines in spawned processes while the agent trains: a job run
+    there (picklable, module level) gives the numbers the quick run computed inline for the same
+    job (its calibration rows on 1xNEDC; the quick run's job held 1xWLTC too). (Here at normal
+    priority: at compare's, nice 19, the other test worker would starve it;
+    test_background_workers_run_at_the_lowest_priority checks that.)"""
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
     from phev_ems.dp import DPConfig
     from phev_ems.report.compare import baseline_job
-    from phev_ems.runner import background_worker_init
+    from phev_ems.runner import enable_compile_cache
 
     job = dict(vehicle=None, kind="calibrated", cycles=[("nedc", 1)], trajectories=False,
                dp=DPConfig(soc_points=31, torque_points=31, refine_above_pct=None))
     with ProcessPoolExecutor(1, mp_context=get_context("spawn"),
-                             initializer=background_worker_init) as pool:
+                             initializer=enable_compile_cache) as pool:
         there = pool.submit(baseline_job, job).result()
     doc = json.loads((quick_run / "summary.json").read_text())
     (case,) = there["cases"]
@@ -171,3 +173,16 @@ def test_background_baseline_job_gives_the_inline_numbers(quick_run):
     for soc0, summary in case["rows"].items():
         for key in ("cost_cny", "cost_corrected_cny", "fuel_l", "soc_end"):
             assert summary[key] == doc["calibration"]["nedc"][soc0][key], (soc0, key)
+
+
+def test_background_workers_run_at_the_lowest_priority():
+    """compare's background processes (runner.background_worker_init) run at nice 19, so that
+    the training keeps the cores."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from phev_ems.runner import background_worker_init
+
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn"),
+                             initializer=background_worker_init) as pool:
+        assert pool.submit(os.nice, 0).result() == 19

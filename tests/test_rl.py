@@ -213,6 +213,28 @@ def test_configure_routes_settings_and_rejects_unknown():
         A.configure(A.Config(), gama=0.7)
 
 
+def test_policy_networks_online_or_target():
+    """policy_of takes the online networks, or with policy_networks "target" the target ones
+    (the first critic of each); any other value is refused."""
+    from types import SimpleNamespace
+
+    from phev_ems.rl.train import policy_of
+
+    cfg = A.Config()
+    ag = A.init_agent(cfg, jax.random.PRNGKey(0))
+    ag = ag._replace(actor_target=jax.tree_util.tree_map(lambda a: a + 1.0, ag.actor),
+                     critics_target=jax.tree_util.tree_map(lambda a: a - 1.0, ag.critics))
+    ts = SimpleNamespace(agent=ag)
+    for networks, actor, critics in (("online", ag.actor, ag.critics),
+                                     ("target", ag.actor_target, ag.critics_target)):
+        pol = policy_of(A.configure(cfg, policy_networks=networks), ts)
+        for got, want in ((pol.actor, actor), (pol.critic, A.first_critic(critics))):
+            assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(got),
+                                                            jax.tree_util.tree_leaves(want)))
+    with pytest.raises(phev_ems.InputError, match="unknown policy_networks 'average'"):
+        replace(cfg, policy_networks="average").validate()
+
+
 def test_bad_policy_file(tmp_path):
     bad = tmp_path / "x.npz"
     bad.write_bytes(b"not a zip")

@@ -15,6 +15,8 @@ from .actions import MODE_PARAMS
 
 BOUNDS = ("tanh", "inverting")
 """How the actor keeps its parameters in [-1, 1] (Config.bound; see pdqn_td3.actor_apply)."""
+POLICY_NETWORKS = ("online", "target")
+"""Which networks make the evaluated and saved policy (Config.policy_networks)."""
 
 
 CHARGE_BAND = 0.005
@@ -140,6 +142,10 @@ class Config:
     differs from the teacher's action's, so that the critics learn the start and stop
     decisions by a wider margin (None: pdqn_td3.TEACHER_MARGIN, 0.05, as for every action).
     Measured in stop 25 (docs/pdqn_td3.md)."""
+    policy_networks: str = "online"
+    """The networks of the policy that is evaluated after each chunk, chosen as the best
+    checkpoint and saved (``online``, or ``target``: the target actor and critics, the Polyak
+    averages of the online ones at rate ``tau``). The training itself is the same either way."""
     teacher_points: int = 11
     """Grid points per continuous parameter of the teacher's search (2 x points + 1 actions;
     21 was measured too: no better, and slower)."""
@@ -178,6 +184,9 @@ class Config:
         if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float))
                               or not (math.isfinite(m) and m >= 0)):
             raise InputError(f"teacher_switch_margin must be a number >= 0 or None, got {m!r}")
+        if self.policy_networks not in POLICY_NETWORKS:
+            raise InputError(f"unknown policy_networks {self.policy_networks!r} (available: "
+                             f"{', '.join(POLICY_NETWORKS)})")
         return self
 
     @property

@@ -182,7 +182,11 @@ def env_params_of(cfg: Config, veh: Vehicle, cycle, potential_file=None) -> E.En
 
 
 def policy_of(cfg: Config, ts: TrainState) -> PolicyStrategy:
-    return PolicyStrategy(ts.agent.actor, first_critic(ts.agent.critics),
+    """The policy of the training state (its online or target networks: ``policy_networks``)."""
+    ag = ts.agent
+    actor, critics = ((ag.actor_target, ag.critics_target) if cfg.policy_networks == "target"
+                      else (ag.actor, ag.critics))
+    return PolicyStrategy(actor, first_critic(critics),
                           multipass=cfg.multipass, name=cfg.algo, bound=cfg.bound,
                           observation=cfg.env.observation, min_on_s=float(cfg.env.min_on_s),
                           charge_band=float(cfg.env.charge_band))
