@@ -157,14 +157,14 @@ _trip_total_jit = jax.jit(trip_total_m)
 def _rollout_jit(veh, strategy, *args):
     """:func:`rollout`, compiled (:data:`rollout_compiled`)."""
     base, start_fuel_g = split_start_fuel(veh)
-    return rollout_compiled(base, jnp.float32(start_fuel_g), strategy, *args)
+    return rollout_compiled(base, np.float32(start_fuel_g), strategy, *args)
 
 
 def batch_rollout(veh, strategy, speed, accel, wheel, demand, soc0s, dt_s):
     """:func:`rollout` over a batch of initial SOC values (shape (B,)), compiled: a dict of
     (B, n_steps) arrays, the same numbers as B separate rollouts."""
     base, start_fuel_g = split_start_fuel(veh)
-    return batch_compiled(base, jnp.float32(start_fuel_g), strategy, speed, accel, wheel,
+    return batch_compiled(base, np.float32(start_fuel_g), strategy, speed, accel, wheel,
                           demand, soc0s, dt_s)
 
 
