@@ -125,7 +125,7 @@ STUDY_QUICK = ((31, 31), (61, 31))
 
 def _no_start(veh: Vehicle) -> Vehicle:
     """The same vehicle with engine starts free (the starts table)."""
-    return replace(veh, engine=replace(veh.engine, start_fuel_g=0.0))
+    return veh.without_start_fuel
 
 
 def _vehicle_of(kind: str, vehicle: str | None) -> Vehicle:
