@@ -37,6 +37,16 @@ def _compile_cache(tmp_path_factory):
     mp.undo()
 
 
+TINY_TRAIN = dict(cycle="nedc", repeat=1, chunk_steps=1180, learning_starts=256,
+                  buffer_size=10_000, epsilon_decay_steps=1000, teacher_weight=0.0)
+"""The tiny training of the tests of training machinery (not of learning): the training of
+``phev-ems compare --quick`` (``report.compare.train_config``, checked by
+tests/test_compare.py), without the DP teacher, whose search compiles for ~40 s more
+(tests/test_teacher.py and test_rl_training.py cover it). Neither the seed nor the number of
+steps is compiled in, so every test that trains it (test_rl, test_safety, test_sweep, the quick
+compare) shares one compiled training chunk through the session's compilation cache: each other
+setting compiled its own, ~15-40 s."""
+
 RPM = 2.0 * math.pi / 60.0
 DATA = resources.files("phev_ems") / "data"
 

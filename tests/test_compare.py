@@ -6,6 +6,7 @@ import re
 
 import numpy as np
 import pytest
+from conftest import TINY_TRAIN
 
 from phev_ems.cli import main
 from phev_ems.report import figures
@@ -18,6 +19,18 @@ def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("compare")
     assert main(["compare", "--quick", "--seeds", "0,1", "--out", str(out)]) == 0
     return out
+
+
+def test_quick_training_is_the_tests_tiny_training():
+    """The quick compare trains conftest.TINY_TRAIN (2 chunks), so that it and the tests of the
+    training machinery share one compiled training chunk (only the seed and the number of steps
+    are not compiled in): if this fails after a change of either, change both."""
+    from phev_ems.report.compare import CompareConfig, train_config
+    from phev_ems.rl.pdqn_td3 import Config, configure
+
+    quick = train_config(CompareConfig(quick=True))
+    assert quick == configure(Config(), **TINY_TRAIN, total_steps=2 * 1180)
+    assert not quick.teacher and quick.n_envs == 4
 
 
 def test_every_file_written(quick_run):

@@ -13,7 +13,7 @@ from numpy.testing import assert_allclose
 import phev_ems
 from phev_ems.cycles import cycle_from_arrays
 from phev_ems.dp import DPConfig, solve_dp, solve_dp_each
-from phev_ems.powertrain import start_cost_cny, step
+from phev_ems.powertrain import join_start_fuel, start_cost_cny, step
 from phev_ems.powertrain.controls import control_grid
 from phev_ems.simulation import cycle_arrays
 
@@ -23,22 +23,27 @@ def veh():
     return phev_ems.load_vehicle()
 
 
-def _brute_force(veh, cyc, soc0, torque_points=4):
+def _brute_force(veh, cyc, soc0, start_fuels_g, torque_points=4):
     """Cost (eq. 26, engine starts included), SOC_N and lowest SOC of every action sequence on a
     short cycle (cost inf when a step is infeasible), by stepping the common step with the
-    engine state carried exactly as the simulator does (one scanned step, compiled once)."""
-    torque, clutch = control_grid(veh, torque_points)
-    ca = cycle_arrays(veh, cyc)
+    engine state carried exactly as the simulator does (one scanned step, compiled once for all
+    the start fuels [g] of ``start_fuels_g``, as the simulator takes them): {start fuel: (costs,
+    SOC_N, lowest SOC)}."""
+    base = veh.without_start_fuel
+    torque, clutch = control_grid(base, torque_points)
+    ca = cycle_arrays(base, cyc)
     n = ca.speed_mps.size
     seqs = np.array(list(itertools.product(range(torque.size), repeat=n)))
     torque, clutch = jnp.asarray(torque), jnp.asarray(clutch)
     xs = (jnp.asarray(ca.wheel_speed_rad_per_s), jnp.asarray(ca.demand_torque_nm))
 
-    def total(seq):
+    def total(seq, start_fuel_g):
+        v = join_start_fuel(base, start_fuel_g)
+
         def body(carry, x):
             soc, on, cost, ok, soc_min = carry
             (w, td), u = x
-            o = step(veh, soc, w, td, torque[u], clutch[u], 1.0, on)
+            o = step(v, soc, w, td, torque[u], clutch[u], 1.0, on)
             soc = o.batt.soc_next
             return (soc, o.mech.engine_on, cost + o.cost_cny, ok & o.feasible,
                     jnp.minimum(soc_min, soc)), None
@@ -48,8 +53,9 @@ def _brute_force(veh, cyc, soc0, torque_points=4):
         (soc, _, cost, ok, soc_min), _ = jax.lax.scan(body, init, (xs, seq))
         return jnp.where(ok, cost, jnp.inf), soc, soc_min
 
-    costs, soc_end, soc_min = jax.jit(jax.vmap(total))(jnp.asarray(seqs))
-    return np.asarray(costs), np.asarray(soc_end), np.asarray(soc_min)
+    run = jax.jit(jax.vmap(total, in_axes=(0, None)))
+    return {g: tuple(np.asarray(a) for a in run(jnp.asarray(seqs), np.float32(g)))
+            for g in start_fuels_g}
 
 
 TINY = dict(time_s=np.arange(5.0), speed_kmh=[50.0, 56.0, 62.0, 66.0, 68.0])
@@ -57,7 +63,10 @@ _TINY_BRUTE: dict = {}
 """The brute force of the tiny problem by start cost: the same for every terminal and objective."""
 
 
-@pytest.mark.parametrize("start_fuel_g", [0.0, 1.0, 5.0])
+START_FUELS_G = (0.0, 1.0, 5.0)
+
+
+@pytest.mark.parametrize("start_fuel_g", START_FUELS_G)
 @pytest.mark.parametrize("quantile,objective", [(None, "raw"), (None, "corrected"),
                                                 (0.5, "raw"), (0.9, "corrected")])
 def test_dp_equals_brute_force_on_tiny_problem(veh, start_fuel_g, quantile, objective):
@@ -68,8 +77,8 @@ def test_dp_equals_brute_force_on_tiny_problem(veh, start_fuel_g, quantile, obje
 
     v = replace(veh, engine=replace(veh.engine, start_fuel_g=start_fuel_g))
     cyc = cycle_from_arrays("tiny", TINY["time_s"], TINY["speed_kmh"])
-    if start_fuel_g not in _TINY_BRUTE:
-        _TINY_BRUTE[start_fuel_g] = _brute_force(v, cyc, 0.5)
+    if not _TINY_BRUTE:
+        _TINY_BRUTE.update(_brute_force(veh, cyc, 0.5, START_FUELS_G))
     costs, soc_end, _ = _TINY_BRUTE[start_fuel_g]
     # A binding terminal constraint: SOC_N >= about a quantile of the feasible sequences' SOC_N,
     # placed in a gap between their end SOCs (no sequence ends within the tolerances of it).

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import TINY_TRAIN
 from numpy.testing import assert_allclose
 
 import phev_ems
@@ -199,10 +200,6 @@ def test_pdqn_single_critic_and_mpdqn_passes():
     assert_allclose(q_a[0, 0], q_b[0, 0], rtol=1e-6)
     assert_allclose(q_a[0, 1], q_c[0, 1], rtol=1e-6)
     assert not np.allclose(q_a[0, 1], q_b[0, 1])
-
-
-SHORT = dict(cycle="nedc", repeat=1, total_steps=4 * 1180, chunk_steps=1180, learning_starts=256,
-             buffer_size=20_000, epsilon_decay_steps=2000)
 
 
 def test_configure_routes_settings_and_rejects_unknown():
@@ -680,8 +677,8 @@ def test_vmapped_envs_equal_single_envs(veh):
 def test_vectorized_training_chunk_counts_and_buffer(veh):
     """n_envs environments in the training chunk: chunk_steps environment steps in all, every
     transition stored once, the step counter at chunk_steps."""
-    cfg = A.configure(A.Config(), **SHORT, observation="trip", trip_gain=5.0, n_envs=4,
-                      updates_per_step=2, teacher_weight=0.0)   # its labels: test_rl_training.py
+    cfg = A.configure(A.Config(), **TINY_TRAIN, total_steps=4 * 1180)   # teacher: test_rl_training
+    assert cfg.n_envs == 4 and cfg.env.observation == "trip" and cfg.learning_starts == 256
     cyc = phev_ems.load_cycle("nedc")
     from phev_ems.rl.train import env_params_of
     p = env_params_of(cfg, veh, cyc)
@@ -703,8 +700,8 @@ def test_vectorized_training_chunk_counts_and_buffer(veh):
     a0 = A.init_agent(cfg, jax.random.split(jax.random.PRNGKey(cfg.seed), 3)[1])
     assert not np.allclose(np.asarray(ts.agent.critics[0]["w"]), np.asarray(a0.critics[0]["w"]))
     # Updates start at the vectorized step that fills the buffer to learning_starts (256 / 4 =
-    # step 64 of 295), updates_per_step = 2 each.
-    assert int(ts.agent.updates) == 2 * (295 - 64 + 1)
+    # step 64 of 295), updates_per_step each (1 in the defaults, 2 before stop 24).
+    assert int(ts.agent.updates) == cfg.updates_per_step * (295 - 64 + 1)
     with pytest.raises(phev_ems.InputError):
         replace(cfg, n_envs=7).validate()
 

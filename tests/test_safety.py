@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TINY_TRAIN
 from test_cli import assert_one_line_error, run_cli
 
 import phev_ems
@@ -23,11 +24,8 @@ from phev_ems.cli_more import cost_text
 from phev_ems.rl import pdqn_td3 as A
 from phev_ems.rl.train import train, train_seed
 
-TINY = dict(cycle="nedc", repeat=1, total_steps=3 * 1180, chunk_steps=1180, learning_starts=256,
-            buffer_size=10_000, epsilon_decay_steps=1000, teacher_weight=0.0)
-"""Interruption and resume machinery, not learning: without the DP teacher, whose search
-compiles for ~30 s (tests/test_teacher.py covers it, and test_rl_training.py trains and
-resumes with it)."""
+TINY = dict(TINY_TRAIN, total_steps=3 * 1180)
+"""Interruption and resume machinery, not learning (conftest.TINY_TRAIN)."""
 
 
 @pytest.fixture(scope="module")

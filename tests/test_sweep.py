@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TINY_TRAIN
 
 from phev_ems.cli import main
 from phev_ems.errors import InputError
@@ -53,6 +54,32 @@ steps = 1770
 # The variants differ only outside the compiled training chunk (its number of chunks), so every
 # worker compiles it once (the persistent cache below); a gamma would compile it twice.
 V2 = "steps = 1770"
+RUN = """
+[sweep]
+seeds = [0, 1]
+eval = ["1xnedc"]
+eval_soc0 = [0.8, 0.3]
+cycle = "nedc"
+repeat = 1
+steps = 2360
+chunk_steps = 1180
+learning_starts = 256
+buffer_size = 10000
+epsilon_decay_steps = 1000
+teacher_weight = 0.0
+dp_soc_points = 31
+dp_torque_points = 31
+
+[[variant]]
+name = "base"
+
+[[variant]]
+name = "longer"
+extends = "base"
+steps = 3540
+"""
+"""The spec of the tests that run sweeps: TINY's with conftest.TINY_TRAIN as its training
+(checked below), whose compiled chunk the session's other trainings share."""
 
 
 def _spec(tmp_path, text=TINY, name="tiny.toml"):
@@ -62,10 +89,12 @@ def _spec(tmp_path, text=TINY, name="tiny.toml"):
 
 
 @pytest.fixture(scope="module", autouse=True)
-def jax_cache(tmp_path_factory):
-    """A persistent JAX compilation cache shared by the worker processes of this module (each
-    fresh worker would otherwise compile the training chunk again); numbers are unchanged."""
-    cache = str(tmp_path_factory.mktemp("jax_cache"))
+def jax_cache():
+    """The session's persistent JAX compilation cache (conftest), for the Ray workers as well
+    (JAX reads its own variables at import): a fresh worker loads what the session compiled (the
+    training chunk of TINY_TRAIN, DP and the runs of 1xNEDC) instead of compiling it again;
+    numbers are unchanged. The tests about the cache itself give theirs one of its own."""
+    cache = os.environ["PHEV_EMS_JAX_CACHE"]
     env = dict(PHEV_EMS_JAX_CACHE=cache,          # process workers (runner.enable_compile_cache)
                JAX_COMPILATION_CACHE_DIR=cache,   # Ray workers (JAX reads it at import)
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
@@ -97,6 +126,9 @@ def test_good_spec(tmp_path):
     assert {v.config.total_steps for v in s2.variants} == {590}
     tau = get_value(load_spec(_spec(tmp_path, TINY + "tau = 1\n")).variants[1].config, "tau")
     assert tau == 1.0 and isinstance(tau, float)   # an int is accepted for a float field
+    run = load_spec(_spec(tmp_path, RUN, "run.toml")).variants
+    assert [v.config for v in run] == [apply_overrides(Config(), dict(TINY_TRAIN, total_steps=n))
+                                       for n in (2360, 3540)]
 
 
 @pytest.mark.parametrize("edit, message", [
@@ -313,7 +345,7 @@ def _costs(doc):
 def process_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sweep_process")
     t0 = time.perf_counter()
-    doc = run_sweep(load_spec(_spec(tmp)), tmp / "out", backend="process", max_concurrent=2,
+    doc = run_sweep(load_spec(_spec(tmp, RUN)), tmp / "out", backend="process", max_concurrent=2,
                     progress=False)
     return tmp / "out", doc, time.perf_counter() - t0
 
@@ -342,7 +374,7 @@ def test_existing_folder_refused_and_resume_reruns_only_missing(process_run, tmp
     src, doc, _ = process_run
     out = tmp_path / "out"
     shutil.copytree(src, out)
-    spec = load_spec(_spec(tmp_path))
+    spec = load_spec(_spec(tmp_path, RUN))
     with pytest.raises(InputError, match="pass --resume"):
         run_sweep(spec, out, backend="process")
     victim = out / "trials" / "longer" / "seed_1" / "trial.json"
@@ -355,13 +387,13 @@ def test_existing_folder_refused_and_resume_reruns_only_missing(process_run, tmp
     assert "longer seed 1" in text
     assert all(p.stat().st_mtime_ns == t for p, t in kept.items())
     assert victim.is_file() and _costs(doc2) == pytest.approx(_costs(doc))
-    changed = load_spec(_spec(tmp_path, TINY + "gamma = 0.8\n", "t2.toml"))
+    changed = load_spec(_spec(tmp_path, RUN + "gamma = 0.8\n", "t2.toml"))
     with pytest.raises(InputError, match="spec differs"):
         run_sweep(changed, out, backend="process", resume=True)
     # A spec that only adds a variant resumes: only the new variant's trials run.
-    added = _spec(tmp_path, name="t3.toml")
+    added = _spec(tmp_path, RUN, "t3.toml")   # a variant of one chunk: nothing new to compile
     added.write_text(added.read_text() + '\n[[variant]]\nname = "added"\nextends = "base"\n'
-                     'gamma = 0.8\n')
+                     'steps = 1180\n')
     capsys.readouterr()
     doc3 = run_sweep(load_spec(added), out, backend="process", max_concurrent=1, resume=True)
     text = capsys.readouterr().out
@@ -375,7 +407,7 @@ def test_interrupted_trial_resumes_to_the_same_result(process_run, tmp_path):
     """One trial stopped after its first chunk, then resumed: the numbers of the uninterrupted
     run."""
     _, doc, _ = process_run
-    spec = load_spec(_spec(tmp_path), {"seeds": [1]})
+    spec = load_spec(_spec(tmp_path, RUN), {"seeds": [1]})
     spec = replace(spec, variants=spec.variants[:1])
     out = tmp_path / "out"
     d1 = run_sweep(spec, out, backend="process", progress=False, stop_after_chunks=1)
@@ -392,7 +424,7 @@ def test_train_in_parallel_matches_the_sweep_trials(process_run, tmp_path):
     from phev_ems.rl.train import train
 
     src, _, _ = process_run
-    cfg = load_spec(_spec(tmp_path)).variants[0].config
+    cfg = load_spec(_spec(tmp_path, RUN)).variants[0].config
     train(cfg, [0, 1], tmp_path / "run", progress=False, max_concurrent=2)
     for s in (0, 1):
         a = np.load(tmp_path / "run" / f"seed_{s}" / "best_policy.npz")
@@ -452,7 +484,7 @@ def test_sweep_report_table(process_run, tmp_path):
     text = write_reproduction(src, tmp_path / "docs" / "reproduction.md")
     rows = [r for r in text.splitlines() if r.startswith("| ")]
     assert len(rows) == 3 and rows[1].startswith("| base |") and rows[2].startswith("| longer |")
-    assert "steps = 1770" in rows[2] and "of 2" in rows[2]
+    assert "steps = 3540" in rows[2] and "of 2" in rows[2]
     assert rows[2].rstrip(" |").split("|")[-1].strip().count("/") == 1  # change vs. base row
     assert str(tmp_path) not in text
 
@@ -513,7 +545,7 @@ def ray_address(jax_cache):
 def test_ray_cluster_backend_gives_the_same_costs(process_run, ray_address, tmp_path, capsys):
     _, doc, _ = process_run
     t0 = time.perf_counter()
-    assert main(["sweep", str(_spec(tmp_path)), "--out", str(tmp_path / "out"),
+    assert main(["sweep", str(_spec(tmp_path, RUN)), "--out", str(tmp_path / "out"),
                  "--address", ray_address, "--max-concurrent", "2"]) == 0
     wall = time.perf_counter() - t0
     text = capsys.readouterr().out
