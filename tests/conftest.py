@@ -15,6 +15,27 @@ import pytest
 
 import phev_ems
 
+FILE_SECONDS = {
+    "test_rl.py": 390, "test_sweep.py": 390, "test_dp.py": 185, "test_dp_rivals.py": 175,
+    "test_rl_training.py": 160, "test_safety.py": 135, "test_simulate.py": 135,
+    "test_compare.py": 105, "test_ecms.py": 80, "test_teacher.py": 55, "test_plugins.py": 55,
+}
+"""About how long each of the slow test files takes (seconds, summed over its tests, on 2
+cores with 2 workers; the others take under 20 s)."""
+
+
+def pytest_configure(config):
+    """With pytest-xdist's ``--dist loadfile``, hand out the files longest first (below), not
+    by their number of tests (xdist's default): the two workers then end close together."""
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(config, items):
+    """The slow files first, longest first (:data:`FILE_SECONDS`); the tests of a file stay in
+    their order."""
+    items.sort(key=lambda item: -FILE_SECONDS.get(item.path.name, 0))
+
 
 @pytest.fixture(scope="session", autouse=True)
 def _compile_cache(tmp_path_factory):
@@ -37,15 +58,15 @@ def _compile_cache(tmp_path_factory):
     mp.undo()
 
 
-TINY_TRAIN = dict(cycle="nedc", repeat=1, chunk_steps=1180, learning_starts=256,
+TINY_TRAIN = dict(cycle="nedc", repeat=1, chunk_steps=1180, n_envs=1, learning_starts=256,
                   buffer_size=10_000, epsilon_decay_steps=1000, teacher_weight=0.0)
 """The tiny training of the tests of training machinery (not of learning): the training of
 ``phev-ems compare --quick`` (``report.compare.train_config``, checked by
-tests/test_compare.py), without the DP teacher, whose search compiles for ~40 s more
-(tests/test_teacher.py and test_rl_training.py cover it). Neither the seed nor the number of
-steps is compiled in, so every test that trains it (test_rl, test_safety, test_sweep, the quick
-compare) shares one compiled training chunk through the session's compilation cache: each other
-setting compiled its own, ~15-40 s."""
+tests/test_compare.py). One environment and no DP teacher: its chunk compiles in ~19 s, against
+~34 s with 4 environments and ~80 s with the teacher as well (test_rl.py trains 4 environments,
+test_rl_training.py and test_teacher.py the teacher). Neither the seed nor the number of steps
+is compiled in, so the tests that train it (test_safety, test_sweep, the quick compare) share
+one compiled chunk through the session's compilation cache."""
 
 RPM = 2.0 * math.pi / 60.0
 DATA = resources.files("phev_ems") / "data"

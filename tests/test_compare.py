@@ -30,7 +30,7 @@ def test_quick_training_is_the_tests_tiny_training():
 
     quick = train_config(CompareConfig(quick=True))
     assert quick == configure(Config(), **TINY_TRAIN, total_steps=2 * 1180)
-    assert not quick.teacher and quick.n_envs == 4
+    assert not quick.teacher and quick.n_envs == 1
 
 
 def test_every_file_written(quick_run):

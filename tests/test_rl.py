@@ -677,7 +677,7 @@ def test_vmapped_envs_equal_single_envs(veh):
 def test_vectorized_training_chunk_counts_and_buffer(veh):
     """n_envs environments in the training chunk: chunk_steps environment steps in all, every
     transition stored once, the step counter at chunk_steps."""
-    cfg = A.configure(A.Config(), **TINY_TRAIN, total_steps=4 * 1180)   # teacher: test_rl_training
+    cfg = A.configure(A.Config(), **dict(TINY_TRAIN, n_envs=4), total_steps=4 * 1180)
     assert cfg.n_envs == 4 and cfg.env.observation == "trip" and cfg.learning_starts == 256
     cyc = phev_ems.load_cycle("nedc")
     from phev_ems.rl.train import env_params_of

@@ -63,6 +63,7 @@ cycle = "nedc"
 repeat = 1
 steps = 2360
 chunk_steps = 1180
+n_envs = 1
 learning_starts = 256
 buffer_size = 10000
 epsilon_decay_steps = 1000

@@ -351,10 +351,12 @@ def train_config(cfg: CompareConfig):
 
     name, repeat = cfg.experiments[0]
     tcfg = configure(Config(), total_steps=cfg.steps, cycle=name, repeat=repeat)
-    if cfg.quick:   # and no DP teacher: its search compiles for longer than this training runs
+    if cfg.quick:
+        # One environment and no DP teacher: 4 environments and the teacher's search compile
+        # for much longer than this training runs (tests/conftest.py's TINY_TRAIN is this).
         tcfg = configure(tcfg, total_steps=2 * 1180, chunk_steps=1180, cycle="nedc", repeat=1,
-                         learning_starts=256, buffer_size=10_000, epsilon_decay_steps=1000,
-                         teacher_weight=0.0)
+                         n_envs=1, learning_starts=256, buffer_size=10_000,
+                         epsilon_decay_steps=1000, teacher_weight=0.0)
     return tcfg
 
 
