@@ -54,31 +54,9 @@ steps = 1770
 # The variants differ only outside the compiled training chunk (its number of chunks), so every
 # worker compiles it once (the persistent cache below); a gamma would compile it twice.
 V2 = "steps = 1770"
-RUN = """
-[sweep]
-seeds = [0, 1]
-eval = ["1xnedc"]
-eval_soc0 = [0.8, 0.3]
-cycle = "nedc"
-repeat = 1
-steps = 2360
-chunk_steps = 1180
-n_envs = 1
-learning_starts = 256
-buffer_size = 10000
-epsilon_decay_steps = 1000
-teacher_weight = 0.0
-dp_soc_points = 31
-dp_torque_points = 31
-
-[[variant]]
-name = "base"
-
-[[variant]]
-name = "longer"
-extends = "base"
-steps = 3540
-"""
+RUN = (TINY.replace("steps = 1180\nchunk_steps = 590\n", "steps = 2360\nchunk_steps = 1180\n")
+       .replace("buffer_size = 5000\n", "buffer_size = 10000\nteacher_weight = 0.0\n")
+       .replace(V2, "steps = 3540"))
 """The spec of the tests that run sweeps: TINY's with conftest.TINY_TRAIN as its training
 (checked below), whose compiled chunk the session's other trainings share."""
 
