@@ -134,12 +134,12 @@ def test_start_cost_zero_gives_the_model_without_starts(veh):
 
 def _program_counts() -> list[int]:
     """How many programs DP's compiled passes and the simulation hold."""
+    from phev_ems import simulation as S
     from phev_ems.dp import solver
-    from phev_ems.simulation import rollout_compiled
 
     return [f._cache_size() for f in (solver._cycle_table_jit, solver._last_step_values_jit,
                                       solver._backward_chunk_jit, solver._forward_jit,
-                                      rollout_compiled)]
+                                      S.prepare_compiled, S.loop_compiled, S.record_compiled)]
 
 
 def test_replay_error_small_and_shrinking_bounds_hold(veh):

@@ -1,5 +1,6 @@
 """Full simulations on 3 x WLTC: energy balance, limits, SOC behaviour, replay, summary and output."""
 
+import functools
 import json
 
 import numpy as np
@@ -350,15 +351,16 @@ def test_python_api_bad_inputs(veh, wltc3):
     assert phev_ems.get_strategy("CDCS").name == "cdcs"
 
 
-def test_padding_to_length_buckets_changes_no_number(veh, monkeypatch):
-    """simulate() runs a cycle padded with standstill to whole buckets of steps and cuts the
-    padding off: every trajectory column is the unpadded run's to the bit (the trip's distance
-    too, which ecms-trip and a trip policy see), and cycles of similar length share one
-    compiled program."""
+def test_blocks_and_padding_change_no_number(veh):
+    """simulate() runs a cycle padded with standstill to whole blocks of steps, the loop one
+    block per call (its state carried over), and cuts the padding off: every trajectory column
+    is that of one scan over the unpadded cycle to the bit (the trip's distance too, which
+    ecms-trip and a trip policy see), and a cycle of another length compiles no new loop."""
     import jax
 
     from phev_ems import simulation as S
     from phev_ems.cycles import cycle_from_arrays
+    from phev_ems.powertrain import join_start_fuel, split_start_fuel
     from phev_ems.rl import pdqn_td3 as A
     from phev_ems.rl.policy import PolicyStrategy
 
@@ -366,27 +368,36 @@ def test_padding_to_length_buckets_changes_no_number(veh, monkeypatch):
     ag = A.init_agent(cfg, jax.random.PRNGKey(3))
     pol = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="trip",
                          charge_band=0.01)
-    udds = phev_ems.load_cycle("udds")
-    part = cycle_from_arrays("udds700", udds.time_s[:701], udds.speed_mps[:701] * 3.6)
+    udds = phev_ems.load_cycle("udds", 2)
+    part = cycle_from_arrays("udds1300", udds.time_s[:1301], udds.speed_mps[:1301] * 3.6)
+    assert S.padded_length(1300) == 2048 == 2 * S.LENGTH_BUCKET   # two blocks, padded
     assert S.padded_length(700) == 1024 and S.padded_length(1024) == 1024
-    for strat in ("ecms-trip", pol):
-        padded = simulate(veh, part, strat, 0.32)
-        with monkeypatch.context() as m:
-            m.setattr(S, "LENGTH_BUCKET", 1)
-            plain = simulate(veh, part, strat, 0.32)
-        for key in TRAJECTORY_COLUMNS:
-            assert np.array_equal(padded.trajectory[key], plain.trajectory[key]), key
-        assert padded.trajectory["soc"].shape == (700,)
-        assert np.any(padded.trajectory["engine_torque_nm"] > 0)
-    seq = ActionSequence.from_arrays(padded.trajectory["engine_torque_request_nm"],
-                                     padded.trajectory["clutch"])
-    assert simulate(veh, part, seq, 0.32).summary["cost_cny"] == padded.summary["cost_cny"]
-    # 5 x NEDC (5,900 steps) after 3 x WLTC (5,400): no new program.
-    simulate(veh, phev_ems.load_cycle("wltc", 3), "cdcs", 0.8)
-    compiled = S.rollout_compiled._cache_size()
-    simulate(veh, phev_ems.load_cycle("nedc", 5), "cdcs", 0.8)
-    assert S.rollout_compiled._cache_size() == compiled
-    with pytest.raises(InputError, match="has 3 steps, the cycle 700"):
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def one_scan(base, start_fuel_g, strat, *arrays):      # the whole cycle, unpadded
+        return S.rollout(join_start_fuel(base, start_fuel_g), strat, *arrays)
+
+    ca = S.cycle_arrays(veh, part)
+    base, start_fuel_g = split_start_fuel(veh)
+    for strat in (phev_ems.get_strategy("ecms-trip"), pol):
+        blocks = simulate(veh, part, strat, 0.32)
+        plain = jax.device_get(one_scan(base, np.float32(start_fuel_g), strat, ca.speed_mps,
+                                        ca.accel_mps2, ca.wheel_speed_rad_per_s,
+                                        ca.demand_torque_nm, 0.32, ca.dt_s))
+        for key in plain:
+            assert np.array_equal(blocks.trajectory[key], plain[key]), key
+        assert blocks.trajectory["soc"].shape == (1300,)
+        on = blocks.trajectory["engine_torque_nm"] > 0
+        assert on[:1024].any() and on[1024:].any()   # the engine runs in both blocks
+    seq = ActionSequence.from_arrays(blocks.trajectory["engine_torque_request_nm"],
+                                     blocks.trajectory["clutch"])
+    assert simulate(veh, part, seq, 0.32).summary["cost_cny"] == blocks.summary["cost_cny"]
+    # 1 x NEDC (1,180 steps) after the 1,300 steps: no new loop, nor for 3 x WLTC (5,400).
+    loops = S.loop_compiled._cache_size()
+    for cyc in (phev_ems.load_cycle("nedc"), phev_ems.load_cycle("wltc", 3)):
+        simulate(veh, cyc, pol, 0.8)
+    assert S.loop_compiled._cache_size() == loops
+    with pytest.raises(InputError, match="has 3 steps, the cycle 1300"):
         simulate(veh, part, ActionSequence.from_arrays(np.zeros(3), np.zeros(3)), 0.8)
 
 

@@ -194,7 +194,7 @@ def test_vehicles_compare_by_content_and_share_compiled_programs(veh):
 
     import jax.numpy as jnp
 
-    from phev_ems.simulation import rollout_compiled
+    from phev_ems.simulation import loop_compiled
 
     again = load_vehicle()
     assert again is not veh and again == veh and hash(again) == hash(veh)
@@ -208,20 +208,20 @@ def test_vehicles_compare_by_content_and_share_compiled_programs(veh):
         assert other != veh
     cyc = phev_ems.load_cycle("nedc")
     a = phev_ems.simulate(veh, cyc, "cdcs", 0.6).summary
-    size = rollout_compiled._cache_size()
+    size = loop_compiled._cache_size()
     b = phev_ems.simulate(again, cyc, "cdcs", 0.6).summary
-    assert rollout_compiled._cache_size() == size           # nothing compiled for the second load
+    assert loop_compiled._cache_size() == size           # nothing compiled for the second load
     assert b["cost_cny"] == a["cost_cny"]
     c = phev_ems.simulate(one_entry, cyc, "cdcs", 0.6).summary
-    assert rollout_compiled._cache_size() == size + 1
+    assert loop_compiled._cache_size() == size + 1
     assert np.isfinite(c["cost_cny"])
     # Except the start's fuel, which the compiled simulation takes traced: the same program,
     # and the same run (CD-CS does not look at it) with each start charged at the new price.
     cheap = replace(veh, engine=replace(veh.engine, start_fuel_g=0.25))
     low = phev_ems.simulate(veh, cyc, "cdcs", 0.32).summary
-    size = rollout_compiled._cache_size()
+    size = loop_compiled._cache_size()
     d = phev_ems.simulate(cheap, cyc, "cdcs", 0.32).summary
-    assert rollout_compiled._cache_size() == size
+    assert loop_compiled._cache_size() == size
     starts = low["engine_starts"]
     assert d["engine_starts"] == starts > 0
     assert_allclose(low["cost_cny"] - d["cost_cny"],

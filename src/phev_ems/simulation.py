@@ -1,4 +1,5 @@
-"""Run a strategy over a drive cycle with the common powertrain step (one jitted lax.scan)."""
+"""Run a strategy over a drive cycle with the common powertrain step (a jitted lax.scan, run in
+blocks of steps)."""
 
 from __future__ import annotations
 
@@ -68,19 +69,45 @@ def rollout(veh: Vehicle, strategy: Strategy, speed, accel, wheel, demand, soc0,
     """The simulation proper, pure and jittable: returns a dict of per-step arrays. ``trip_m``:
     the trip's distance [m] the strategies see (default: the sum over the given steps).
 
-    The scan carries only what is sequential (SOC and the strategy state) and records the actions
-    and SOC; every other per-step quantity is then recomputed by the same vectorized
-    :func:`~phev_ems.powertrain.step` over all steps at once (identical numbers, fewer ops in the
-    loop).
+    Three parts (:func:`_prepare`, :func:`_loop`, :func:`_record`): the strategy's per-step
+    quantities over the whole cycle; the scan, which carries only what is sequential (SOC, the
+    engine state and the strategy's state) and records the actions and SOC; and every other
+    per-step quantity, recomputed by the same vectorized :func:`~phev_ems.powertrain.step` over
+    all steps at once (identical numbers, fewer ops in the loop). :func:`simulate` compiles
+    them apart (:data:`loop_compiled`).
     """
-    return _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched=False,
-                 trip_m=trip_m)
+    prep = _prepare(veh, strategy, speed, accel, wheel, demand, dt_s, trip_m)
+    carry = _initial_carry(strategy, soc0, batched=False)
+    _, rec = _loop(veh, strategy, carry, (jnp.arange(speed.shape[0]), speed, accel, wheel,
+                                          demand, prep), dt_s, batched=False)
+    return _record(veh, *rec, wheel, demand, dt_s)
 
 
-def _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched, trip_m=None):
-    """:func:`rollout`, or with ``batched`` a batch of SOC0 (shape (B,)) stepped together: the
-    strategy is vmapped, the step evaluates the whole batch at once (so its correction runs only
-    on the steps where some vehicle of the batch needs it); outputs are (B, n_steps)."""
+def _prepare(veh, strategy, speed, accel, wheel, demand, dt_s, trip_m=None):
+    """The strategy's SOC-independent per-step quantities (Strategy.prepare) of the whole cycle."""
+    ts = jnp.arange(speed.shape[0])
+    return strategy.prepare(veh, Observation(ts, speed, accel, wheel, demand, None, None, dt_s,
+                                             trip_m=trip_m))
+
+
+def _initial_carry(strategy, soc0, batched: bool):
+    """(SOC, engine on, strategy state) at the start: the engine is off at the start of a trip,
+    so a first start is charged like any other. ``batched``: ``soc0`` of shape (B,)."""
+    soc0 = jnp.asarray(soc0, jnp.float32)
+    state0 = strategy.init_state()
+    if batched:
+        state0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, soc0.shape + jnp.shape(x)),
+                                        state0)
+    return soc0, jnp.zeros(soc0.shape, bool), state0
+
+
+def _loop(veh, strategy, carry, xs, dt_s, batched: bool):
+    """The sequential part over the steps of ``xs`` = (step index, speed, acceleration, wheel
+    speed, demand, the strategy's prepared slice): (final carry, (SOC, engine on before the
+    step, engine torque request [N m], clutch) per step). ``batched``: a batch of vehicles (SOC
+    of shape (B,)) stepped together: the strategy is vmapped, the step evaluates the whole batch
+    at once (so its correction runs only on the steps where some vehicle of the batch needs it);
+    the records are then (n, B)."""
     def act(state, obs):
         return strategy.act(veh, state, obs)
 
@@ -97,22 +124,13 @@ def _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched, trip_
         return (out.batt.soc_next, out.mech.engine_on, state), (soc, on, a_.engine_torque_nm,
                                                                  a_.clutch)
 
-    n = speed.shape[0]
-    ts = jnp.arange(n)
-    prep = strategy.prepare(veh, Observation(ts, speed, accel, wheel, demand, None, None, dt_s,
-                                             trip_m=trip_m))
-    xs = (ts, speed, accel, wheel, demand, prep)
-    # The engine is off at the start of a trip: a first start is charged like any other.
-    soc0 = jnp.asarray(soc0, jnp.float32)
-    state0 = strategy.init_state()
-    if batched:
-        state0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, soc0.shape + jnp.shape(x)),
-                                        state0)
-    carry0 = (soc0, jnp.zeros(soc0.shape, bool), state0)
-    _, (soc, was_on, torque_req, clutch) = jax.lax.scan(body, carry0, xs, unroll=UNROLL)
-    if batched:     # (n, B) -> (B, n), the per-step inputs broadcast over the batch
-        soc, was_on, torque_req, clutch = (x.T for x in (soc, was_on, torque_req, clutch))
-        wheel, demand = wheel[None, :], demand[None, :]
+    return jax.lax.scan(body, carry, xs, unroll=UNROLL)
+
+
+def _record(veh, soc, was_on, torque_req, clutch, wheel, demand, dt_s):
+    """Every per-step quantity of the trajectory from the loop's records, by one vectorized
+    :func:`~phev_ems.powertrain.step` over all steps (a batch: SOC etc. of shape (B, n), wheel
+    speed and demand of shape (1, n))."""
     torque_req = jnp.asarray(torque_req, jnp.float32)
     out = step(veh, soc, wheel, demand, torque_req, clutch, dt_s, was_on, lazy_correction=True)
     m, b = out.mech, out.batt
@@ -133,39 +151,83 @@ def _scan(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, batched, trip_
 
 UNROLL = 1
 
+LENGTH_BUCKET = 1024
+"""The compiled simulation runs a cycle padded at its end with standstill to a whole number of
+blocks of this many steps, then cuts the padding off (every strategy is causal, and standstill
+adds no distance to the trip, so the padding changes no number before it). The loop
+(:data:`loop_compiled`) runs one block per call, carrying SOC, the engine state and the
+strategy's state from block to block: one program serves a strategy on a vehicle for cycles of
+every length. Only the strategy's ``prepare`` and the record (vectorized, quick to compile) are
+compiled per length, and the record is shared by every strategy. The numbers are those of one
+scan over the whole cycle, to the bit (tests/test_simulate.py)."""
 
-def _rollout_split(base, start_fuel_g, strategy, speed, accel, wheel, demand, soc0, dt_s,
-                   trip_m=None):
-    return rollout(join_start_fuel(base, start_fuel_g), strategy, speed, accel, wheel, demand,
-                   soc0, dt_s, trip_m)
+
+def _prepare_split(base, start_fuel_g, strategy, speed, accel, wheel, demand, dt_s, trip_m):
+    return _prepare(join_start_fuel(base, start_fuel_g), strategy, speed, accel, wheel, demand,
+                    dt_s, trip_m)
 
 
-def _batch_split(base, start_fuel_g, strategy, speed, accel, wheel, demand, soc0s, dt_s):
-    return _scan(join_start_fuel(base, start_fuel_g), strategy, speed, accel, wheel, demand,
-                 soc0s, dt_s, batched=True)
+def _loop_split(base, start_fuel_g, strategy, carry, xs, dt_s, batched):
+    return _loop(join_start_fuel(base, start_fuel_g), strategy, carry, xs, dt_s, batched)
 
 
-rollout_compiled = jax.jit(_rollout_split, static_argnums=0)
-"""The compiled :func:`rollout`: the vehicle without its start fuel static, the start fuel
-traced (:func:`~phev_ems.powertrain.split_start_fuel`; one program for a vehicle at any start
-cost)."""
-batch_compiled = jax.jit(_batch_split, static_argnums=0)
-"""The compiled :func:`batch_rollout`, as :data:`rollout_compiled`."""
+def _record_split(base, start_fuel_g, soc, was_on, torque_req, clutch, wheel, demand, dt_s,
+                  batched):
+    if batched:     # (n, B) -> (B, n), the per-step inputs broadcast over the batch
+        soc, was_on, torque_req, clutch = (x.T for x in (soc, was_on, torque_req, clutch))
+        wheel, demand = wheel[None, :], demand[None, :]
+    return _record(join_start_fuel(base, start_fuel_g), soc, was_on, torque_req, clutch, wheel,
+                   demand, dt_s)
+
+
+prepare_compiled = jax.jit(_prepare_split, static_argnums=0)
+loop_compiled = jax.jit(_loop_split, static_argnums=(0, 6))
+"""The compiled loop of :data:`LENGTH_BUCKET` steps: the vehicle without its start fuel static,
+the start fuel traced (:func:`~phev_ems.powertrain.split_start_fuel`; one program for a vehicle
+at any start cost)."""
+record_compiled = jax.jit(_record_split, static_argnums=(0, 9))
+"""The compiled record: one program per vehicle and length, whatever the strategy."""
 _trip_total_jit = jax.jit(trip_total_m)
 
 
-def _rollout_jit(veh, strategy, *args):
-    """:func:`rollout`, compiled (:data:`rollout_compiled`)."""
+def _run_compiled(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, trip_m, batched):
+    """:func:`rollout` (or over a batch of SOC0) through the compiled parts, as NumPy arrays: the
+    cycle padded with standstill to whole blocks (the padding's steps cut off again; every
+    strategy is causal, so they change no number before them), the loop run block by block."""
+    n = int(np.shape(speed)[0])
+    n_run = padded_length(n)
+    if trip_m is None:      # the trip of the given steps, before padding
+        trip_m = _trip_total_jit(jnp.asarray(speed, jnp.float32), dt_s)
+    speed, accel, wheel, demand = (_pad(x, n_run) for x in (speed, accel, wheel, demand))
+    strategy = _pad_sequence(strategy, n, n_run)
     base, start_fuel_g = split_start_fuel(veh)
-    return rollout_compiled(base, np.float32(start_fuel_g), strategy, *args)
+    start_fuel_g = np.float32(start_fuel_g)
+    prep = prepare_compiled(base, start_fuel_g, strategy, speed, accel, wheel, demand, dt_s,
+                            trip_m)
+    # Sliced and joined on the host (views and one copy: no dispatch per block and array).
+    xs = jax.device_get((np.arange(n_run, dtype=np.int32), speed, accel, wheel, demand, prep))
+    carry = _initial_carry(strategy, soc0, batched)
+    recs = []
+    for i in range(0, n_run, LENGTH_BUCKET):
+        block = jax.tree_util.tree_map(lambda x: x[i:i + LENGTH_BUCKET], xs)
+        carry, rec = loop_compiled(base, start_fuel_g, strategy, carry, block, dt_s, batched)
+        recs.append(rec)
+    rec = [np.concatenate(parts) for parts in zip(*jax.device_get(recs))]
+    out = record_compiled(base, start_fuel_g, *rec, wheel, demand, dt_s, batched)
+    return {k: v[..., :n] for k, v in jax.device_get(out).items()}
+
+
+def _rollout_jit(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, trip_m=None):
+    """:func:`rollout`, compiled (:func:`_run_compiled`)."""
+    return _run_compiled(veh, strategy, speed, accel, wheel, demand, soc0, dt_s, trip_m,
+                         batched=False)
 
 
 def batch_rollout(veh, strategy, speed, accel, wheel, demand, soc0s, dt_s):
     """:func:`rollout` over a batch of initial SOC values (shape (B,)), compiled: a dict of
     (B, n_steps) arrays, the same numbers as B separate rollouts."""
-    base, start_fuel_g = split_start_fuel(veh)
-    return batch_compiled(base, np.float32(start_fuel_g), strategy, speed, accel, wheel,
-                          demand, soc0s, dt_s)
+    return _run_compiled(veh, strategy, speed, accel, wheel, demand, soc0s, dt_s, None,
+                         batched=True)
 
 
 @dataclass
@@ -245,15 +307,11 @@ def simulate(vehicle: Vehicle, cycle: DriveCycle, strategy: str | Strategy, soc0
     strat = get_strategy(strategy)
     t0 = time.perf_counter()
     ca = cycle_arrays(vehicle, cycle)
-    n = ca.speed_mps.size
-    n_run = padded_length(n)
-    strat = _pad_sequence(strat, n, n_run)
     # The trip's distance summed over the cycle's own steps, as an unpadded run sums it.
     trip_m = _trip_total_jit(jnp.asarray(ca.speed_mps, jnp.float32), ca.dt_s)
-    rec = _rollout_jit(vehicle, strat, *(_pad(x, n_run) for x in (
-        ca.speed_mps, ca.accel_mps2, ca.wheel_speed_rad_per_s, ca.demand_torque_nm)), soc0, ca.dt_s,
-        trip_m)
-    rec = {k: v[:n] for k, v in jax.device_get(rec).items()}
+    rec = _rollout_jit(vehicle, strat, ca.speed_mps, ca.accel_mps2, ca.wheel_speed_rad_per_s,
+                       ca.demand_torque_nm, soc0, ca.dt_s, trip_m)
+    rec = jax.device_get(rec)
     wall = time.perf_counter() - t0
     traj = {
         "time_s": np.asarray(cycle.time_s[:-1], float),
@@ -264,13 +322,6 @@ def simulate(vehicle: Vehicle, cycle: DriveCycle, strategy: str | Strategy, soc0
     traj = {k: traj[k] for k in TRAJECTORY_COLUMNS}
     summary = summarize(vehicle, cycle, traj, strat.name, soc0, wall)
     return SimResult(summary, traj, cycle, vehicle)
-
-
-LENGTH_BUCKET = 1024
-""":func:`simulate` runs a cycle padded at its end with standstill to a whole number of buckets
-of this many steps, then cuts the padding off: cycles of similar length (5 x NEDC, 5,900 steps;
-3 x WLTC, 5,400) share one compiled program. The first steps' numbers are unchanged, as every
-strategy is causal and standstill adds no distance to the trip."""
 
 
 def padded_length(n_steps: int) -> int:
