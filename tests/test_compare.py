@@ -4,6 +4,7 @@ import json
 import os
 import re
 
+import jax
 import numpy as np
 import pytest
 from conftest import TINY_TRAIN
@@ -53,6 +54,10 @@ def test_pngs_valid(quick_run):
 
 def test_summary_json_has_every_key(quick_run):
     doc = json.loads((quick_run / "summary.json").read_text())
+    # what decides the last bits besides the code (phev_ems.machine)
+    assert doc["meta"]["jax"] == jax.__version__ and "xla_flags" in doc["meta"]
+    isa = doc["meta"]["cpu_vector_isa"]
+    assert f"({isa}), JAX {jax.__version__}" in (quick_run / "report.md").read_text()
     runs = doc["runs"]
     assert set(runs) == {"wltc", "nedc"}  # quick: 1x each
     for label, by_soc in runs.items():

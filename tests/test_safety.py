@@ -17,7 +17,7 @@ from conftest import TINY_TRAIN
 from test_cli import assert_one_line_error, run_cli
 
 import phev_ems
-from phev_ems import runfolder
+from phev_ems import machine, runfolder
 from phev_ems.cli import build_parser
 from phev_ems.cli_args import experiment_list
 from phev_ems.cli_more import cost_text
@@ -279,6 +279,7 @@ def test_simulate_summary_records_its_inputs(tmp_path, capsys):
     s = strict_load(tmp_path / "o" / "summary.json")
     assert s["vehicle"]["file"] == "built-in" and len(s["vehicle"]["fingerprint"]) == 16
     assert s["cycle_source"] and s["phev_ems_version"] == phev_ems.__version__
+    assert s["computed_on"] == machine.describe()      # CPU, JAX, XLA_FLAGS: the last bits
     assert json.loads(out)["vehicle"] == s["vehicle"]
 
 

@@ -49,12 +49,13 @@ NUMERIC_KEYS = ("soc_end", "soc_min", "soc_max", "distance_km", "fuel_l", "fuel_
 def provenance(veh, vehicle_file, cycle) -> dict:
     """What a written summary records of its inputs: vehicle (name, file, fingerprint), the
     cycle's source and the package version."""
-    from . import __version__
+    from . import __version__, machine
     from .runfolder import display_path, vehicle_fingerprint
 
     return dict(vehicle=dict(name=veh.name, file=display_path(vehicle_file) if vehicle_file
                              else "built-in", fingerprint=vehicle_fingerprint(veh)),
-                cycle_source=cycle.source, phev_ems_version=__version__)
+                cycle_source=cycle.source, phev_ems_version=__version__,
+                computed_on=machine.describe())
 
 
 def _cmd_simulate(args) -> int:

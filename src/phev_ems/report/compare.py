@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
+from .. import __version__, machine
 from ..cycles import load_cycle
 from ..defaults import EVAL_SOC0, EXPERIMENTS, PAPER_SOC_LOW, TRAIN_SEEDS, TRAIN_STEPS
 from ..dp import DPConfig, solve_dp_each
@@ -330,7 +330,7 @@ def run_compare(cfg: CompareConfig) -> dict:
         ecms_trip=ecms_params("ecms-trip"),
         start_fuel_g=float(veh.engine.start_fuel_g),
         end_soc_worth_cny_per_kwh=float(veh.cost.end_soc_worth_cny_per_kwh),
-        python=platform.python_version(), machine=platform.machine(), timings=timings,
+        python=platform.python_version(), **machine.describe(), timings=timings,
     )
     doc = dict(meta=meta, runs=summary, no_starts=no_starts, calibration=calib, dp_study=study)
     tmp = out / "summary.json.tmp"
