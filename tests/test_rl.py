@@ -576,6 +576,51 @@ def test_history_observation_is_the_mean_speed_of_the_past_minutes(veh):
     assert env.observation_space.shape == (9,) and env.observation_space.contains(o)
 
 
+def test_runs_observation_is_the_engine_time_on_and_replays_through_simulate(veh):
+    """observation="runs": the trip observation's seven, then the time the engine has run since
+    its last start, to the previous step, / 60 s. A runs policy (series when the speed / 40 m/s
+    is above 0.2 plus the run's minutes times 3, EV below: runs that stop by themselves) takes
+    the same actions through the environment and through simulate(), whose PolicyStrategy
+    counts the run in its state: the same SOC trace, cost and engine starts."""
+    cyc = phev_ems.load_cycle("wltc")
+    cfg = A.configure(A.Config(), observation="runs")
+    p = E.make_env_params(veh, cyc, E.EnvConfig(observation="runs"))
+    assert E.obs_dim("runs") == 8
+    actor = [dict(w=jnp.zeros((8, 2)), b=jnp.array([0.5, 0.0]))]
+    w = jnp.zeros((10, 3)).at[7, 0].set(3.0).at[0, 1].set(1.0)   # EV: 3 x run; series: speed
+    pol = PolicyStrategy(actor, [dict(w=w, b=jnp.array([0.2, 0.0, -10.0]))], observation="runs")
+
+    @jax.jit
+    def act_and_step(s, o):
+        k, x = A.greedy(cfg, pol.actor, pol.critic, o)
+        return E.step(p, s, *X.to_env_action(cfg.action_modes, k, x))
+
+    state, obs = E.reset(p, jax.random.PRNGKey(0), 0.6)
+    soc, cost, on, runs_seen = [], 0.0, [], []
+    run_s = 0.0                     # the engine's time on to the previous step, counted here
+    for t in range(p.n_steps):
+        assert obs.shape == (8,)
+        runs_seen.append((float(obs[7]), min(run_s / 60.0, 5.0)))
+        state, obs, _, _, info = act_and_step(state, obs)
+        soc.append(float(info["soc"]))
+        cost += float(info["cost_cny"])
+        on.append(bool(state.engine_on))
+        run_s = run_s + 1.0 if on[-1] else 0.0
+    seen, counted = np.array(runs_seen).T
+    assert_allclose(seen, counted, atol=1e-6)
+    assert seen.max() > 5 / 60            # runs of several seconds were seen
+    edges = np.flatnonzero(np.diff(np.r_[0, np.asarray(on).astype(int), 0]))
+    lengths = edges[1::2] - edges[::2]
+    assert len(lengths) >= 10 and lengths.max() <= 16 and lengths.min() < lengths.max()
+    res = phev_ems.simulate(veh, cyc, pol, 0.6)
+    assert_allclose(np.asarray(soc), np.asarray(res.trajectory["soc_next"]), atol=1e-5)
+    assert cost == pytest.approx(res.summary["cost_cny"], rel=1e-4)
+    assert res.summary["engine_starts"] == len(lengths)
+    env = E.DMiEnv(cycle="nedc", repeat=1, observation="runs")
+    o, _ = env.reset(seed=0)
+    assert env.observation_space.shape == (8,) and env.observation_space.contains(o)
+
+
 def test_charge_level_is_the_least_fuel_per_generated_kwh(veh):
     """charge_level: the series level of the least fuel per kWh of generator output, checked on
     a 4x finer grid of levels and against the ends of the series range; a bad charge_band is

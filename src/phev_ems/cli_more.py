@@ -218,8 +218,9 @@ def add_commands(sub):
     t.add_argument("--observation", default=None, choices=OBSERVATIONS,
                    help="agent observation: trip (with trip distance, distance so far, battery "
                         "energy per remaining km, engine on before the step), paper (speed, "
-                        "demand torque, SOC) or history (trip plus the mean speeds of the last "
-                        "60 and 300 s); default: the Config's (trip)")
+                        "demand torque, SOC), history (trip plus the mean speeds of the last "
+                        "60 and 300 s) or runs (trip plus the engine's time on since its last "
+                        "start); default: the Config's (trip)")
     t.add_argument("--shaping", default=None, choices=SHAPINGS,
                    help="training reward: dp (minus DP's advantage of the action on the "
                         "training cycle: potential-based shaping with DP's cost-to-go) or none "

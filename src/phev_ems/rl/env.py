@@ -163,7 +163,8 @@ class EnvConfig:
     """What the agent observes (OBSERVATIONS): ``paper`` (speed, demand torque, SOC; eq. (24))
     or ``trip`` (plus trip distance, distance so far, battery energy per remaining km and
     whether the engine ran on the previous step; :func:`observe_trip`) or ``history`` (``trip``
-    plus the mean speeds of the last 60 and 300 s driven; :func:`observe_history`)."""
+    plus the mean speeds of the last 60 and 300 s driven; :func:`observe_history`) or ``runs``
+    (``trip`` plus the engine's time on since its last start; :func:`observe_runs`)."""
     trip_gain: float = 0.0
     """Trip-based electricity weight of the reward (:func:`trip_electricity_weight`): the weight
     falls by this much per kWh/km of battery energy above equivalence_soc_low per remaining km;
@@ -461,18 +462,38 @@ def observe_history(trip_obs, past_mps):
     return jnp.clip(o, HISTORY_OBS_LOW, HISTORY_OBS_HIGH)
 
 
+RUN_SCALE_S = 60.0
+"""Observation scaling of the engine's time on since its last start [s] (one minute -> 1)."""
+RUNS_OBS_LOW = np.concatenate([TRIP_OBS_LOW, np.zeros(1, np.float32)])
+RUNS_OBS_HIGH = np.concatenate([TRIP_OBS_HIGH, np.full(1, 5.0, np.float32)])
+
+
+def observe_runs(trip_obs, engine_on_s):
+    """Runs observation: :func:`observe_trip`'s seven plus the time the engine has run since its
+    last start, up to and including the previous step (0 when it was off), ``engine_on_s`` [s]
+    / 60 s, clipped to [RUNS_OBS_LOW, RUNS_OBS_HIGH] (5 minutes and more: 5). A start costs
+    fuel, and DP runs the engine in long runs: how long a run has lasted is what the engine
+    state of ``trip`` alone does not tell."""
+    run = jnp.asarray(engine_on_s, jnp.float32) / RUN_SCALE_S
+    o = jnp.concatenate([trip_obs, jnp.broadcast_to(run, trip_obs.shape[:-1])[..., None]],
+                        axis=-1)
+    return jnp.clip(o, RUNS_OBS_LOW, RUNS_OBS_HIGH)
+
+
 def obs_dim(observation: str) -> int:
     """Length of the observation vector of ``observation`` (OBSERVATIONS)."""
-    return {"paper": 3, "trip": 7, "history": 7 + len(HISTORY_WINDOWS_S)}[observation]
+    return {"paper": 3, "trip": 7, "history": 7 + len(HISTORY_WINDOWS_S), "runs": 8}[observation]
 
 
-def _obs_at(p: EnvParams, t, soc, engine_on=False, d0=0.0, end=0, t0=0):
+def _obs_at(p: EnvParams, t, soc, engine_on=False, d0=0.0, end=0, t0=0, engine_on_s=0.0):
     i = jnp.minimum(t, p.n_steps - 1)
-    if p.observation in ("trip", "history"):
+    if p.observation in ("trip", "history", "runs"):
         o = observe_trip(p.vehicle, p.speed_mps[i], p.demand_torque_nm[i], soc,
                          p.distance_m[t] - d0, p.distance_m[end_step(p, end)] - d0, engine_on)
         if p.observation == "trip":
             return o
+        if p.observation == "runs":
+            return observe_runs(o, engine_on_s)
         past = jnp.stack([past_mean_speed_mps(p.distance_m, i, t0, w, p.dt_s)
                           for w in HISTORY_WINDOWS_S])
         return observe_history(o, past)
@@ -503,7 +524,7 @@ def reset(p: EnvParams, key, soc0=None):
     d0 = p.distance_m[t0] if p.distance_m is not None else jnp.float32(0.0)
     s = EnvState(t0, soc0, jnp.float32(0.0), jnp.float32(0.0), jnp.asarray(False),
                  jnp.float32(0.0), jnp.asarray(d0, jnp.float32), end, t0)
-    return s, _obs_at(p, s.t, soc0, s.engine_on, s.d0, s.end, s.t0)
+    return s, _obs_at(p, s.t, soc0, s.engine_on, s.d0, s.end, s.t0, s.engine_on_s)
 
 
 def step(p: EnvParams, s: EnvState, k, x):
@@ -546,7 +567,8 @@ def step(p: EnvParams, s: EnvState, k, x):
                   out.mech.engine_on, on_s, s.d0, s.end, s.t0)
     info = dict(cost_cny=out.cost_cny, infeasible=infeasible, soc=soc_next,
                 engine_torque_nm=out.mech.engine_torque_nm, clutch=out.mech.clutch)
-    return (ns, _obs_at(p, t_next, soc_next, ns.engine_on, ns.d0, ns.end, ns.t0), reward, done,
+    return (ns, _obs_at(p, t_next, soc_next, ns.engine_on, ns.d0, ns.end, ns.t0, ns.engine_on_s),
+            reward, done,
             info)
 
 
@@ -604,6 +626,7 @@ class DMiEnv(gym.Env):
     | 6 | engine on before this step, 0/1 (trip only; a start costs fuel) | - | none |
     | 7 | mean speed of the last 60 s (``history`` only: shape (9,)) | m/s | / 40 |
     | 8 | mean speed of the last 300 s (``history`` only) | m/s | / 40 |
+    | 7 | engine time on since its last start, to the previous step (``runs`` only: shape (8,)) | s | / 60 |
 
     ## Action Space
     ``Tuple(Discrete(2), Box(-1, 1, (2,), float32))``: the clutch k (0 open: EV or series;
@@ -646,8 +669,8 @@ class DMiEnv(gym.Env):
     ``cycle="wltc"``, ``repeat=3``, ``soc0=None`` (fixed SOC0) or ``soc0_range=(0.3, 0.8)``,
     ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=10``,
     ``equivalence_factor=1.0``, ``equivalence_soc=(0.31, 0.8)``, ``trip_gain=0.0`` and
-    ``floor_gain=0.0`` (the electricity weight), ``observation="paper"``, ``"trip"`` or
-    ``"history"``,
+    ``floor_gain=0.0`` (the electricity weight), ``observation="paper"``, ``"trip"``,
+    ``"history"`` or ``"runs"``,
     ``min_on_s=0.0`` (minimum engine on-time [s]), ``shaping="none"`` or ``"dp"``,
     ``charge_band=0.0`` (the charging hysteresis [-], :func:`~phev_ems.rl.actions.keep_charging`).
 
@@ -676,7 +699,8 @@ class DMiEnv(gym.Env):
                              shaping=shaping, charge_band=charge_band)
         self.params = make_env_params(veh, cyc, settings)
         lo, hi = {"paper": (OBS_LOW, OBS_HIGH), "trip": (TRIP_OBS_LOW, TRIP_OBS_HIGH),
-                  "history": (HISTORY_OBS_LOW, HISTORY_OBS_HIGH)}[observation]
+                  "history": (HISTORY_OBS_LOW, HISTORY_OBS_HIGH),
+                  "runs": (RUNS_OBS_LOW, RUNS_OBS_HIGH)}[observation]
         self.observation_space = spaces.Box(low=lo, high=hi, dtype=np.float32)
         self.action_space = spaces.Tuple(
             (spaces.Discrete(2), spaces.Box(-1.0, 1.0, (2,), np.float32)))

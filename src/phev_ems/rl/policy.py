@@ -32,6 +32,7 @@ from .env import (
     obs_dim,
     observe,
     observe_history,
+    observe_runs,
     observe_trip,
     past_mean_speed_mps,
 )
@@ -78,18 +79,20 @@ class PolicyStrategy(Strategy):
         return prep
 
     def act(self, veh, state, obs: Observation):
-        if self.observation in ("trip", "history"):
+        on = jnp.asarray(False if obs.engine_on is None else obs.engine_on, bool)
+        on_s = jnp.where(on, state, 0.0)   # the engine's time on to the previous step [s]
+        if self.observation in ("trip", "history", "runs"):
             o = observe_trip(veh, obs.speed_mps, obs.demand_torque_nm, obs.soc,
                              obs.prep["distance_m"], obs.prep["trip_m"], obs.engine_on)
             if self.observation == "history":
                 o = observe_history(o, obs.prep["past_mps"])
+            elif self.observation == "runs":
+                o = observe_runs(o, on_s)
         else:
             o = observe(obs.speed_mps, obs.demand_torque_nm, obs.soc)
         x = actor_apply(self.actor, o, self.bound)
         k = jnp.argmax(critic_apply(self.critic, o, x, self.multipass), axis=-1)
         k, x = to_env_action(n_modes(self.critic), k, x)
-        on = jnp.asarray(False if obs.engine_on is None else obs.engine_on, bool)
-        on_s = jnp.where(on, state, 0.0)
         torque, clutch, _ = decode_with_reserve(veh, obs.soc, obs.wheel_speed_rad_per_s,
                                                 obs.demand_torque_nm, k, x, obs.dt_s,
                                                 keep_running(on, on_s, self.min_on_s),
