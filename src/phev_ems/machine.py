@@ -3,8 +3,8 @@
 XLA compiles for the CPU it runs on, so the same code and the same JAX give the same numbers to
 the bit on CPUs of one kind, but not across kinds. Measured (JAX 0.10.2, 2 cores): on an AMD
 EPYC with AVX-512, DP on 3xWLTC from SOC0 0.8 costs 17.339423 CNY, on the AVX2 machines that
-wrote docs/results until stop 27 17.339480; a training, chaotic, ends elsewhere (the compare run's PDQN-TD3
-gaps to DP moved by 0.1-0.7 points). ``XLA_FLAGS=--xla_cpu_max_isa=AVX2`` on the AVX-512
+wrote docs/results until stop 27 17.339480; a training, chaotic, ends elsewhere (the compare
+run's PDQN-TD3 gaps to DP moved by 0.1-0.7 points). ``XLA_FLAGS=--xla_cpu_max_isa=AVX2`` on the AVX-512
 machine gives the AVX2 machines' DP and baselines to the bit, but not their trainings, at about
 half the training speed (README, "Same numbers"). So results record these facts
 (:func:`describe`), and no cap is set.

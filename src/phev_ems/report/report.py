@@ -27,10 +27,9 @@ def _what_was_run(meta: dict, summary: dict) -> list[str]:
                   "in the training and in the policy)" if t.get("charge_band") else ""))
     return [
         "## What was run", "",
-        f"* phev-ems {meta['version']}, Python {meta['python']} on {meta['machine']}"
-        + (f" ({meta['cpu_vector_isa']}), JAX {meta['jax']}"
-           + (f", XLA_FLAGS `{meta['xla_flags']}`" if meta["xla_flags"] else "")
-           if "jax" in meta else "") + "; vehicle: "
+        f"* phev-ems {meta['version']}, Python {meta['python']} on {meta['machine']} "
+        f"({meta['cpu_vector_isa']}), JAX {meta['jax']}"
+        + (f", XLA_FLAGS `{meta['xla_flags']}`" if meta["xla_flags"] else "") + "; vehicle: "
         f"{meta['vehicle']} (docs/model.md), {meta['start_fuel_g']:g} g of fuel per engine start, "
         f"energy left above the usable floor worth {meta['end_soc_worth_cny_per_kwh']:g} CNY/kWh "
         "in the corrected cost.",

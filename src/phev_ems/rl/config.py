@@ -36,10 +36,10 @@ def _agent_env() -> E.EnvConfig:
     reward shaped with DP's cost-to-go of the training cycle (``shaping="dp"``: minus DP's
     advantage of the action, scaled by 100), and the charging hysteresis (``charge_band``
     0.005: a running engine below SOC 0.315 keeps charging at its most efficient series power);
-    docs/pdqn_td3.md, "Sample efficiency", "On the final model", "DP-shaped reward" and
-    "Charging hysteresis" (twelve trip ends since stop 28, six before: "Stop 28"). The ECMS-style weight settings (equivalence factor
-    2.0, trip_gain 5, floor_gain 10) are those of the reward before the shaping; the shaped
-    reward does not use them (``shaping="none"`` does)."""
+    docs/pdqn_td3.md, "Sample efficiency", "On the final model", "DP-shaped reward",
+    "Charging hysteresis" and "Stop 28: twelve trip ends" (six before). The ECMS-style weight
+    settings (equivalence factor 2.0, trip_gain 5, floor_gain 10) are those of the reward before
+    the shaping; the shaped reward does not use them (``shaping="none"`` does)."""
     return E.EnvConfig(equivalence_factor=2.0, observation="trip", trip_gain=5.0,
                        floor_gain=10.0, trip_start_max=0.8, shaping="dp", reward_scale=100.0,
                        trip_ends=12, charge_band=CHARGE_BAND)

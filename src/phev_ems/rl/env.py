@@ -480,9 +480,14 @@ def observe_runs(trip_obs, engine_on_s):
     return jnp.clip(o, RUNS_OBS_LOW, RUNS_OBS_HIGH)
 
 
+OBS_BOUNDS = {"paper": (OBS_LOW, OBS_HIGH), "trip": (TRIP_OBS_LOW, TRIP_OBS_HIGH),
+              "history": (HISTORY_OBS_LOW, HISTORY_OBS_HIGH), "runs": (RUNS_OBS_LOW, RUNS_OBS_HIGH)}
+"""Low and high clip bounds of each observation (OBSERVATIONS), one value per input."""
+
+
 def obs_dim(observation: str) -> int:
     """Length of the observation vector of ``observation`` (OBSERVATIONS)."""
-    return {"paper": 3, "trip": 7, "history": 7 + len(HISTORY_WINDOWS_S), "runs": 8}[observation]
+    return len(OBS_BOUNDS[observation][0])
 
 
 def _obs_at(p: EnvParams, t, soc, engine_on=False, d0=0.0, end=0, t0=0, engine_on_s=0.0):
@@ -568,8 +573,7 @@ def step(p: EnvParams, s: EnvState, k, x):
     info = dict(cost_cny=out.cost_cny, infeasible=infeasible, soc=soc_next,
                 engine_torque_nm=out.mech.engine_torque_nm, clutch=out.mech.clutch)
     return (ns, _obs_at(p, t_next, soc_next, ns.engine_on, ns.d0, ns.end, ns.t0, ns.engine_on_s),
-            reward, done,
-            info)
+            reward, done, info)
 
 
 def teacher_action(p: EnvParams, s: EnvState, points: int):
@@ -626,7 +630,7 @@ class DMiEnv(gym.Env):
     | 6 | engine on before this step, 0/1 (trip only; a start costs fuel) | - | none |
     | 7 | mean speed of the last 60 s (``history`` only: shape (9,)) | m/s | / 40 |
     | 8 | mean speed of the last 300 s (``history`` only) | m/s | / 40 |
-    | 7 | engine time on since its last start, to the previous step (``runs`` only: shape (8,)) | s | / 60 |
+    | 7 | engine time on since its last start (``runs`` only, instead: shape (8,)) | s | / 60 |
 
     ## Action Space
     ``Tuple(Discrete(2), Box(-1, 1, (2,), float32))``: the clutch k (0 open: EV or series;
@@ -698,9 +702,7 @@ class DMiEnv(gym.Env):
                              trip_gain=trip_gain, floor_gain=floor_gain, min_on_s=min_on_s,
                              shaping=shaping, charge_band=charge_band)
         self.params = make_env_params(veh, cyc, settings)
-        lo, hi = {"paper": (OBS_LOW, OBS_HIGH), "trip": (TRIP_OBS_LOW, TRIP_OBS_HIGH),
-                  "history": (HISTORY_OBS_LOW, HISTORY_OBS_HIGH),
-                  "runs": (RUNS_OBS_LOW, RUNS_OBS_HIGH)}[observation]
+        lo, hi = OBS_BOUNDS[observation]
         self.observation_space = spaces.Box(low=lo, high=hi, dtype=np.float32)
         self.action_space = spaces.Tuple(
             (spaces.Discrete(2), spaces.Box(-1.0, 1.0, (2,), np.float32)))
