@@ -10,6 +10,7 @@ import pytest
 from conftest import TINY_TRAIN
 
 from phev_ems.cli import main
+from phev_ems.dp.gap import GAP_PARTS
 from phev_ems.report import figures
 from phev_ems.report.compare import comparable
 from phev_ems.simulation import SUMMARY_KEYS
@@ -38,7 +39,7 @@ def test_every_file_written(quick_run):
     for name in ("summary.json", "tables.md", "report.md", "cycles.png", "training_return.png",
                  "soc_wltc_0.8.png", "soc_wltc_0.3.png", "engine_points_wltc_0.8.png",
                  "engine_points_wltc_0.3.png", "motor_points_wltc_0.8.png",
-                 "motor_points_wltc_0.3.png"):
+                 "motor_points_wltc_0.3.png", "gap_wltc_0.8.png", "gap_wltc_0.3.png"):
         assert (quick_run / name).is_file(), name
     assert (quick_run / "report.md").read_text().splitlines()[0].startswith("**QUICK RUN")
 
@@ -84,6 +85,32 @@ def test_summary_json_has_every_key(quick_run):
                                        "trip_ends": 12, "shaping": "dp",
                                        "charge_band": 0.005}
     assert doc["dp_study"] and "cost_cny" in doc["dp_study"][0]
+
+
+def test_gap_by_step_splits_each_runs_gap_to_dp(quick_run):
+    """The first cycle's gap to DP by kind of step (phev_ems.dp.gap), for every strategy at both
+    SOC0: its parts add up to it, and it is the run's own gap on the corrected cost (for
+    PDQN-TD3, each seed's, and their mean); the table and the figures are in the report."""
+    doc = json.loads((quick_run / "summary.json").read_text())
+    assert set(doc["gap_by_step"]) == {"wltc"}
+    for soc0, parts in doc["gap_by_step"]["wltc"].items():
+        row = doc["runs"]["wltc"][soc0]
+        dp = row["dp"]["dp_cost_cny"]
+        assert set(parts) == {"dp", "cdcs", "ecms", "ecms-trip", "pdqn-td3"}
+        for name, b in parts.items():
+            assert sum(b[p] for p in GAP_PARTS) == pytest.approx(b["gap_pct"], abs=1e-9)
+            runs = [row[name]] if name != "pdqn-td3" else list(row[name].values())
+            want = [100 * (r["cost_corrected_cny"] / dp - 1) for r in runs]
+            assert b["gap_pct"] == pytest.approx(np.mean(want), abs=2e-3), (soc0, name)
+            assert b["steps"]["starts"] == pytest.approx(np.mean([r["engine_starts"]
+                                                                 for r in runs]))
+        seeds = parts["pdqn-td3"]["per_seed_gap_pct"]
+        assert seeds.keys() == row["pdqn-td3"].keys()
+        assert abs(parts["dp"]["gap_pct"]) < 0.5     # DP's own run: its replay and grid error
+    text = (quick_run / "tables.md").read_text()
+    assert "### Where the gap to DP accrues (wltc)" in text
+    report = (quick_run / "report.md").read_text()
+    assert "![gap 0.8](gap_wltc_0.8.png)" in report and "![gap 0.3](gap_wltc_0.3.png)" in report
 
 
 def test_tables_parse(quick_run):

@@ -22,6 +22,7 @@ from .. import __version__, machine
 from ..cycles import load_cycle
 from ..defaults import EVAL_SOC0, EXPERIMENTS, PAPER_SOC_LOW, TRAIN_SEEDS, TRAIN_STEPS
 from ..dp import DPConfig, solve_dp_each
+from ..dp.gap import GAP_PARTS, cost_to_go_of, gap_breakdown, step_advantages_cny
 from ..dp.study import dp_study
 from ..simulation import simulate
 from ..strategies import get_strategy
@@ -178,7 +179,7 @@ def _baseline_case(veh: Vehicle, kind: str, cyc, dp_cfg: DPConfig, trajectories:
         sols = solve_dp_each(veh, cyc, SOC0S, config=raw)
         return dict(rows={str(s): d.result.summary for s, d in zip(SOC0S, sols)},
                     trajectories={}, dp_s=[])
-    rows, trajs = {}, {}
+    rows, trajs, to_go = {}, {}, {}
     t0 = time.perf_counter()
     dps = solve_dp_each(veh, cyc, SOC0S, config=dp_cfg)
     dp_s = [(time.perf_counter() - t0) / len(SOC0S)] * len(SOC0S)
@@ -192,7 +193,32 @@ def _baseline_case(veh: Vehicle, kind: str, cyc, dp_cfg: DPConfig, trajectories:
         rows[str(soc0)] = row
         if trajectories:
             trajs[str(soc0)] = {"dp": dp.trajectory, **{b: r.trajectory for b, r in base.items()}}
-    return dict(rows=rows, trajectories=trajs, dp_s=dp_s)
+            g = cost_to_go_of(dps[i])
+            if np.array_equal(g.value_cny, dps[0].value_cny):   # one backward pass: pickle once
+                g = g._replace(value_cny=dps[0].value_cny)
+            to_go[str(soc0)] = g
+    return dict(rows=rows, trajectories=trajs, dp_s=dp_s, to_go=to_go)
+
+
+def _gap_by_step(to_go, trajs: dict, pol: dict) -> tuple[dict, dict]:
+    """The gap to DP split by kind of step (:func:`~phev_ems.dp.gap.gap_breakdown`) of DP, the
+    baselines and every seed of the policy (``pol``: {seed: SimResult}; its parts as the mean
+    over the seeds, with each seed's gap), and each one's cumulative advantage [CNY] by step
+    (the policy's seed of ``trajs``) for the figure."""
+    parts, cum = {}, {}
+    for name in ("dp", *BASELINES):
+        adv = step_advantages_cny(to_go, trajs[name])
+        parts[name] = gap_breakdown(to_go, trajs[name], adv)
+        cum[name] = np.cumsum(adv)
+    seeds = {seed: gap_breakdown(to_go, r.trajectory) for seed, r in pol.items()}
+    mean = {k: float(np.mean([b[k] for b in seeds.values()])) for k in ("gap_pct", *GAP_PARTS)}
+    mean["steps"] = {k: float(np.mean([b["steps"][k] for b in seeds.values()]))
+                     for k in GAP_PARTS}
+    mean["per_seed_gap_pct"] = {str(seed): b["gap_pct"] for seed, b in seeds.items()}
+    parts["pdqn-td3"] = mean
+    cum["pdqn-td3"] = np.cumsum(step_advantages_cny(to_go, trajs["pdqn-td3"]))
+    return parts, cum
+
 
 
 def _start_baselines(jobs: list, parallel: int):
@@ -235,6 +261,7 @@ def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, jobs: list, pending:
          f"on the cycles of each length)", cfg)
     results = [baseline_job(p) if isinstance(p, dict) else p.result() for p in pending]
     summary, no_starts, calib, trajs, dp_times, study = {}, {}, {}, {}, [], []
+    by_step: dict = {}
     for job, res in zip(jobs, results):
         if job["kind"] == "dp-study":
             study = res["rows"]
@@ -263,11 +290,14 @@ def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, jobs: list, pending:
                     t = case["trajectories"][str(soc0)]
                     trajs[soc0] = {"dp": t["dp"], "pdqn-td3": pol[best].trajectory,
                                    **{b: t[b] for b in BASELINES}}
+                    parts, cum = _gap_by_step(case["to_go"][str(soc0)], trajs[soc0], pol)
+                    by_step.setdefault("parts", {}).setdefault(label, {})[str(soc0)] = parts
+                    by_step.setdefault("cumulative", {})[soc0] = cum
             (summary if job["kind"] == "main" else no_starts)[label] = rows
     timings["dp_solve_s_mean"] = float(np.mean(dp_times))
     order = [cyc.label for cyc in _experiments(cfg)]     # the experiments' order, not the jobs'
     summary, no_starts, calib = ({k: d[k] for k in order} for d in (summary, no_starts, calib))
-    return summary, no_starts, calib, trajs, study
+    return summary, no_starts, calib, trajs, study, by_step
 
 
 def _timings(veh: Vehicle, policies: dict, cfg: CompareConfig, timings: dict):
@@ -279,9 +309,13 @@ def _timings(veh: Vehicle, policies: dict, cfg: CompareConfig, timings: dict):
                                           for _ in range(3))
 
 
-def _figures(veh: Vehicle, trajs: dict, wl: str, cycles: list, run_dir, out: Path) -> dict:
+def _figures(veh: Vehicle, trajs: dict, wl: str, cycles: list, run_dir, out: Path,
+             cumulative: dict) -> dict:
     fig = {}
     for soc0 in SOC0S:
+        fig[f"gap_{soc0}"] = figures.gap_figure(
+            trajs[soc0], cumulative[soc0], f"Where the gap to DP accrues, {wl}, SOC0 {soc0}",
+            out / f"gap_{wl}_{soc0}.png").name
         fig[f"soc_{soc0}"] = figures.soc_figure(
             trajs[soc0], f"SOC on {wl} from SOC0 {soc0}", out / f"soc_{wl}_{soc0}.png").name
         fig[f"engine_{soc0}"] = figures.engine_points_figure(
@@ -314,14 +348,15 @@ def run_compare(cfg: CompareConfig) -> dict:
     pool, pending = _start_baselines(jobs, parallel)   # DP and the baselines meanwhile
     try:
         policies, run_dir = _policies(cfg, veh, timings, parallel)
-        summary, no_starts, calib, trajs, study = _runs(cfg, veh, policies, jobs, pending,
-                                                        timings)
+        summary, no_starts, calib, trajs, study, by_step = _runs(cfg, veh, policies, jobs,
+                                                                 pending, timings)
     finally:
         if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
     _timings(veh, policies, cfg, timings)
     _say("figures", cfg)
-    fig = _figures(veh, trajs, next(iter(summary)), _experiments(cfg), run_dir, out)
+    fig = _figures(veh, trajs, next(iter(summary)), _experiments(cfg), run_dir, out,
+                   by_step["cumulative"])
     timings["total_s"] = time.perf_counter() - t_start
     meta = dict(
         quick=cfg.quick, version=__version__, vehicle=veh.name, seeds=sorted(policies),
@@ -332,7 +367,8 @@ def run_compare(cfg: CompareConfig) -> dict:
         end_soc_worth_cny_per_kwh=float(veh.cost.end_soc_worth_cny_per_kwh),
         python=platform.python_version(), **machine.describe(), timings=timings,
     )
-    doc = dict(meta=meta, runs=summary, no_starts=no_starts, calibration=calib, dp_study=study)
+    doc = dict(meta=meta, runs=summary, no_starts=no_starts, calibration=calib, dp_study=study,
+               gap_by_step=by_step["parts"])
     tmp = out / "summary.json.tmp"
     tmp.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
     tmp.replace(out / "summary.json")

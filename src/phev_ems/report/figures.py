@@ -43,6 +43,28 @@ def soc_figure(trajs: dict, title: str, path: Path) -> Path:
     return _save(fig, path)
 
 
+def gap_figure(trajs: dict, cumulative: dict, title: str, path: Path) -> Path:
+    """Each strategy's cumulative advantage against DP over the trip [CNY]
+    (:func:`~phev_ems.dp.gap.step_advantages_cny`; its end is the gap to DP), above the speed
+    trace: where along the cycle each one loses what."""
+    fig, (ax, sp) = subplots(2, 1, figsize=(10, 6), sharex=True,
+                             gridspec_kw=dict(height_ratios=(3, 1)))
+    for name, c in cumulative.items():
+        t = np.asarray(trajs[name]["time_s"], float)
+        ax.plot(t, c, color=COLORS.get(name), label=f"{LABELS.get(name, name)} ({c[-1]:.2f} CNY)",
+                ls=STYLES.get(name, "-"), lw=1.2)
+    ax.set_ylabel("cost beyond DP [CNY]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left")
+    t0 = next(iter(trajs.values()))
+    sp.plot(t0["time_s"], np.asarray(t0["speed_mps"]) * KMH_PER_MPS, color="0.4", lw=0.8)
+    sp.set_xlabel("time [s]")
+    sp.set_ylabel("speed [km/h]")
+    sp.grid(alpha=0.3)
+    return _save(fig, path)
+
+
 def _panels(n: int, width: float = 6.0, height: float = 5.0):
     """A figure with ``n`` map panels: one row up to three, else two rows (four: 2 x 2)."""
     ncols = n if n <= 3 else -(-n // 2)

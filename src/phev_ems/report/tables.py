@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..defaults import EVAL_SOC0
+from ..dp.gap import GAP_PARTS
 from ..dp.study import format_study
 from . import paper
 
@@ -165,6 +166,33 @@ def starts_table(summary: dict, no_starts: dict, start_fuel_g: float) -> list[st
     return lines + [""]
 
 
+def gap_table(by_step: dict) -> list[str]:
+    """Where the gap to DP accrues: each strategy's gap split by kind of step (compare's
+    ``gap_by_step``, :func:`phev_ems.dp.gap.gap_breakdown`)."""
+    lines = []
+    for label, rows in by_step.items():
+        lines += [f"### Where the gap to DP accrues ({label})", "",
+                  "Each step's cost beyond DP's best from the state the strategy was in (DP's "
+                  "advantage of its action: its cost plus DP's cost-to-go after it, minus DP's "
+                  "cost-to-go before it); the steps' sum is the gap to DP. In % of DP's cost, "
+                  "by kind of step: those that start the engine, those that stop it, the others "
+                  "by mode (clutched: parallel and engine direct drive; braking: energy "
+                  "recovery and mechanical braking). PDQN-TD3: the mean of its seeds. A part can "
+                  "be slightly negative: DP's cost-to-go is interpolated between its SOC grid "
+                  "points, least exactly just above the SOC floor, where a strategy that holds "
+                  "charge at the floor spends many steps.", "",
+                  "| SOC0 | strategy | gap % | starts | stops | EV | series | clutched | braking "
+                  "| starts per trip |", "|" + "---|" * 10]
+        for soc0, parts in rows.items():
+            for name in ("dp", "cdcs", "ecms", "ecms-trip", "pdqn-td3"):
+                b = parts[name]
+                cells = " | ".join(f"{b[p]:.2f}" for p in GAP_PARTS)
+                lines.append(f"| {soc0} | {NAMES[name]} | {b['gap_pct']:.2f} | {cells} | "
+                             f"{b['steps']['starts']:.0f} |")
+        lines.append("")
+    return lines
+
+
 def calibration_table(summary: dict, calib: dict) -> list[str]:
     """The absolute difference to the paper: DP (paper's problem) per hour of driving, and DP on
     the paper-calibrated vehicle beside the paper's DP."""
@@ -212,6 +240,8 @@ def make_tables(doc: dict) -> str:
     lines = table3(summary, wl) + table4(summary, wl) + table5(summary, wl)
     if doc.get("no_starts"):
         lines += starts_table(summary, doc["no_starts"], meta.get("start_fuel_g", 0.0))
+    if doc.get("gap_by_step"):
+        lines += gap_table(doc["gap_by_step"])
     if doc.get("calibration"):
         lines += calibration_table(summary, doc["calibration"])
     lines += compute_table(meta["timings"], 2 * meta["ecms"]["torque_points"])
