@@ -170,3 +170,33 @@ def test_train_teacher_settings_refused_in_one_line(tmp_path, capsys, argv, frag
     code, out, err = run_cli(["train", "--out", str(tmp_path / "run"), *argv], capsys)
     assert_one_line_error(code, err, fragment)
     assert not (tmp_path / "run").exists()
+
+
+def test_simulate_gap_splits_the_runs_gap_to_dp(tmp_path, capsys):
+    """``simulate --gap``: DP on the same cycle and SOC0, and the run's gap to it by kind of
+    step, in the JSON summary (and summary.json) and in the text output."""
+    code, out, err = run_cli(["simulate", "--cycle", "nedc", "--strategy", "cdcs", "--soc0",
+                              "0.4", "--gap", "--json", "--out", str(tmp_path / "o")], capsys)
+    assert code == 0, err
+    s = json.loads(out)
+    g = s["gap_to_dp"]
+    assert g["gap_pct"] == pytest.approx(100 * (s["cost_corrected_cny"] / g["dp_cost_cny"] - 1),
+                                         abs=2e-3)
+    assert g["gap_pct"] > 1.0                      # CD-CS is measurably off DP
+    assert sum(g[p] for p in ("starts", "stops", "ev", "series", "clutched", "braking")) == \
+        pytest.approx(g["gap_pct"], abs=1e-9)
+    assert g["steps"]["starts"] == s["engine_starts"]
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["gap_to_dp"] == g
+    code, out, err = run_cli(["simulate", "--cycle", "nedc", "--strategy", "cdcs", "--soc0",
+                              "0.4", "--gap"], capsys)
+    assert code == 0, err
+    assert "gap to DP (corrected)" in out and "engine starts" in out
+
+
+def test_simulate_gap_refused_for_dp_and_for_a_run_that_missed_the_demand(tmp_path, capsys):
+    code, _, err = run_cli(["simulate", "--strategy", "dp", "--gap"], capsys)
+    assert_one_line_error(code, err, "--gap", "another --strategy")
+    rows = [(t, min(300, 10 * t)) for t in range(60)] + [(60, 0)]
+    path = write_csv(tmp_path / "fast.csv", "time_s,speed_kmh", rows)
+    code, _, err = run_cli(["simulate", "--cycle", path, "--gap"], capsys)
+    assert code == 2 and "missed the demand" in err and "Traceback" not in err

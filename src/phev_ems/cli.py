@@ -37,8 +37,19 @@ def format_summary(s: dict) -> str:
     for key in ("dp_cost_cny", "dp_replay_error_pct"):
         if key in s:
             rows.append((key, f"{s[key]:.4f}"))
+    if "gap_to_dp" in s:
+        g = s["gap_to_dp"]
+        rows.append(("gap to DP (corrected)", f"{g['gap_pct']:.2f} % of DP's "
+                     f"{g['dp_cost_cny']:.3f} CNY, of which:"))
+        rows += [(f"  {GAP_LABELS[p]}", f"{g[p]:+.2f} % ({g['steps'][p]} steps)")
+                 for p in GAP_LABELS]
     lines += [f"  {k:<22} {v}" for k, v in rows]
     return "\n".join(lines)
+
+
+GAP_LABELS = {"starts": "engine starts", "stops": "engine stops", "ev": "EV", "series": "series",
+              "clutched": "clutched", "braking": "braking"}
+"""How ``simulate --gap`` names the kinds of steps of phev_ems.dp.gap.GAP_PARTS."""
 
 
 NUMERIC_KEYS = ("soc_end", "soc_min", "soc_max", "distance_km", "fuel_l", "fuel_l_per_100km",
@@ -73,6 +84,9 @@ def _cmd_simulate(args) -> int:
     cycle = load_cycle(args.cycle, args.repeat)
     veh = load_vehicle(args.vehicle)
     name = args.strategy.strip().lower()
+    if name == "dp" and args.gap:
+        raise InputError("--gap splits a strategy's gap to DP by step; DP's own is ~0 "
+                         "(run another --strategy)")
     if name != "dp" and args.terminal_soc != "min":
         raise InputError("--terminal-soc is a DP setting (--strategy dp)")
     if name == "dp":
@@ -94,6 +108,8 @@ def _cmd_simulate(args) -> int:
         result = simulate(veh, cycle, get_strategy(args.strategy.strip()), soc0)
     require_finite(result.summary, NUMERIC_KEYS, f"{args.strategy} on {cycle.label}")
     s = dict(result.summary, **provenance(veh, args.vehicle, cycle))
+    if args.gap:
+        s["gap_to_dp"] = _gap_to_dp(veh, cycle, soc0, result, args.json)
     if s["shortfall_s"] > 0:
         print(f"warning: the vehicle could not meet the demand on {s['shortfall_s']:.0f} s of the "
               "cycle (speed or acceleration beyond its limits)", file=sys.stderr)
@@ -106,6 +122,19 @@ def _cmd_simulate(args) -> int:
         if args.out:
             print(f"wrote {args.out}/summary.json, trajectory.csv and PNG plots")
     return 0
+
+
+def _gap_to_dp(veh, cycle, soc0, result, quiet: bool) -> dict:
+    """``simulate --gap``: DP (the default problem) on the same vehicle, cycle and SOC0, and the
+    run's gap to it split by kind of step (phev_ems.dp.gap.gap_breakdown)."""
+    from .dp import solve_dp
+    from .dp.gap import gap_breakdown
+
+    if result.summary["shortfall_s"] > 0:
+        raise InputError("--gap: the run missed the demand, so it did not solve DP's problem "
+                         "and has no gap to DP")
+    sol = solve_dp(veh, cycle, soc0, progress=not quiet)
+    return dict(gap_breakdown(sol, result.trajectory), dp_cost_cny=float(sol.dp_cost_cny))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -135,6 +164,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="DP cost-to-go interpolation")
     s.add_argument("--out", default=None, help="folder for summary.json, trajectory.csv and PNG "
                    "plots (checked before the run; default: nothing written)")
+    s.add_argument("--gap", action="store_true", help="also solve DP (the default problem) on "
+                   "the same cycle and SOC0 and split the run's gap to it by kind of step: "
+                   "DP's advantage of each step's action, summed over engine starts, stops, "
+                   "EV, series, clutched and braking steps (summary key gap_to_dp)")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.set_defaults(func=_cmd_simulate)
 
