@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import TINY_TRAIN
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
 import phev_ems
@@ -212,7 +214,8 @@ def test_configure_routes_settings_and_rejects_unknown():
 
 def test_policy_networks_online_or_target():
     """policy_of takes the online networks, or with policy_networks "target" the target ones
-    (the first critic of each); any other value is refused."""
+    (their critic as policy_critic says: the twins' mean by default); any other value is
+    refused."""
     from types import SimpleNamespace
 
     from phev_ems.rl.train import policy_of
@@ -225,11 +228,61 @@ def test_policy_networks_online_or_target():
     for networks, actor, critics in (("online", ag.actor, ag.critics),
                                      ("target", ag.actor_target, ag.critics_target)):
         pol = policy_of(A.configure(cfg, policy_networks=networks), ts)
-        for got, want in ((pol.actor, actor), (pol.critic, A.first_critic(critics))):
+        for got, want in ((pol.actor, actor), (pol.critic, A.mean_critic(critics))):
             assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(got),
                                                             jax.tree_util.tree_leaves(want)))
     with pytest.raises(phev_ems.InputError, match="unknown policy_networks 'average'"):
         replace(cfg, policy_networks="average").validate()
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 3), hidden=st.integers(1, 16),
+       modes=st.sampled_from([2, 3]))
+def test_mean_critic_is_the_mean_of_the_critics(seed, n, hidden, modes):
+    """mean_critic: one network whose values are the mean of the stacked critics' (n of them,
+    any width), at any input; one critic is itself."""
+    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+    critics = jax.vmap(lambda k: A.mlp_init(k, [9, hidden, hidden, modes]))(
+        jax.random.split(k1, n))
+    x = 3.0 * jax.random.normal(k2, (17, 9))
+    want = np.mean([np.asarray(A.mlp(jax.tree_util.tree_map(lambda a: a[i], critics), x))
+                    for i in range(n)], axis=0)
+    got = np.asarray(A.mlp(A.mean_critic(critics), x))
+    assert got.shape == want.shape == (17, modes)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    if n == 1:
+        assert all(np.array_equal(a, b) for a, b in zip(
+            jax.tree_util.tree_leaves(A.mean_critic(critics)),
+            jax.tree_util.tree_leaves(A.first_critic(critics))))
+
+
+def test_policy_critic_first_or_mean(tmp_path):
+    """policy_critic "first" acts and saves with Q_1 (the paper's), "mean" (the default) with
+    the twins' mean; the policy file holds one network either way and loads back; any other
+    value is refused."""
+    from types import SimpleNamespace
+
+    from phev_ems.rl.train import policy_of
+
+    cfg = A.Config()
+    assert cfg.policy_critic == "mean"
+    ag = A.init_agent(cfg, jax.random.PRNGKey(3))
+    ts = SimpleNamespace(agent=ag)
+    obs = jax.random.uniform(jax.random.PRNGKey(4), (64, cfg.obs_dim))
+    x = A.actor_apply(ag.actor, obs, cfg.bound)
+    q = np.asarray(A.critics_apply(ag.critics, obs, x, False))
+    for how, want in (("first", q[0]), ("mean", q.mean(axis=0))):
+        c = A.configure(cfg, policy_critic=how)
+        pol = policy_of(c, ts)
+        np.testing.assert_allclose(np.asarray(A.critic_apply(pol.critic, obs, x, False)), want,
+                                   rtol=1e-5, atol=1e-6)
+        k, _ = A.greedy(c, ag.actor, A.policy_critic(c, ag.critics), obs)
+        assert np.array_equal(np.asarray(k), want.argmax(axis=-1))
+        back = load_policy(save_policy(tmp_path / f"{how}.npz", pol))
+        np.testing.assert_array_equal(np.asarray(A.critic_apply(back.critic, obs, x, False)),
+                                      np.asarray(A.critic_apply(pol.critic, obs, x, False)))
+    with pytest.raises(phev_ems.InputError, match="unknown policy_critic 'min'"):
+        replace(cfg, policy_critic="min").validate()
 
 
 def test_bad_policy_file(tmp_path):

@@ -197,7 +197,8 @@ def test_reproduction_spec_chain():
         v["trip-starts"].config, dict(soc0_low=0.8, soc0_high=0.8))
     assert v["trip-starts"].config == apply_overrides(
         Config(), dict(shaping="none", reward_scale=10.0, trip_ends=1, charge_band=0.0,
-                       teacher_weight=0.0, updates_per_step=2, actor_lr=1e-4, critic_lr=1e-3))
+                       teacher_weight=0.0, updates_per_step=2, actor_lr=1e-4, critic_lr=1e-3,
+                       policy_critic="first"))
     # One departure per row, each on the row above, but for the side branch measured and not
     # kept (a row nothing extends), which the next row skips.
     names = [x.name for x in spec.variants]

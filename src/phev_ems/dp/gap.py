@@ -39,7 +39,6 @@ engine, one that stops it (it ran on the step before), and the others by mode (`
 parallel and engine direct drive; ``braking``: energy recovery and mechanical braking)."""
 
 
-
 class CostToGo(NamedTuple):
     """What :func:`step_advantages_cny` needs of a DP solution (a :class:`DPSolution` has it
     too): small enough to hand from a worker process to another."""

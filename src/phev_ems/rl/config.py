@@ -17,6 +17,8 @@ BOUNDS = ("tanh", "inverting")
 """How the actor keeps its parameters in [-1, 1] (Config.bound; see pdqn_td3.actor_apply)."""
 POLICY_NETWORKS = ("online", "target")
 """Which networks make the evaluated and saved policy (Config.policy_networks)."""
+POLICY_CRITICS = ("mean", "first")
+"""Which critic value picks the discrete action (Config.policy_critic)."""
 
 
 CHARGE_BAND = 0.005
@@ -146,6 +148,15 @@ class Config:
     """The networks of the policy that is evaluated after each chunk, chosen as the best
     checkpoint and saved (``online``, or ``target``: the target actor and critics, the Polyak
     averages of the online ones at rate ``tau``). The training itself is the same either way."""
+    policy_critic: str = "mean"
+    """Which critic value picks the discrete action, in acting while training and in the
+    policy: ``mean``, the mean of the twin critics (the default since stop 29), or ``first``,
+    Q_1 alone (the paper's Algorithm 1, the default until stop 29). Both critics are trained
+    alike, and their mean is the less noisy estimate of the two. Measured on 10 seeds: the
+    same on the training cycle (3xWLTC 2.55 / 3.13 % against 2.43 / 3.24), 3.62 % against 3.83
+    over the ten cases of issue #12 (docs/pdqn_td3.md, "Stop 29"). The policy keeps it as one
+    network (:func:`~phev_ems.rl.pdqn_td3.mean_critic`), so a policy file holds one critic
+    either way."""
     teacher_points: int = 11
     """Grid points per continuous parameter of the teacher's search (2 x points + 1 actions;
     21 was measured too: no better, and slower)."""
@@ -184,6 +195,9 @@ class Config:
         if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float))
                               or not (math.isfinite(m) and m >= 0)):
             raise InputError(f"teacher_switch_margin must be a number >= 0 or None, got {m!r}")
+        if self.policy_critic not in POLICY_CRITICS:
+            raise InputError(f"unknown policy_critic {self.policy_critic!r} (available: "
+                             f"{', '.join(POLICY_CRITICS)})")
         if self.policy_networks not in POLICY_NETWORKS:
             raise InputError(f"unknown policy_networks {self.policy_networks!r} (available: "
                              f"{', '.join(POLICY_NETWORKS)})")

@@ -283,15 +283,45 @@ def update(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
     return agent, dict(critic=c_loss, actor=a_loss, q=q_mean)
 
 
-def greedy(cfg: Config, actor, critic1, obs):
-    """Deterministic policy: x = x(s), k = argmax_k Q_1(s, k, x)."""
+def greedy(cfg: Config, actor, critic, obs):
+    """Deterministic policy: x = x(s), k = argmax_k Q(s, k, x), Q the policy's critic
+    (:func:`policy_critic`)."""
     x = actor_apply(actor, obs, cfg.bound)
-    q = critic_apply(critic1, obs, x, cfg.multipass)
+    q = critic_apply(critic, obs, x, cfg.multipass)
     return jnp.argmax(q, axis=-1).astype(jnp.int32), x
 
 
 def first_critic(critics):
+    """Q_1 of the stacked critics, as one network."""
     return jax.tree_util.tree_map(lambda a: a[0], critics)
+
+
+def mean_critic(critics):
+    """The mean of the stacked critics (leading axis n) as one network of n times their width:
+    the first layer's units side by side, the hidden layers block-diagonal and the output
+    layer's rows side by side over n, so that ``critic_apply(mean_critic(c), ...)`` is the mean
+    of ``critic_apply`` of each (up to float rounding; ReLU acts unit by unit). One critic:
+    itself."""
+    n = critics[0]["w"].shape[0]
+    if n == 1:
+        return first_critic(critics)
+    last = len(critics) - 1
+    out = []
+    for i, layer in enumerate(critics):
+        w, b = layer["w"], layer["b"]                    # (n, in, out), (n, out)
+        if i == 0:
+            out.append(dict(w=jnp.concatenate(list(w), axis=1), b=jnp.concatenate(list(b))))
+        elif i < last:
+            out.append(dict(w=jax.scipy.linalg.block_diag(*w), b=jnp.concatenate(list(b))))
+        else:
+            out.append(dict(w=jnp.concatenate(list(w), axis=0) / n, b=jnp.mean(b, axis=0)))
+    return out
+
+
+def policy_critic(cfg: Config, critics):
+    """The critic that picks the discrete action (``cfg.policy_critic``): the twins' mean
+    (:func:`mean_critic`) or Q_1 (:func:`first_critic`)."""
+    return mean_critic(critics) if cfg.policy_critic == "mean" else first_critic(critics)
 
 
 def epsilon_at(cfg: Config, step):
@@ -303,7 +333,7 @@ def explore(cfg: Config, agent: Agent, obs, step, key):
     """Acting while training: uniform random before learning_starts, then epsilon-greedy over k
     with Gaussian noise N(0, exploration_noise) on the parameters."""
     k1, k2, k3, k4, k5 = jax.random.split(key, 5)
-    k_greedy, x = greedy(cfg, agent.actor, first_critic(agent.critics), obs)
+    k_greedy, x = greedy(cfg, agent.actor, policy_critic(cfg, agent.critics), obs)
     x = jnp.clip(x + cfg.exploration_noise * jax.random.normal(k1, x.shape), -1.0, 1.0)
     k_rand = jax.random.randint(k2, (), 0, cfg.action_modes)
     k = jnp.where(jax.random.uniform(k3) < epsilon_at(cfg, step), k_rand, k_greedy)

@@ -45,7 +45,8 @@ FORMAT = "phev-ems-pdqn-policy-v3"
 
 @strategy_dataclass
 class PolicyStrategy(Strategy):
-    """Deterministic policy: x = x(s), k = argmax_k Q_1(s, k, x), decoded as in the environment."""
+    """Deterministic policy: x = x(s), k = argmax_k Q(s, k, x), decoded as in the environment
+    (Q: the training's ``policy_critic``, the twin critics' mean or Q_1, as one network)."""
 
     actor: list
     critic: list

@@ -51,8 +51,8 @@ from . import env as E
 from .pdqn_td3 import (
     Config,
     TrainState,
-    first_critic,
     init_train_state,
+    policy_critic,
     train_chunk_jit,
 )
 from .policy import PolicyStrategy, save_policy
@@ -182,11 +182,12 @@ def env_params_of(cfg: Config, veh: Vehicle, cycle, potential_file=None) -> E.En
 
 
 def policy_of(cfg: Config, ts: TrainState) -> PolicyStrategy:
-    """The policy of the training state (its online or target networks: ``policy_networks``)."""
+    """The policy of the training state (its online or target networks: ``policy_networks``;
+    the discrete action by the twins' mean or Q_1: ``policy_critic``)."""
     ag = ts.agent
     actor, critics = ((ag.actor_target, ag.critics_target) if cfg.policy_networks == "target"
                       else (ag.actor, ag.critics))
-    return PolicyStrategy(actor, first_critic(critics),
+    return PolicyStrategy(actor, policy_critic(cfg, critics),
                           multipass=cfg.multipass, name=cfg.algo, bound=cfg.bound,
                           observation=cfg.env.observation, min_on_s=float(cfg.env.min_on_s),
                           charge_band=float(cfg.env.charge_band))
