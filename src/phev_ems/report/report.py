@@ -24,7 +24,9 @@ def _what_was_run(meta: dict, summary: dict) -> list[str]:
                   "and no evaluation cycle is solved for it" if t.get("shaping") == "dp" else "")
                + (f"; a running engine below the charge reserve plus {t['charge_band']:g} of SOC "
                   "keeps charging at its most efficient series power (the charging hysteresis, "
-                  "in the training and in the policy)" if t.get("charge_band") else ""))
+                  "in the training and in the policy)" if t.get("charge_band") else "")
+               + ("; the discrete action chosen by the mean of the twin critics (Q_1 alone in "
+                  "the paper)" if t.get("policy_critic") == "mean" else ""))
     return [
         "## What was run", "",
         f"* phev-ems {meta['version']}, Python {meta['python']} on {meta['machine']} "
