@@ -187,6 +187,12 @@ def test_simulate_gap_splits_the_runs_gap_to_dp(tmp_path, capsys):
         pytest.approx(g["gap_pct"], abs=1e-9)
     assert g["steps"]["starts"] == s["engine_starts"]
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["gap_to_dp"] == g
+    rows = (tmp_path / "o" / "gap.csv").read_text().splitlines()
+    assert rows[0] == "time_s,dp_advantage_cny,cumulative_cny"
+    last = [float(v) for v in rows[-1].split(",")]
+    assert len(rows) - 1 == len((tmp_path / "o" / "trajectory.csv").read_text().splitlines()) - 1
+    assert last[2] == pytest.approx(g["gap_pct"] / 100 * g["dp_cost_cny"], rel=1e-6)
+    assert (tmp_path / "o" / "gap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     code, out, err = run_cli(["simulate", "--cycle", "nedc", "--strategy", "cdcs", "--soc0",
                               "0.4", "--gap"], capsys)
     assert code == 0, err

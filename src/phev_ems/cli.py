@@ -109,32 +109,57 @@ def _cmd_simulate(args) -> int:
     require_finite(result.summary, NUMERIC_KEYS, f"{args.strategy} on {cycle.label}")
     s = dict(result.summary, **provenance(veh, args.vehicle, cycle))
     if args.gap:
-        s["gap_to_dp"] = _gap_to_dp(veh, cycle, soc0, result, args.json)
+        s["gap_to_dp"], advantages = _gap_to_dp(veh, cycle, soc0, result, args.json)
     if s["shortfall_s"] > 0:
         print(f"warning: the vehicle could not meet the demand on {s['shortfall_s']:.0f} s of the "
               "cycle (speed or acceleration beyond its limits)", file=sys.stderr)
     if args.out:
         replace(result, summary=s).write(args.out)
+        if args.gap:
+            _write_gap(args.out, s, result.trajectory, advantages)
     if args.json:
         print(dumps(s), end="")
     else:
         print(format_summary(s))
         if args.out:
-            print(f"wrote {args.out}/summary.json, trajectory.csv and PNG plots")
+            print(f"wrote {args.out}/summary.json, trajectory.csv"
+                  + (", gap.csv" if args.gap else "") + " and PNG plots")
     return 0
 
 
-def _gap_to_dp(veh, cycle, soc0, result, quiet: bool) -> dict:
-    """``simulate --gap``: DP (the default problem) on the same vehicle, cycle and SOC0, and the
-    run's gap to it split by kind of step (phev_ems.dp.gap.gap_breakdown)."""
+def _gap_to_dp(veh, cycle, soc0, result, quiet: bool):
+    """``simulate --gap``: DP (the default problem) on the same vehicle, cycle and SOC0; the
+    run's gap to it split by kind of step (phev_ems.dp.gap.gap_breakdown) and DP's advantage of
+    each step [CNY]."""
     from .dp import solve_dp
-    from .dp.gap import gap_breakdown
+    from .dp.gap import gap_breakdown, step_advantages_cny
 
     if result.summary["shortfall_s"] > 0:
         raise InputError("--gap: the run missed the demand, so it did not solve DP's problem "
                          "and has no gap to DP")
     sol = solve_dp(veh, cycle, soc0, progress=not quiet)
-    return dict(gap_breakdown(sol, result.trajectory), dp_cost_cny=float(sol.dp_cost_cny))
+    adv = step_advantages_cny(sol, result.trajectory)
+    return (dict(gap_breakdown(sol, result.trajectory, adv), dp_cost_cny=float(sol.dp_cost_cny)),
+            adv)
+
+
+def _write_gap(out_dir, s: dict, trajectory: dict, adv):
+    """``simulate --gap --out``: gap.csv (per step: time, DP's advantage of the step and its
+    running sum [CNY]) and gap.png (the running sum above the speed trace)."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from .report.figures import gap_figure
+
+    out = Path(out_dir)
+    t = np.asarray(trajectory["time_s"], float)
+    cum = np.cumsum(adv)
+    rows = "".join(f"{a:g},{b:.9g},{c:.9g}\n" for a, b, c in zip(t, adv, cum))
+    (out / "gap.csv").write_text("time_s,dp_advantage_cny,cumulative_cny\n" + rows)
+    gap_figure({s["strategy"]: trajectory}, {s["strategy"]: cum},
+               f"Where the gap to DP accrues, {s['repeat']}x{s['cycle']}, SOC0 {s['soc0']:g}",
+               out / "gap.png")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -167,7 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--gap", action="store_true", help="also solve DP (the default problem) on "
                    "the same cycle and SOC0 and split the run's gap to it by kind of step: "
                    "DP's advantage of each step's action, summed over engine starts, stops, "
-                   "EV, series, clutched and braking steps (summary key gap_to_dp)")
+                   "EV, series, clutched and braking steps (summary key gap_to_dp; with --out "
+                   "also gap.csv and gap.png, DP's advantage of each step and its running sum)")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.set_defaults(func=_cmd_simulate)
 
