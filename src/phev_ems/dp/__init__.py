@@ -5,6 +5,8 @@
 * :mod:`.boundary`: the exact feasible SOC interval (boundary-line method).
 * :mod:`.solver`: backward and forward passes, :func:`solve_dp` (:func:`solve_dp_each`: several SOC0, one backward pass); the backward pass alone, :func:`cost_to_go`.
 * :mod:`.study`: grid-convergence study (``phev-ems dp-study``).
+* :mod:`.gap`: where a strategy's gap to DP accrues, step by step (DP's advantage of each of its
+  actions; ``phev-ems simulate --gap``, the compare report's table).
 """
 
 from .problem import BIG, DPConfig
