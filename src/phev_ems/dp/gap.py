@@ -60,9 +60,11 @@ _PART_OF_MODE = {"ev": "ev", "series": "series", "parallel": "clutched",
                  "engine_direct": "clutched", "regen": "braking", "mech_brake": "braking"}
 
 
-def engine_on_by_step(trajectory: dict) -> np.ndarray:
-    """Whether the engine runs in each step (engine torque > 0, as the run's summary counts it)."""
-    return np.asarray(trajectory["engine_torque_nm"]) > 0
+def engine_states(trajectory: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Whether the engine runs in each step (engine torque > 0, as the run's summary counts it),
+    and whether it ran before it (off before the trip's first step)."""
+    on = np.asarray(trajectory["engine_torque_nm"]) > 0
+    return on, np.concatenate([[False], on[:-1]])
 
 
 @jax.jit
@@ -84,14 +86,11 @@ def step_advantages_cny(solution: DPSolution | CostToGo, trajectory: dict) -> np
         raise InputError(f"the run has {soc.shape[0]} steps, the DP solution {n}: "
                          "a gap by step needs DP of the run's own cycle")
     soc_next = np.asarray(trajectory["soc_next"], float)
-    on = engine_on_by_step(trajectory)
-    before = np.concatenate([[False], on[:-1]])
+    on, before = engine_states(trajectory)
     grid = np.asarray(solution.soc_grid, float)
     dsoc = (grid[-1] - grid[0]) / (grid.shape[0] - 1)
-    values = jnp.asarray(solution.value_cny, jnp.float64 if jax.config.jax_enable_x64
-                         else jnp.float32)
     t = np.arange(n + 1)
-    v = np.asarray(_values_at(values, grid[0], dsoc, jnp.asarray(t),
+    v = np.asarray(_values_at(jnp.asarray(solution.value_cny), grid[0], dsoc, jnp.asarray(t),
                               jnp.asarray(np.concatenate([before, on[-1:]]).astype(np.int32)),
                               jnp.asarray(np.concatenate([soc, soc_next[-1:]]))), float)
     v = np.where(v >= BIG / 2, np.nan, v)
@@ -105,8 +104,7 @@ def gap_breakdown(solution: DPSolution | CostToGo, trajectory: dict, adv=None) -
     (up to DP's interpolation in SOC). ``adv``: the run's :func:`step_advantages_cny`, if
     already computed."""
     adv = step_advantages_cny(solution, trajectory) if adv is None else adv
-    on = engine_on_by_step(trajectory)
-    before = np.concatenate([[False], on[:-1]])
+    on, before = engine_states(trajectory)
     mode = np.asarray(trajectory["mode"]).astype(int)
     part = np.array([_PART_OF_MODE[MODE_NAMES[m]] for m in mode], dtype=object)
     part[on & ~before] = "starts"

@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import jax
 import jax.numpy as jnp
@@ -411,6 +412,12 @@ class _Backward:
     bounded: bool
     seconds: float
 
+    @cached_property
+    def value_np(self) -> np.ndarray:
+        """The cost-to-go in float64 (n + 1, 2, S): one array, shared by every solution of this
+        backward pass (their ``value_cny``)."""
+        return np.asarray(self.value, float)
+
 
 def _backward_of(vehicle, cycle, cfg: DPConfig, term, progress) -> _Backward:
     """The control table of ``cycle`` and the backward pass to the terminal interval ``term``."""
@@ -433,7 +440,7 @@ def _solve(vehicle, cycle, soc0, cfg: DPConfig, b: _Backward, shared=False) -> D
                         b.table, soc0, b.dt, b.window, b.term, b.start_cny)
     u = np.asarray(u)
     t_fwd = time.perf_counter() - t1
-    value_np = np.asarray(b.value, float)                  # (n + 1, 2, S): engine off, on
+    value_np = b.value_np                                  # (n + 1, 2, S): engine off, on
     grid_np = np.asarray(b.grid, float)
     bound_np = [np.asarray(x, float) for x in b.bound]
     lo, v_lo, hi, v_hi = (x[0] for x in bound_np)

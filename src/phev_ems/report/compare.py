@@ -193,30 +193,28 @@ def _baseline_case(veh: Vehicle, kind: str, cyc, dp_cfg: DPConfig, trajectories:
         rows[str(soc0)] = row
         if trajectories:
             trajs[str(soc0)] = {"dp": dp.trajectory, **{b: r.trajectory for b, r in base.items()}}
-            g = cost_to_go_of(dps[i])
-            if np.array_equal(g.value_cny, dps[0].value_cny):   # one backward pass: pickle once
-                g = g._replace(value_cny=dps[0].value_cny)
-            to_go[str(soc0)] = g
+            to_go[str(soc0)] = cost_to_go_of(dps[i])   # one value array per backward pass
     return dict(rows=rows, trajectories=trajs, dp_s=dp_s, to_go=to_go)
 
 
-def _gap_by_step(to_go, trajs: dict, pol: dict) -> tuple[dict, dict]:
+def _gap_by_step(to_go, trajs: dict, pol: dict, best) -> tuple[dict, dict]:
     """The gap to DP split by kind of step (:func:`~phev_ems.dp.gap.gap_breakdown`) of DP, the
     baselines and every seed of the policy (``pol``: {seed: SimResult}; its parts as the mean
     over the seeds, with each seed's gap), and each one's cumulative advantage [CNY] by step
-    (the policy's seed of ``trajs``) for the figure."""
+    (the policy's seed ``best``, that of ``trajs``) for the figure."""
     parts, cum = {}, {}
     for name in ("dp", *BASELINES):
         adv = step_advantages_cny(to_go, trajs[name])
         parts[name] = gap_breakdown(to_go, trajs[name], adv)
         cum[name] = np.cumsum(adv)
-    seeds = {seed: gap_breakdown(to_go, r.trajectory) for seed, r in pol.items()}
+    advs = {seed: step_advantages_cny(to_go, r.trajectory) for seed, r in pol.items()}
+    seeds = {seed: gap_breakdown(to_go, pol[seed].trajectory, a) for seed, a in advs.items()}
     mean = {k: float(np.mean([b[k] for b in seeds.values()])) for k in ("gap_pct", *GAP_PARTS)}
     mean["steps"] = {k: float(np.mean([b["steps"][k] for b in seeds.values()]))
                      for k in GAP_PARTS}
     mean["per_seed_gap_pct"] = {str(seed): b["gap_pct"] for seed, b in seeds.items()}
     parts["pdqn-td3"] = mean
-    cum["pdqn-td3"] = np.cumsum(step_advantages_cny(to_go, trajs["pdqn-td3"]))
+    cum["pdqn-td3"] = np.cumsum(advs[best])
     return parts, cum
 
 
@@ -290,7 +288,7 @@ def _runs(cfg: CompareConfig, veh: Vehicle, policies: dict, jobs: list, pending:
                     t = case["trajectories"][str(soc0)]
                     trajs[soc0] = {"dp": t["dp"], "pdqn-td3": pol[best].trajectory,
                                    **{b: t[b] for b in BASELINES}}
-                    parts, cum = _gap_by_step(case["to_go"][str(soc0)], trajs[soc0], pol)
+                    parts, cum = _gap_by_step(case["to_go"][str(soc0)], trajs[soc0], pol, best)
                     by_step.setdefault("parts", {}).setdefault(label, {})[str(soc0)] = parts
                     by_step.setdefault("cumulative", {})[soc0] = cum
             (summary if job["kind"] == "main" else no_starts)[label] = rows

@@ -64,8 +64,9 @@ def make_report(meta: dict, tables: str, fig: dict, summary: dict) -> str:
     head += ["## Results", "", tables, "", "## Figures", "",
              f"![training return]({fig['return']})", "", f"![cycles]({fig['cycles']})", ""]
     for s in EVAL_SOC0:
-        head += [f"![SOC {s}]({fig[f'soc_{s}']})", "", f"![gap {s}]({fig[f'gap_{s}']})", "", f"![engine {s}]({fig[f'engine_{s}']})", "",
-                 f"![motor {s}]({fig[f'motor_{s}']})", ""]
+        head += [f"![SOC {s}]({fig[f'soc_{s}']})", "", f"![gap {s}]({fig[f'gap_{s}']})", "",
+                 f"![engine {s}]({fig[f'engine_{s}']})", "", f"![motor {s}]({fig[f'motor_{s}']})",
+                 ""]
     head += ["## Discussion", ""] + discussion(summary)
     return "\n".join(head)
 
