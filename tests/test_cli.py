@@ -165,6 +165,8 @@ def test_console_module_via_subprocess(tmp_path):
     (["--teacher-weight", "1", "--shaping", "none"], "teacher needs shaping 'dp'"),
     (["--teacher-weight", "-1"], "teacher_weight must be >= 0"),
     (["--teacher-weight", "x"], "--teacher-weight"),
+    (["--jitter-copies", "8"], "jitter_copies must be an integer in [0, 7]"),
+    (["--jitter-mps", "0"], "jitter_mps must be in (0, 5]"),
 ])
 def test_train_teacher_settings_refused_in_one_line(tmp_path, capsys, argv, fragment):
     code, out, err = run_cli(["train", "--out", str(tmp_path / "run"), *argv], capsys)

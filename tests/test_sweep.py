@@ -222,6 +222,18 @@ def test_paper_observation_spec_is_the_defaults_but_the_observation():
     assert spec.eval_cycles == (("wltc", 3), ("nedc", 5), ("cltc", 3), ("udds", 2), ("hwfet", 2))
 
 
+def test_noisy_driving_spec_is_the_defaults_but_the_demand_input_and_a_jittered_copy():
+    """docs/results/jittered.md's second column: today's defaults with the demand observation
+    and one jittered copy of the training cycle at 0.15 m/s, on the issue's five cycles."""
+    spec = load_spec(ROOT / "sweeps" / "noisy_driving.toml")
+    (v,) = spec.variants
+    assert v.config == apply_overrides(Config(), dict(observation="demand", jitter_copies=1,
+                                                      jitter_mps=0.15))
+    assert Config().env.jitter_copies == 0
+    assert spec.seeds == (0, 1, 2, 3, 4) and spec.eval_soc0 == (0.8, 0.3)
+    assert spec.eval_cycles == (("wltc", 3), ("nedc", 5), ("cltc", 3), ("udds", 2), ("hwfet", 2))
+
+
 def _saved_as(tmp_path, line: str, edit):
     """TINY's spec with ``line`` added, and in ``tmp_path`` the spec.json of a sweep that ran
     it with ``edit`` applied to every variant's config (a dict)."""

@@ -73,6 +73,10 @@ def _cmd_train(args) -> int:
         extra["charge_band"] = args.charge_band
     if args.teacher_weight is not None:
         extra["teacher_weight"] = args.teacher_weight
+    if args.jitter_copies is not None:
+        extra["jitter_copies"] = args.jitter_copies
+    if args.jitter_mps is not None:
+        extra["jitter_mps"] = args.jitter_mps
     if args.steps is not None:
         extra["total_steps"] = args.steps
     cfg = configure(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
@@ -219,8 +223,9 @@ def add_commands(sub):
                    help="agent observation: trip (with trip distance, distance so far, battery "
                         "energy per remaining km, engine on before the step), paper (speed, "
                         "demand torque, SOC), history (trip plus the mean speeds of the last "
-                        "60 and 300 s) or runs (trip plus the engine's time on since its last "
-                        "start); default: the Config's (trip)")
+                        "60 and 300 s), runs (trip plus the engine's time on since its last "
+                        "start) or demand (trip plus the mean wheel demand of the last 5 s); "
+                        "default: the Config's (trip)")
     t.add_argument("--shaping", default=None, choices=SHAPINGS,
                    help="training reward: dp (minus DP's advantage of the action on the "
                         "training cycle: potential-based shaping with DP's cost-to-go) or none "
@@ -234,6 +239,13 @@ def add_commands(sub):
                         "error on the actor, from DP's best action of a grid at each visited "
                         "state of the training cycle; needs shaping dp; 0: off); default: the "
                         "Config's")
+    t.add_argument("--jitter-copies", type=int, default=None, metavar="N",
+                   help="also train on N jittered copies of the training cycle (the same trace "
+                        "with a driver's speed noise, phev_ems.cycles.jittered; checkpoints are "
+                        "still chosen on the cycle itself); default: the Config's (0)")
+    t.add_argument("--jitter-mps", type=float, default=None, metavar="M_PER_S",
+                   help="standard deviation of the copies' speed noise [m/s]; default: the "
+                        "Config's (0.3)")
     t.set_defaults(func=_cmd_train)
 
     d = sub.add_parser("dp-study", help="DP cost and time over SOC and torque grids")

@@ -364,6 +364,38 @@ def smooth_trip(seed: int, duration_s: int = 2400, vmax_kmh: float = 130.0,
                              description="synthetic trip (phev_ems.cycles.smooth_trip)")
 
 
+JITTER_TAU_S = 2.0
+"""Correlation time of :func:`jittered`'s speed noise [s]."""
+JITTER_FULL_MPS = 5.0
+"""Speed above which :func:`jittered` adds its whole noise [m/s] (less below: stops stay stops)."""
+
+
+def jittered(cycle: DriveCycle, seed: int, sigma_mps: float = 0.3) -> DriveCycle:
+    """The cycle as a less smooth driver drives it: the same time base, with a seeded speed
+    noise of standard deviation ``sigma_mps`` [m/s] (0.3 m/s: about 1 km/h) and correlation time
+    :data:`JITTER_TAU_S` (an AR(1) process) added to every sample, scaled by
+    ``min(1, v / JITTER_FULL_MPS)`` so that stops stay stops and the speed never goes negative;
+    the first and last samples are kept. On 3xWLTC 0.3 m/s makes the wheel demand change sign
+    ~25 times per 100 s instead of 8, with about the same distance. Used to train the agent on
+    more than one smooth trace (:attr:`phev_ems.rl.env.EnvConfig.jitter_copies`) and to check any
+    strategy on driving less smooth than a standard cycle."""
+    s = float(sigma_mps)
+    if not (np.isfinite(s) and 0.0 <= s <= 5.0):
+        raise InputError(f"jitter sigma_mps must be in [0, 5] m/s, got {sigma_mps!r}")
+    rng = np.random.default_rng(int(seed))
+    v = np.asarray(cycle.speed_mps, float)
+    rho = float(np.exp(-cycle.dt_s / JITTER_TAU_S))
+    w = rng.normal(0.0, s * np.sqrt(1.0 - rho * rho), v.size)
+    e = np.zeros_like(v)
+    for i in range(1, v.size):
+        e[i] = rho * e[i - 1] + w[i]
+    out = np.maximum(v + e * np.minimum(1.0, v / JITTER_FULL_MPS), 0.0)
+    out[0], out[-1] = v[0], v[-1]
+    return DriveCycle(f"{cycle.label}~{int(seed)}", cycle.time_s, out, cycle.grade_rad,
+                      1, f"{cycle.label} jittered by {s:g} m/s (seed {int(seed)})",
+                      cycle.source)
+
+
 def noisy_trip(seed: int, duration_s: int = 3600, name: str | None = None) -> DriveCycle:
     """A seeded synthetic trip of ``duration_s`` 1-s steps with noisy accelerations: random
     target speeds of 20-110 km/h every 2 minutes and stops, approached at up to 1.5 m/s^2 plus

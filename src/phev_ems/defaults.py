@@ -45,7 +45,7 @@ SOC_POINTS = 241
 
 ALGOS = ("pdqn-td3", "pdqn", "mp-dqn")
 """Agents of :mod:`phev_ems.rl`: PDQN-TD3 and its ablations."""
-OBSERVATIONS = ("paper", "trip", "history", "runs")
+OBSERVATIONS = ("paper", "trip", "history", "runs", "demand")
 """Observations of the RL environment: ``paper`` (speed, demand torque, SOC), eq. (24);
 ``trip``: the same plus what a navigation system knows of the trip and whether the engine ran
 on the previous step (:func:`phev_ems.rl.env.observe_trip`); ``history``: ``trip`` plus the

@@ -36,7 +36,7 @@ from ..errors import InputError
 from ..powertrain import mechanics, step_cost_cny
 from ..powertrain import step as pt_step
 from ..runfolder import save_npz, verify_npz
-from ..simulation import check_soc0, cycle_arrays
+from ..simulation import CycleArrays, check_soc0, cycle_arrays
 from ..vehicle import Vehicle
 from .actions import (  # noqa: F401
     decode_action,
@@ -66,8 +66,12 @@ ENERGY_PER_KM_SCALE_KWH = 0.2
 """Observation scaling of the battery energy per remaining km [kWh/km]."""
 HISTORY_WINDOWS_S = (60.0, 300.0)
 """Windows of the ``history`` observation's past mean speeds [s] (one and five minutes)."""
+DEMAND_WINDOW_S = 5.0
+"""Window of the ``demand`` observation's past mean wheel demand torque [s]."""
 MAX_TRIP_ENDS = 24
 """Most trip ends of EnvConfig.trip_ends (each costs a DP solve with shaping ``dp``)."""
+MAX_JITTER_COPIES = 7
+"""Most jittered copies of EnvConfig.jitter_copies (each costs trip_ends DP solves)."""
 MIN_REMAINING_KM = 1.0
 """Floor of the remaining distance in the energy per remaining km [km] (finite at the end)."""
 
@@ -116,6 +120,16 @@ class EnvParams:
     the cycle's end only."""
     charge_band: float = 0.0
     """The charging hysteresis above the reserve band [-] (actions.keep_charging; 0: none)."""
+    demand_sum_nms: jax.Array = None
+    """The wheel demand torque summed over the steps before each step, times the step [N m s],
+    n_steps + 1 values (the ``demand`` observation's past mean)."""
+    trip_begin_steps: jax.Array = None
+    """First step of the copy of the cycle each trip end belongs to (EnvConfig.jitter_copies:
+    the copies lie one after the other along the step axis; int32, like trip_end_steps); None:
+    0 for every end (the cycle alone)."""
+    n_copies: int = field(default=1, metadata=dict(static=True))
+    """Copies of the training cycle along the step axis: the cycle and its jittered copies
+    (EnvConfig.jitter_copies + 1), each of n_steps / n_copies steps."""
 
     @property
     def n_steps(self) -> int:
@@ -164,7 +178,9 @@ class EnvConfig:
     or ``trip`` (plus trip distance, distance so far, battery energy per remaining km and
     whether the engine ran on the previous step; :func:`observe_trip`) or ``history`` (``trip``
     plus the mean speeds of the last 60 and 300 s driven; :func:`observe_history`) or ``runs``
-    (``trip`` plus the engine's time on since its last start; :func:`observe_runs`)."""
+    (``trip`` plus the engine's time on since its last start; :func:`observe_runs`) or
+    ``demand`` (``trip`` plus the mean wheel demand torque of the last 5 s;
+    :func:`observe_demand`)."""
     trip_gain: float = 0.0
     """Trip-based electricity weight of the reward (:func:`trip_electricity_weight`): the weight
     falls by this much per kWh/km of battery energy above equivalence_soc_low per remaining km;
@@ -188,6 +204,15 @@ class EnvConfig:
     reset; its start is then drawn from the first ``trip_start_max`` of the trip's part of the
     cycle. 1: every trip ends at the cycle's end. With shaping ``dp`` DP is solved once per
     end."""
+    jitter_copies: int = 0
+    """Jittered copies of the training cycle to train on beside it (0: the cycle alone). Copy
+    ``i`` (1 .. jitter_copies) is :func:`phev_ems.cycles.jittered` of the cycle with seed ``i``
+    and ``jitter_mps``: the same trace driven less smoothly. Every reset draws one of the cycle
+    and its copies uniformly (through the trip end: each copy has ``trip_ends`` ends of its
+    own), and with shaping ``dp`` DP is solved on each copy. The agent's checkpoints are still
+    chosen on the cycle itself."""
+    jitter_mps: float = 0.3
+    """Standard deviation of the jittered copies' speed noise [m/s] (jitter_copies)."""
     charge_band: float = 0.0
     """Charging hysteresis [-]: a running engine whose SOC is below the usable floor plus the
     charge reserve plus ``charge_band`` keeps running, an engine-off request replaced by series
@@ -230,6 +255,12 @@ class EnvConfig:
                              f"{self.trip_ends!r}")
         if not 0.0 <= float(self.trip_start_max) < 1.0:
             raise InputError(f"trip_start_max must be in [0, 1), got {self.trip_start_max}")
+        if (isinstance(self.jitter_copies, bool) or not isinstance(self.jitter_copies, int)
+                or not 0 <= self.jitter_copies <= MAX_JITTER_COPIES):
+            raise InputError(f"jitter_copies must be an integer in [0, {MAX_JITTER_COPIES}], "
+                             f"got {self.jitter_copies!r}")
+        if not (np.isfinite(float(self.jitter_mps)) and 0.0 < float(self.jitter_mps) <= 5.0):
+            raise InputError(f"jitter_mps must be in (0, 5] m/s, got {self.jitter_mps!r}")
         if not 0.0 <= float(self.charge_band) <= 0.2:
             raise InputError(f"charge_band must be in [0, 0.2], got {self.charge_band}")
         for name in ("trip_gain", "floor_gain", "min_on_s"):
@@ -245,63 +276,100 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
     loads the cycle); each episode starts at SOC0 ~ U(soc0_low, soc0_high) unless given.
     ``potential_file``: where the DP potential of shaping ``dp`` is kept for other processes
     (:func:`dp_potential`)."""
+    from ..cycles import jittered
+
     s = (settings or EnvConfig()).validate()
-    ca = cycle_arrays(vehicle, cycle)
+    cycles = [cycle] + [jittered(cycle, i, s.jitter_mps) for i in range(1, s.jitter_copies + 1)]
+    arrays = [cycle_arrays(vehicle, c) for c in cycles]
+    ca = CycleArrays(*(np.concatenate([getattr(a, k) for a in arrays])
+                       for k in ("speed_mps", "accel_mps2", "wheel_speed_rad_per_s",
+                                 "demand_torque_nm")), arrays[0].dt_s)
     f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     ev = mechanics(vehicle, f(ca.wheel_speed_rad_per_s), f(ca.demand_torque_nm), 0.0, 0.0)
     ef = float(s.equivalence_factor)
     base = ef * step_cost_cny(vehicle, 0.0, ev.battery_power_w, ca.dt_s)
     dist = trip_distance_m(ca.speed_mps, ca.dt_s)
-    n = int(ca.speed_mps.shape[0])
+    n = int(arrays[0].speed_mps.shape[0])      # steps of one copy
     ends = [round(n * (s.trip_ends - k) / s.trip_ends) for k in range(s.trip_ends)]
     if min(ends) < 2:
         raise InputError(f"trip_ends = {s.trip_ends} leaves trips of fewer than 2 steps on this "
                          f"{n}-step cycle")
-    pot, pot_soc = (None, None) if s.shaping == "none" else dp_potential(vehicle, cycle, ends,
-                                                                    potential_file)
+    pot, pot_soc = (None, None) if s.shaping == "none" else dp_potential(
+        vehicle, cycles if len(cycles) > 1 else cycle, ends, potential_file)
+    # The copies one after the other: copy c's ends (and the trips that end there) lie in its
+    # own steps c n .. (c + 1) n, the cycle's own first (end 0: the cycle's end).
+    all_ends = [c * n + e for c in range(len(cycles)) for e in ends]
+    begins = (None if len(cycles) == 1 else
+              jnp.asarray([c * n for c in range(len(cycles)) for _ in ends], jnp.int32))
     return EnvParams(f(ca.speed_mps), f(ca.accel_mps2), f(ca.wheel_speed_rad_per_s),
                      f(ca.demand_torque_nm), f(base), float(s.soc0_low), float(s.soc0_high),
                      float(s.reward_scale), ef, float(s.equivalence_soc_low),
                      float(s.equivalence_soc_high), float(ca.dt_s), vehicle, f(dist),
                      float(s.trip_gain), float(s.floor_gain), s.observation, float(s.min_on_s),
-                     float(s.trip_start_max), pot, pot_soc, jnp.asarray(ends, jnp.int32),
-                     float(s.charge_band))
+                     float(s.trip_start_max), pot, pot_soc, jnp.asarray(all_ends, jnp.int32),
+                     float(s.charge_band), f(trip_distance_m(ca.demand_torque_nm, ca.dt_s)),
+                     begins, len(cycles))
 
 
-def dp_potential(vehicle: Vehicle, cycle: DriveCycle, ends=None, file=None):
-    """DP's cost-to-go on ``cycle`` for the reward shaping ``dp``: (values [CNY] (len(ends),
-    n_steps + 1, 2, S) by trip end, step, engine state before the step and SOC; the SOC grid (S,)
-    [-]), on the default DP problem (the usable window, the corrected cost, 1 g per start) of
+def dp_potential(vehicle: Vehicle, cycle, ends=None, file=None):
+    """DP's cost-to-go on ``cycle`` (a DriveCycle, or a list of cycles of one length: their
+    values one after the other along the first axis; the first is the training cycle, the
+    others its jittered copies, see :func:`_solve_potential`) for the reward shaping ``dp``: (values
+    [CNY] (len(ends), n_steps + 1, 2, S) by trip end, step, engine state before the step and
+    SOC; the SOC grid (S,) [-]), on the default DP problem (the usable window, the corrected cost, 1 g per start) of
     the cycle's first ``end`` steps for each end (default: the cycle's end only). One backward
     pass gives the cost-to-go from every step and SOC, so it serves every SOC0 and every trip
     start; rows after an end repeat its terminal row (never read). Kept in this process for the
     next call, and in ``file`` (an .npz, written atomically) when given: the processes that
     train the other seeds of a run read it instead of solving DP again (a file of another
     vehicle, cycle or ends is not used)."""
-    n = cycle.time_s.shape[0] - 1
+    cycles = [cycle] if isinstance(cycle, DriveCycle) else list(cycle)
+    n = cycles[0].time_s.shape[0] - 1
+    if any(c.time_s.shape[0] - 1 != n for c in cycles):
+        raise InputError("the cycles of one DP potential must have the same number of steps")
     ends = list(ends or [n])
     h = hashlib.sha256(vehicle.fingerprint.encode() + repr(ends).encode())
-    for a in (cycle.time_s, cycle.speed_mps, cycle.grade_rad):
-        h.update(np.asarray(a, float).tobytes())
+    for c in cycles:
+        for a in (c.time_s, c.speed_mps, c.grade_rad):
+            h.update(np.asarray(a, float).tobytes())
     key = h.hexdigest()
     if key not in _POTENTIALS:      # the seeds one process trains share it
         got = _read_potential(file, key)
         _POTENTIALS.clear()         # keep one (tens of MB)
-        _POTENTIALS[key] = got if got is not None else _solve_potential(vehicle, cycle, ends)
-        if got is None and file is not None:
+        solve = got is None
+        if solve:
+            solved = [_solve_potential(vehicle, c, ends, fill_low=i > 0)
+                      for i, c in enumerate(cycles)]
+            got = (jnp.concatenate([v for v, _ in solved]) if len(solved) > 1 else solved[0][0],
+                   solved[0][1])
+        _POTENTIALS[key] = got
+        if solve and file is not None:
             _write_potential(file, key, *_POTENTIALS[key])
     return _POTENTIALS[key]
 
 
-def _solve_potential(vehicle: Vehicle, cycle: DriveCycle, ends):
-    """:func:`dp_potential` solved: (values (len(ends), n_steps + 1, 2, S), SOC grid (S,))."""
+def _solve_potential(vehicle: Vehicle, cycle: DriveCycle, ends, fill_low: bool = False):
+    """:func:`dp_potential` solved: (values (len(ends), n_steps + 1, 2, S), SOC grid (S,)).
+    A state DP cannot drive on from (a demand beyond the engine-generator with the battery at
+    its floor) is an InputError, unless ``fill_low`` (the jittered copies of a training cycle,
+    whose noise can ask for more than the car gives at the floor): then a state below every
+    feasible SOC of its step takes the value of the lowest feasible one plus P_SHORTFALL, the
+    environment's price of a step that misses the demand. Any potential keeps shaping
+    policy-invariant; this one tells the agent what the floor costs there."""
     from ..dp import BIG, DPConfig, cost_to_go
 
     n = cycle.time_s.shape[0] - 1
     grid, values = cost_to_go(vehicle, cycle, DPConfig(refine_above_pct=None), ends)
     out = []
     for end, v in zip(ends, values):
+        v = np.array(v, float)
         bad = ~np.isfinite(v) | (v >= BIG / 2)
+        if bad.any() and fill_low:
+            was = bad.copy()
+            for i in range(v.shape[-1] - 2, -1, -1):    # from the top down: the lowest SOCs
+                up = v[..., i + 1] + np.where(was[..., i + 1], 0.0, P_SHORTFALL)
+                v[..., i] = np.where(bad[..., i] & ~bad[..., i + 1], up, v[..., i])
+                bad[..., i] &= bad[..., i + 1]
         if bad.any():
             raise InputError(f"the DP potential of this cycle has {int(bad.sum())} infeasible "
                              "(step, SOC) states; shaping 'dp' needs a cycle the car can drive "
@@ -344,6 +412,8 @@ def potential(p: EnvParams, t, engine_on, soc, end=0):
     ds = (grid[-1] - grid[0]) / (grid.shape[0] - 1)
     u = jnp.clip((soc - grid[0]) / ds, 0.0, grid.shape[0] - 1.0)
     i = jnp.minimum(jnp.floor(u).astype(jnp.int32), grid.shape[0] - 2)
+    if p.trip_begin_steps is not None:      # the copy's own steps
+        t = t - p.trip_begin_steps[end]
     row = p.potential_cny[end, t, jnp.asarray(engine_on, jnp.int32)]
     return row[i] + (u - i) * (row[i + 1] - row[i])
 
@@ -480,8 +550,26 @@ def observe_runs(trip_obs, engine_on_s):
     return jnp.clip(o, RUNS_OBS_LOW, RUNS_OBS_HIGH)
 
 
+DEMAND_OBS_LOW = np.concatenate([TRIP_OBS_LOW, np.full(1, -5.0, np.float32)])
+DEMAND_OBS_HIGH = np.concatenate([TRIP_OBS_HIGH, np.full(1, 5.0, np.float32)])
+
+
+def observe_demand(trip_obs, past_demand_nm):
+    """Demand observation: :func:`observe_trip`'s seven plus the mean wheel demand torque of
+    the last DEMAND_WINDOW_S driven, up to and including this step and never before the trip's
+    start (:func:`past_mean_speed_mps` of the summed demand), ``past_demand_nm`` [N m] / 2000 N m,
+    clipped to [DEMAND_OBS_LOW, DEMAND_OBS_HIGH]. What the car has just been asked for, never
+    its future: one second of braking amid driving and the start of a deceleration look alike
+    to the step's own demand, not to its recent mean."""
+    d = jnp.asarray(past_demand_nm, jnp.float32) / TORQUE_SCALE_NM
+    o = jnp.concatenate([trip_obs, jnp.broadcast_to(d, trip_obs.shape[:-1])[..., None]],
+                        axis=-1)
+    return jnp.clip(o, DEMAND_OBS_LOW, DEMAND_OBS_HIGH)
+
+
 OBS_BOUNDS = {"paper": (OBS_LOW, OBS_HIGH), "trip": (TRIP_OBS_LOW, TRIP_OBS_HIGH),
-              "history": (HISTORY_OBS_LOW, HISTORY_OBS_HIGH), "runs": (RUNS_OBS_LOW, RUNS_OBS_HIGH)}
+              "history": (HISTORY_OBS_LOW, HISTORY_OBS_HIGH), "runs": (RUNS_OBS_LOW, RUNS_OBS_HIGH),
+              "demand": (DEMAND_OBS_LOW, DEMAND_OBS_HIGH)}
 """Low and high clip bounds of each observation (OBSERVATIONS), one value per input."""
 
 
@@ -492,13 +580,16 @@ def obs_dim(observation: str) -> int:
 
 def _obs_at(p: EnvParams, t, soc, engine_on=False, d0=0.0, end=0, t0=0, engine_on_s=0.0):
     i = jnp.minimum(t, p.n_steps - 1)
-    if p.observation in ("trip", "history", "runs"):
+    if p.observation in ("trip", "history", "runs", "demand"):
         o = observe_trip(p.vehicle, p.speed_mps[i], p.demand_torque_nm[i], soc,
                          p.distance_m[t] - d0, p.distance_m[end_step(p, end)] - d0, engine_on)
         if p.observation == "trip":
             return o
         if p.observation == "runs":
             return observe_runs(o, engine_on_s)
+        if p.observation == "demand":
+            return observe_demand(o, past_mean_speed_mps(p.demand_sum_nms, i, t0,
+                                                         DEMAND_WINDOW_S, p.dt_s))
         past = jnp.stack([past_mean_speed_mps(p.distance_m, i, t0, w, p.dt_s)
                           for w in HISTORY_WINDOWS_S])
         return observe_history(o, past)
@@ -523,9 +614,10 @@ def reset(p: EnvParams, key, soc0=None):
     n_ends = 1 if p.trip_end_steps is None else p.trip_end_steps.shape[0]
     end = (jax.random.randint(jax.random.fold_in(key, 2), (), 0, n_ends) if n_ends > 1
            else jnp.int32(0)).astype(jnp.int32)
-    last = jnp.floor(p.trip_start_max * end_step(p, end)).astype(jnp.int32)
+    first = 0 if p.trip_begin_steps is None else p.trip_begin_steps[end]
+    last = jnp.floor(p.trip_start_max * (end_step(p, end) - first)).astype(jnp.int32)
     t0 = jax.random.randint(jax.random.fold_in(key, 1), (), 0, last + 1)
-    t0 = jnp.where(p.trip_start_max > 0, t0, 0).astype(jnp.int32)
+    t0 = (first + jnp.where(p.trip_start_max > 0, t0, 0)).astype(jnp.int32)
     d0 = p.distance_m[t0] if p.distance_m is not None else jnp.float32(0.0)
     s = EnvState(t0, soc0, jnp.float32(0.0), jnp.float32(0.0), jnp.asarray(False),
                  jnp.float32(0.0), jnp.asarray(d0, jnp.float32), end, t0)
@@ -631,6 +723,7 @@ class DMiEnv(gym.Env):
     | 7 | mean speed of the last 60 s (``history`` only: shape (9,)) | m/s | / 40 |
     | 8 | mean speed of the last 300 s (``history`` only) | m/s | / 40 |
     | 7 | engine time on since its last start (``runs`` only, instead: shape (8,)) | s | / 60 |
+    | 7 | mean wheel demand torque of the last 5 s (``demand`` only, instead: shape (8,)) | N m | / 2000 |
 
     ## Action Space
     ``Tuple(Discrete(2), Box(-1, 1, (2,), float32))``: the clutch k (0 open: EV or series;
@@ -664,7 +757,8 @@ class DMiEnv(gym.Env):
     takes a few seconds when the environment is made.
 
     ## Starting State
-    Step 0 of the cycle, SOC0 drawn uniformly from ``soc0_range`` (or fixed by ``soc0``).
+    Step 0 of the cycle, SOC0 drawn uniformly from ``soc0_range`` (or fixed by ``soc0``); with
+    ``jitter_copies``, step 0 of the cycle or of one of its jittered copies, drawn uniformly.
 
     ## Episode End
     Terminated after the cycle's last step; never truncated.
@@ -674,9 +768,10 @@ class DMiEnv(gym.Env):
     ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=10``,
     ``equivalence_factor=1.0``, ``equivalence_soc=(0.31, 0.8)``, ``trip_gain=0.0`` and
     ``floor_gain=0.0`` (the electricity weight), ``observation="paper"``, ``"trip"``,
-    ``"history"`` or ``"runs"``,
+    ``"history"``, ``"runs"`` or ``"demand"``,
     ``min_on_s=0.0`` (minimum engine on-time [s]), ``shaping="none"`` or ``"dp"``,
-    ``charge_band=0.0`` (the charging hysteresis [-], :func:`~phev_ems.rl.actions.keep_charging`).
+    ``charge_band=0.0`` (the charging hysteresis [-], :func:`~phev_ems.rl.actions.keep_charging`),
+    ``jitter_copies=0`` (jittered copies of the cycle to draw episodes from, EnvConfig).
 
     ## Version History
     v0: initial version.
@@ -687,7 +782,7 @@ class DMiEnv(gym.Env):
     def __init__(self, cycle="wltc", repeat=3, soc0=None, soc0_range=(0.3, 0.8), vehicle=None,
                  reward_scale=10.0, equivalence_factor=1.0, equivalence_soc=(0.31, 0.8),
                  observation="paper", trip_gain=0.0, floor_gain=0.0, min_on_s=0.0,
-                 shaping="none", charge_band=0.0):
+                 shaping="none", charge_band=0.0, jitter_copies=0):
         from ..cycles import load_cycle
         from ..vehicle import load_vehicle
 
@@ -700,7 +795,8 @@ class DMiEnv(gym.Env):
                              equivalence_soc_low=equivalence_soc[0],
                              equivalence_soc_high=equivalence_soc[1], observation=observation,
                              trip_gain=trip_gain, floor_gain=floor_gain, min_on_s=min_on_s,
-                             shaping=shaping, charge_band=charge_band)
+                             shaping=shaping, charge_band=charge_band,
+                             jitter_copies=jitter_copies)
         self.params = make_env_params(veh, cyc, settings)
         lo, hi = OBS_BOUNDS[observation]
         self.observation_space = spaces.Box(low=lo, high=hi, dtype=np.float32)
@@ -715,7 +811,8 @@ class DMiEnv(gym.Env):
         soc0 = (options or {}).get("soc0", self._fixed_soc0)
         if soc0 is None:
             soc0 = float(self.np_random.uniform(self.params.soc0_low, self.params.soc0_high))
-        self._state, obs = self._reset(self.params, jax.random.PRNGKey(0), jnp.float32(soc0))
+        key = jax.random.PRNGKey(int(self.np_random.integers(2**31)))  # which copy (jitter_copies)
+        self._state, obs = self._reset(self.params, key, jnp.float32(soc0))
         return np.asarray(obs, np.float32), {"soc": float(soc0)}
 
     def step(self, action):

@@ -384,11 +384,16 @@ def reset_staggered(params: E.EnvParams, key, n_envs: int):
     start at the staggered step too)."""
     states, _ = jax.vmap(lambda k: E.reset(params, k))(jax.random.split(key, n_envs))
     t0 = jnp.arange(n_envs, dtype=jnp.int32) * params.n_steps // n_envs
-    d0 = jnp.where(params.trip_start_max > 0, params.distance_m[t0], 0.0).astype(jnp.float32)
-    states = states._replace(t=t0, d0=d0, end=jnp.zeros(n_envs, jnp.int32),  # to the cycle's end
-                             t0=t0)
-    obs = jax.vmap(lambda t, soc, on, d: E._obs_at(params, t, soc, on, d, 0, t))(
-        t0, states.soc, states.engine_on, states.d0)
+    # To the end of the cycle's copy they start in (jitter_copies; the cycle's own end alone).
+    per_copy = params.n_steps // params.n_copies
+    copy = t0 // per_copy
+    n_ends = 1 if params.trip_end_steps is None else params.trip_end_steps.shape[0]
+    end = (copy * (n_ends // params.n_copies)).astype(jnp.int32)
+    d0 = jnp.where(params.trip_start_max > 0, params.distance_m[t0],
+                   params.distance_m[copy * per_copy]).astype(jnp.float32)
+    states = states._replace(t=t0, d0=d0, end=end, t0=t0)
+    obs = jax.vmap(lambda t, soc, on, d, e: E._obs_at(params, t, soc, on, d, e, t))(
+        t0, states.soc, states.engine_on, states.d0, end)
     return states, obs
 
 

@@ -27,10 +27,12 @@ from .actions import (
     to_env_action,
 )
 from .env import (
+    DEMAND_WINDOW_S,
     HISTORY_WINDOWS_S,
     OBSERVATIONS,
     obs_dim,
     observe,
+    observe_demand,
     observe_history,
     observe_runs,
     observe_trip,
@@ -72,23 +74,30 @@ class PolicyStrategy(Strategy):
             return None
         done_m, trip_m = trip_distances_m(obs)
         prep = dict(distance_m=done_m, trip_m=trip_m)
+        t = jnp.arange(done_m.shape[0])
         if self.observation == "history":
             dist = jnp.concatenate([done_m, done_m[-1:] + obs.speed_mps[-1:] * obs.dt_s])
-            t = jnp.arange(done_m.shape[0])
             prep["past_mps"] = jnp.stack([past_mean_speed_mps(dist, t, 0, w, obs.dt_s)
                                           for w in HISTORY_WINDOWS_S], axis=-1)
+        if self.observation == "demand":
+            summed = jnp.concatenate([jnp.zeros(1, jnp.float32),
+                                      jnp.cumsum(obs.demand_torque_nm * obs.dt_s)])
+            prep["past_demand_nm"] = past_mean_speed_mps(summed, t, 0, DEMAND_WINDOW_S,
+                                                         obs.dt_s)
         return prep
 
     def act(self, veh, state, obs: Observation):
         on = jnp.asarray(False if obs.engine_on is None else obs.engine_on, bool)
         on_s = jnp.where(on, state, 0.0)   # the engine's time on to the previous step [s]
-        if self.observation in ("trip", "history", "runs"):
+        if self.observation in ("trip", "history", "runs", "demand"):
             o = observe_trip(veh, obs.speed_mps, obs.demand_torque_nm, obs.soc,
                              obs.prep["distance_m"], obs.prep["trip_m"], obs.engine_on)
             if self.observation == "history":
                 o = observe_history(o, obs.prep["past_mps"])
             elif self.observation == "runs":
                 o = observe_runs(o, on_s)
+            elif self.observation == "demand":
+                o = observe_demand(o, obs.prep["past_demand_nm"])
         else:
             o = observe(obs.speed_mps, obs.demand_torque_nm, obs.soc)
         x = actor_apply(self.actor, o, self.bound)
