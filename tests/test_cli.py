@@ -208,3 +208,23 @@ def test_simulate_gap_refused_for_dp_and_for_a_run_that_missed_the_demand(tmp_pa
     path = write_csv(tmp_path / "fast.csv", "time_s,speed_kmh", rows)
     code, _, err = run_cli(["simulate", "--cycle", path, "--gap"], capsys)
     assert code == 2 and "missed the demand" in err and "Traceback" not in err
+
+
+def test_simulate_jitter_drives_the_cycle_less_smoothly(capsys):
+    """``simulate --jitter``: the same cycle with a seeded speed noise (phev_ems.cycles.jittered,
+    seed 101 unless --jitter-seed), a different run; bad values refused in one line."""
+    base = ["simulate", "--cycle", "nedc", "--strategy", "cdcs", "--soc0", "0.5", "--json"]
+    code, out, err = run_cli(base, capsys)
+    smooth = json.loads(out)
+    code, out, err = run_cli(base + ["--jitter", "0.3"], capsys)
+    assert code == 0, err
+    rough = json.loads(out)
+    assert rough["cycle"] == "nedc~101"
+    assert rough["distance_km"] == pytest.approx(smooth["distance_km"], rel=0.02)
+    assert rough["engine_starts"] > smooth["engine_starts"]       # CD-CS's rules chatter
+    code, out, err = run_cli(base + ["--jitter", "0.3", "--jitter-seed", "7"], capsys)
+    assert json.loads(out)["cycle"] == "nedc~7"
+    code, out, err = run_cli(base + ["--jitter", "-1"], capsys)
+    assert_one_line_error(code, err, "sigma_mps")
+    code, out, err = run_cli(base + ["--jitter-seed", "7"], capsys)
+    assert_one_line_error(code, err, "--jitter-seed")

@@ -82,6 +82,13 @@ def _cmd_simulate(args) -> int:
         check_out_dir(args.out)
     soc0 = check_soc0(args.soc0)
     cycle = load_cycle(args.cycle, args.repeat)
+    if args.jitter is not None:
+        from .cycles import jittered
+
+        cycle = jittered(cycle, 101 if args.jitter_seed is None else args.jitter_seed,
+                         args.jitter)
+    elif args.jitter_seed is not None:
+        raise InputError("--jitter-seed seeds the noise of --jitter (give --jitter M_PER_S)")
     veh = load_vehicle(args.vehicle)
     name = args.strategy.strip().lower()
     if name == "dp" and args.gap:
@@ -175,6 +182,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--cycle", default="wltc", help="built-in name (phev-ems cycles) or CSV file "
                    "(time_s,speed_kmh[,grade_pct], uniform step)")
     s.add_argument("--repeat", type=positive_int, default=1, help="number of back-to-back cycles")
+    s.add_argument("--jitter", type=number, default=None, metavar="M_PER_S",
+                   help="drive the cycle less smoothly: add a seeded speed noise of this standard "
+                        "deviation [m/s] (0.3: about 1 km/h; phev_ems.cycles.jittered)")
+    s.add_argument("--jitter-seed", type=int, default=None, metavar="N",
+                   help="seed of --jitter's noise (default 101)")
     s.add_argument("--soc0", type=number, default=0.8, help="initial state of charge in (0, 1)")
     s.add_argument("--vehicle", default=None, help="vehicle TOML file (default: the built-in "
                    "BYD DM-i)")

@@ -307,19 +307,20 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
                      float(s.equivalence_soc_high), float(ca.dt_s), vehicle, f(dist),
                      float(s.trip_gain), float(s.floor_gain), s.observation, float(s.min_on_s),
                      float(s.trip_start_max), pot, pot_soc, jnp.asarray(all_ends, jnp.int32),
-                     float(s.charge_band), f(trip_distance_m(ca.demand_torque_nm, ca.dt_s)),
+                     float(s.charge_band),
+                     f(trip_distance_m(ca.demand_torque_nm, ca.dt_s)),  # the same running sum
                      begins, len(cycles))
 
 
 def dp_potential(vehicle: Vehicle, cycle, ends=None, file=None):
     """DP's cost-to-go on ``cycle`` (a DriveCycle, or a list of cycles of one length: their
     values one after the other along the first axis; the first is the training cycle, the
-    others its jittered copies, see :func:`_solve_potential`) for the reward shaping ``dp``: (values
-    [CNY] (len(ends), n_steps + 1, 2, S) by trip end, step, engine state before the step and
-    SOC; the SOC grid (S,) [-]), on the default DP problem (the usable window, the corrected cost, 1 g per start) of
-    the cycle's first ``end`` steps for each end (default: the cycle's end only). One backward
-    pass gives the cost-to-go from every step and SOC, so it serves every SOC0 and every trip
-    start; rows after an end repeat its terminal row (never read). Kept in this process for the
+    others its jittered copies, see :func:`_solve_potential`) for the reward shaping ``dp``:
+    (values [CNY] (len(ends), n_steps + 1, 2, S) by trip end, step, engine state before the
+    step and SOC; the SOC grid (S,) [-]), on the default DP problem (the usable window, the
+    corrected cost, 1 g per start) of the cycle's first ``end`` steps for each end (default:
+    the cycle's end only). One backward pass gives the cost-to-go from every step and SOC, so it
+    serves every SOC0 and every trip start; rows after an end repeat its terminal row (never read). Kept in this process for the
     next call, and in ``file`` (an .npz, written atomically) when given: the processes that
     train the other seeds of a run read it instead of solving DP again (a file of another
     vehicle, cycle or ends is not used)."""
@@ -587,7 +588,7 @@ def _obs_at(p: EnvParams, t, soc, engine_on=False, d0=0.0, end=0, t0=0, engine_o
             return o
         if p.observation == "runs":
             return observe_runs(o, engine_on_s)
-        if p.observation == "demand":
+        if p.observation == "demand":   # the window mean of a running sum, as for speeds
             return observe_demand(o, past_mean_speed_mps(p.demand_sum_nms, i, t0,
                                                          DEMAND_WINDOW_S, p.dt_s))
         past = jnp.stack([past_mean_speed_mps(p.distance_m, i, t0, w, p.dt_s)
@@ -723,7 +724,7 @@ class DMiEnv(gym.Env):
     | 7 | mean speed of the last 60 s (``history`` only: shape (9,)) | m/s | / 40 |
     | 8 | mean speed of the last 300 s (``history`` only) | m/s | / 40 |
     | 7 | engine time on since its last start (``runs`` only, instead: shape (8,)) | s | / 60 |
-    | 7 | mean wheel demand torque of the last 5 s (``demand`` only, instead: shape (8,)) | N m | / 2000 |
+    | 7 | mean wheel demand of the last 5 s (``demand`` only, instead: (8,)) | N m | / 2000 |
 
     ## Action Space
     ``Tuple(Discrete(2), Box(-1, 1, (2,), float32))``: the clutch k (0 open: EV or series;
