@@ -56,6 +56,17 @@ def policy_sets(folders: dict) -> dict:
     return sets
 
 
+def agents_text(folders: dict, sets: dict, compare_run: bool) -> str:
+    """Which policies each trained agent's column holds (folder names, never paths)."""
+    def source(label, folder):
+        if label == "PDQN-TD3" and compare_run:
+            return "a compare run"
+        return f"the folder {folder.name}"
+
+    return "; ".join(f"{k}: the {len(sets[k])} policies of {source(k, v)}"
+                     for k, v in folders.items())
+
+
 def _per_100km(summary: dict, cyc) -> float:
     return summary["engine_starts"] / (cyc.distance_m / 1e5)
 
@@ -115,11 +126,7 @@ def main():
     folders = policy_folders(args.run, args.policies)
     sets = policy_sets(folders)
     rows = rows_of(veh, sets, tuple(args.sigma))
-    def source(label, folder):
-        return "a compare run" if label == "PDQN-TD3" and args.run else f"the folder {folder.name}"
-
-    cols = "; ".join(f"{k}: the {len(sets[k])} policies of {source(k, v)}"
-                     for k, v in folders.items())
+    cols = agents_text(folders, sets, bool(args.run))
     text = ("# Every strategy on the standard cycles with a driver's speed noise\n\n"
             "Made by `python examples/jittered_cycles.py RUN --out FILE` (see its docstring). "
             "Gaps to the default DP on the corrected cost, % (a trained agent's: the mean of "
