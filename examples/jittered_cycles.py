@@ -20,11 +20,11 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+from heldout_cycles import load_policies
 
 import phev_ems
 from phev_ems.cycles import jittered, load_cycle
 from phev_ems.dp import DPConfig, solve_dp_each
-from phev_ems.rl.policy import load_policy
 
 CYCLES = (("wltc", 3), ("nedc", 5), ("cltc", 3), ("udds", 2), ("hwfet", 2))
 SIGMAS_MPS = (0.15, 0.3)
@@ -34,37 +34,21 @@ BASELINES = ("ecms-trip", "cdcs")
 KEY = "cost_corrected_cny"
 
 
-def policy_folders(run: str | None, named: list[str]) -> dict:
-    """{label: folder} of a compare run's training folder and of each ``label=folder``."""
+def agents(run: str | None, named: list[str]) -> tuple[dict, str]:
+    """The trained agents to run: ({label: {seed folder: policy}}, which policies each label
+    holds, by folder name, never path), from a compare run's training folder ("PDQN-TD3") and
+    each ``label=folder`` (folders holding ``seed_*/best_policy.npz``)."""
     folders = {"PDQN-TD3": Path(run, "training")} if run else {}
     for n in named:
         label, sep, folder = n.partition("=")
         if not (sep and label and folder):
             raise SystemExit(f"--policies {n!r}: expected LABEL=FOLDER")
         folders[label] = Path(folder)
-    return folders
-
-
-def policy_sets(folders: dict) -> dict:
-    """{label: {seed folder: policy}} of each folder's ``seed_*/best_policy.npz``."""
-    sets = {}
-    for label, folder in folders.items():
-        files = sorted(Path(folder).glob("seed_*/best_policy.npz"))
-        if not files:
-            raise SystemExit(f"{folder}/seed_*/best_policy.npz: no trained policies")
-        sets[label] = {f.parent.name: load_policy(f) for f in files}
-    return sets
-
-
-def agents_text(folders: dict, sets: dict, compare_run: bool) -> str:
-    """Which policies each trained agent's column holds (folder names, never paths)."""
-    def source(label, folder):
-        if label == "PDQN-TD3" and compare_run:
-            return "a compare run"
-        return f"the folder {folder.name}"
-
-    return "; ".join(f"{k}: the {len(sets[k])} policies of {source(k, v)}"
+    sets = {label: load_policies(folder) for label, folder in folders.items()}
+    text = "; ".join(f"{k}: the {len(sets[k])} policies of "
+                     + ("a compare run" if k == "PDQN-TD3" and run else f"the folder {v.name}")
                      for k, v in folders.items())
+    return sets, text
 
 
 def _per_100km(summary: dict, cyc) -> float:
@@ -123,10 +107,8 @@ def main():
     ap.add_argument("--out", required=True, help="markdown file to write")
     args = ap.parse_args()
     veh = phev_ems.load_vehicle()
-    folders = policy_folders(args.run, args.policies)
-    sets = policy_sets(folders)
+    sets, cols = agents(args.run, args.policies)
     rows = rows_of(veh, sets, tuple(args.sigma))
-    cols = agents_text(folders, sets, bool(args.run))
     text = ("# Every strategy on the standard cycles with a driver's speed noise\n\n"
             "Made by `python examples/jittered_cycles.py RUN --out FILE` (see its docstring). "
             "Gaps to the default DP on the corrected cost, % (a trained agent's: the mean of "

@@ -23,7 +23,7 @@ import csv
 from pathlib import Path
 
 import numpy as np
-from jittered_cycles import agents_text, policy_folders, policy_sets
+from jittered_cycles import agents
 
 import phev_ems
 from phev_ems.cycles import cycle_from_arrays, load_cycle
@@ -119,8 +119,7 @@ def main():
     ap.add_argument("--out", required=True, help="markdown file to write")
     args = ap.parse_args()
     veh = phev_ems.load_vehicle()
-    folders = policy_folders(args.run, args.policies)
-    sets = policy_sets(folders)
+    sets, trained = agents(args.run, args.policies)
     cycles = other_cycles(Path(args.cycles))
     rows = rows_of(veh, cycles, sets)
     text = ("# Every strategy on cycles this project does not ship\n\n"
@@ -128,7 +127,7 @@ def main():
             "docstring: US06, NREL13 and CMAP logged days from FASTSim 2.1.5). Gaps to the "
             "default DP on the corrected cost, % (a trained agent's: the mean of its seeds' best "
             "checkpoints, chosen on 3xWLTC); missed s: seconds of demand not delivered, summed "
-            f"over the seeds. Trained agents: {agents_text(folders, sets, bool(args.run))}.\n\n"
+            f"over the seeds. Trained agents: {trained}.\n\n"
             + table(rows, [*sets, *BASELINES], list(sets)))
     Path(args.out).write_text(text + "\n")
     print(text)

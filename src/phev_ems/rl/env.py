@@ -353,9 +353,9 @@ def _solve_potential(vehicle: Vehicle, cycle: DriveCycle, ends, fill_low: bool =
     """:func:`dp_potential` solved: (values (len(ends), n_steps + 1, 2, S), SOC grid (S,)).
     A state DP cannot drive on from (a demand beyond the engine-generator with the battery at
     its floor) is an InputError, unless ``fill_low`` (the jittered copies of a training cycle,
-    whose noise can ask for more than the car gives at the floor): then a state below every
-    feasible SOC of its step takes the value of the lowest feasible one plus P_SHORTFALL, the
-    environment's price of a step that misses the demand. Any potential keeps shaping
+    whose noise can ask for more than the car gives at the floor): then such a state takes the
+    value of the nearest feasible SOC above it at its step plus P_SHORTFALL, the environment's
+    price of a step that misses the demand (only a state with none above is still an error). Any potential keeps shaping
     policy-invariant; this one tells the agent what the floor costs there."""
     from ..dp import BIG, DPConfig, cost_to_go
 
