@@ -509,28 +509,38 @@ def test_trip_observation_distances_exact_on_nedc(veh):
     assert paper.observation_space.shape == (3,)
     assert paper.params.trip_gain == 0.0 and paper.params.floor_gain == 0.0
     assert paper.params.equivalence_factor == 1.0
+    assert paper.params.reserve_soc == X.RESERVE_SOC
+    assert E.DMiEnv(cycle="nedc", repeat=1, reserve_soc=0.0).params.reserve_soc == 0.0
 
 
-@pytest.mark.parametrize("min_on_s, charge_band", [(0.0, 0.0), (20.0, 0.0), (0.0, 0.04)])
-def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh, min_on_s, charge_band):
+@pytest.mark.parametrize("min_on_s, charge_band, reserve_soc", [
+    (0.0, 0.0, X.RESERVE_SOC), (20.0, 0.0, X.RESERVE_SOC), (0.0, 0.04, X.RESERVE_SOC),
+    (0.0, 0.0, 0.0)])
+def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh, min_on_s, charge_band,
+                                                              reserve_soc):
     """A trip policy driven through the environment (greedy actions from the environment's
     observations) and through simulate() (observations from PolicyStrategy.act, the engine state
     from obs.engine_on) takes the same actions: the same SOC trace and cost, engine starts
     included; with a minimum on-time (min_on_s 20) both hold the engine on for 20 s after each
     start; with the charging hysteresis (charge_band 0.04, from SOC0 0.32) both keep the first
-    started engine charging at its most efficient series power up to SOC 0.35."""
+    started engine charging at its most efficient series power up to SOC 0.35; with no charge
+    reserve (reserve_soc 0, a policy that always asks for EV, from SOC0 0.302, inside the
+    default reserve band) both let the EV steps draw on the battery down to the floor, which the
+    default reserve would not, and the car follows the trace either way."""
     cyc = phev_ems.load_cycle("nedc")
     cfg = A.configure(A.Config(), observation="trip", min_on_s=min_on_s, trip_start_max=0.0,
-                      charge_band=charge_band)
-    soc0 = 0.32 if charge_band else 0.6
+                      charge_band=charge_band, reserve_soc=reserve_soc)
+    soc0 = 0.32 if charge_band else 0.302 if reserve_soc == 0 else 0.6
     # Hand-set one-layer networks: series (x_0 = 0.5) when the engine was off before the step,
     # EV when it was on (the engine input, index 6, decides), so the engine starts every other
     # step, and only if obs.engine_on reaches the policy as the environment shows it.
     actor = [dict(w=jnp.zeros((7, 2)), b=jnp.array([0.5, 0.0]))]
     w = jnp.zeros((9, 3)).at[6].set(jnp.array([1.0, -1.0, 0.0]))
     critic = [dict(w=w, b=jnp.array([0.0, 0.5, -10.0]))]
+    if reserve_soc == 0:   # EV always: only the reserve rule or the step's projection start it
+        critic = [dict(w=jnp.zeros((9, 3)), b=jnp.array([1.0, 0.0, -10.0]))]
     pol = PolicyStrategy(actor, critic, observation="trip", min_on_s=min_on_s,
-                         charge_band=charge_band)
+                         charge_band=charge_band, reserve_soc=reserve_soc)
     p = E.make_env_params(veh, cyc, cfg.env)
 
     def run(carry, _):
@@ -546,6 +556,14 @@ def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh, min_on_s, cha
     assert float(np.sum(cost)) == pytest.approx(res.summary["cost_cny"], rel=1e-4)
     starts = int(np.sum(np.diff(np.concatenate([[0], np.asarray(on).astype(int)])) == 1))
     assert starts == res.summary["engine_starts"]
+    if reserve_soc == 0:
+        # Below the default band the EV steps draw on the battery: the SOC goes lower than the
+        # default reserve lets it, never below the floor, and the car follows the trace.
+        kept = phev_ems.simulate(veh, cyc, replace(pol, reserve_soc=X.RESERVE_SOC), soc0)
+        low = float(np.min(np.asarray(res.trajectory["soc_next"])))
+        assert veh.battery.soc_min - 1e-6 <= low < veh.battery.soc_min + 1e-3
+        assert res.summary["shortfall_s"] == 0 == kept.summary["shortfall_s"]
+        assert float(np.min(np.asarray(kept.trajectory["soc_next"]))) > low + 1e-3
     if charge_band:  # the first run: started at step 0 below 0.35, it charges until 0.35
         top = veh.battery.soc_min + X.RESERVE_SOC + charge_band
         on_steps = np.asarray(res.trajectory["engine_torque_nm"]) > 0
@@ -557,9 +575,9 @@ def test_trip_policy_in_the_simulator_sees_what_the_env_shows(veh, min_on_s, cha
         clutch = np.asarray(res.trajectory["clutch"])[1:end]
         assert np.all(clutch == 0) and np.allclose(held, efficient, atol=1e-3)
         assert np.all(np.diff(soc_next[:end]) > 0)       # charging all the way
-    elif min_on_s == 0:
+    elif min_on_s == 0 and reserve_soc:
         assert starts > 0.3 * p.n_steps
-    else:   # runs of 20 s (a start, then held 19 more steps), one step off, the next start
+    elif min_on_s:   # runs of 20 s (a start, then held 19 more steps), one step off, the next start
         on_steps = np.asarray(res.trajectory["engine_torque_nm"]) > 0
         edges = np.flatnonzero(np.diff(np.r_[0, on_steps.astype(int), 0]))
         runs = edges[1::2] - edges[::2]
@@ -693,6 +711,8 @@ def test_charge_level_is_the_least_fuel_per_generated_kwh(veh):
     for bad in (-0.01, 0.5, float("nan")):
         with pytest.raises(phev_ems.InputError, match="charge_band"):
             E.EnvConfig(charge_band=bad).validate()
+        with pytest.raises(phev_ems.InputError, match="reserve_soc"):
+            E.EnvConfig(reserve_soc=bad).validate()
 
 
 def test_trip_electricity_weight_by_hand(veh):
@@ -848,6 +868,18 @@ def test_trip_policy_file_records_observation(veh, tmp_path):
     np.savez(tmp_path / "badband.npz", **{**arrays, "meta": np.asarray(json.dumps(meta))})
     with pytest.raises(phev_ems.InputError, match="charge_band"):
         load_policy(tmp_path / "badband.npz")
+    # And the charge reserve: a file without it (written before the option) has the default.
+    none = PolicyStrategy(ag.actor, A.first_critic(ag.critics), observation="trip",
+                          reserve_soc=0.0)
+    assert load_policy(save_policy(tmp_path / "noreserve.npz", none)).reserve_soc == 0.0
+    del meta["reserve_soc"]
+    meta["charge_band"] = 0.01
+    np.savez(tmp_path / "old.npz", **{**arrays, "meta": np.asarray(json.dumps(meta))})
+    assert load_policy(tmp_path / "old.npz").reserve_soc == X.RESERVE_SOC
+    np.savez(tmp_path / "badres.npz", **{**arrays, "meta": np.asarray(json.dumps(
+        dict(meta, reserve_soc="none")))})
+    with pytest.raises(phev_ems.InputError, match="reserve_soc"):
+        load_policy(tmp_path / "badres.npz")
     s4 = phev_ems.simulate(veh, cyc, load_policy(f4), 0.6).summary
     assert s4["engine_on_run_median_s"] >= 30 or s4["engine_starts"] <= 1
 

@@ -115,18 +115,23 @@ def test_teacher_labels_stored_with_each_transition(veh):
 
 def test_cli_train_observation_flag_reaches_config_and_policy(tmp_path):
     """`phev-ems train --observation paper` trains the paper observation (the default is trip)
-    and the run's policy file says so; simulate --policy then needs no flag."""
+    and the run's policy file says so; simulate --policy then needs no flag. The same for
+    `--reserve-soc` (the agent's default: no charge reserve, the environment's: 0.01)."""
     import json
 
     from phev_ems.cli import main
 
     out = tmp_path / "run"   # without the teacher, whose search would compile for ~20 s more
     assert main(["train", "--observation", "paper", "--cycle", "nedc", "--repeat", "1",
-                 "--steps", "100", "--teacher-weight", "0", "--out", str(out), "--json"]) == 0
+                 "--steps", "100", "--teacher-weight", "0", "--reserve-soc", "0.01",
+                 "--out", str(out), "--json"]) == 0
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["env"]["observation"] == "paper" and cfg["total_steps"] == 100
+    assert cfg["env"]["reserve_soc"] == 0.01
     assert load_policy(out / "policy.npz").observation == "paper"
+    assert load_policy(out / "policy.npz").reserve_soc == 0.01
     assert A.Config().env.observation == "trip" and E.EnvConfig().observation == "paper"
+    assert A.Config().env.reserve_soc == 0.0 and E.EnvConfig().reserve_soc == 0.01
     assert main(["simulate", "--strategy", "pdqn-td3", "--policy", str(out / "policy.npz"),
                  "--cycle", "nedc", "--soc0", "0.5", "--json"]) == 0
 

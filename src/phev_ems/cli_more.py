@@ -71,6 +71,8 @@ def _cmd_train(args) -> int:
         extra["shaping"] = args.shaping
     if args.charge_band is not None:
         extra["charge_band"] = args.charge_band
+    if args.reserve_soc is not None:
+        extra["reserve_soc"] = args.reserve_soc
     if args.teacher_weight is not None:
         extra["teacher_weight"] = args.teacher_weight
     if args.jitter_copies is not None:
@@ -234,6 +236,11 @@ def add_commands(sub):
                    help="charging hysteresis: a running engine below the charge reserve plus "
                         "this much SOC keeps charging at its most efficient series power (0: "
                         "off); default: the Config's (0.005)")
+    t.add_argument("--reserve-soc", type=float, default=None, metavar="SOC",
+                   help="charge reserve above the usable floor: below it a traction request "
+                        "that draws on the battery is covered by the engine instead (0: none, "
+                        "the common step's projection alone keeps the floor); default: the "
+                        "Config's")
     t.add_argument("--teacher-weight", type=float, default=None, metavar="W",
                    help="weight of the DP teacher's losses (a margin on the critics, a squared "
                         "error on the actor, from DP's best action of a grid at each visited "

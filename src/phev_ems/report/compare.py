@@ -404,7 +404,8 @@ def _training_meta(cfg: CompareConfig) -> dict:
     return dict(steps=n, cycle=t.env.cycle, repeat=t.env.repeat, soc0_low=t.env.soc0_low,
                 soc0_high=t.env.soc0_high, trip_start_max=t.env.trip_start_max,
                 trip_ends=t.env.trip_ends, shaping=t.env.shaping,
-                charge_band=t.env.charge_band, policy_critic=t.policy_critic)
+                charge_band=t.env.charge_band, reserve_soc=t.env.reserve_soc,
+                policy_critic=t.policy_critic)
 
 
 def ecms_params(name: str = "ecms") -> dict:

@@ -22,9 +22,15 @@ def _what_was_run(meta: dict, summary: dict) -> list[str]:
                + ("; its reward shaped with DP's cost-to-go of the training trips (minus DP's "
                   "advantage of the action, docs/pdqn_td3.md): the policy's inputs stay causal "
                   "and no evaluation cycle is solved for it" if t.get("shaping") == "dp" else "")
-               + (f"; a running engine below the charge reserve plus {t['charge_band']:g} of SOC "
-                  "keeps charging at its most efficient series power (the charging hysteresis, "
-                  "in the training and in the policy)" if t.get("charge_band") else "")
+               + (f"; a running engine less than {t['charge_band']:g} of SOC above the charge "
+                  "reserve (the usable floor, without one) keeps charging at its most efficient "
+                  "series power (the charging hysteresis, in the training and in the policy)"
+                  if t.get("charge_band") else "")
+               + (f"; a charge reserve of {t['reserve_soc']:g} of SOC above the usable floor "
+                  "(below it, traction that draws on the battery is covered by the engine)"
+                  if t.get("reserve_soc") else "; no charge reserve above the usable floor "
+                  "(the common step's projection alone keeps the car on the trace there)"
+                  if "reserve_soc" in t else "")
                + ("; the discrete action chosen by the mean of the twin critics (Q_1 alone in "
                   "the paper)" if t.get("policy_critic") == "mean" else ""))
     return [

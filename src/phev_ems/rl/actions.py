@@ -39,21 +39,22 @@ gives (docs/pdqn_td3.md, "Aggressive and noisy trips": 0.02 was measured and not
 
 
 def decode_with_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s,
-                        keep_on=False, charge=False):
+                        keep_on=False, charge=False, reserve_soc=RESERVE_SOC):
     """:func:`decode_action`, then (``charge`` True: the engine keeps charging, see
     :func:`keep_charging`) an engine-off request replaced by series at its most efficient power
     (:func:`charge_level`), then (``keep_on`` True: the engine must keep running, see
     :func:`keep_running`) an engine-off request replaced by series at its lowest power, then
-    the reserve rule of :func:`~phev_ems.powertrain.hold_reserve` (RESERVE_SOC above
-    ``soc_min``): the action the environment and the trained policy apply. Returns (engine
-    torque [N m], clutch, projected)."""
+    the reserve rule of :func:`~phev_ems.powertrain.hold_reserve` (``reserve_soc`` [-] above
+    ``soc_min``, RESERVE_SOC unless given; 0: no reserve): the action the environment and the
+    trained policy apply. Returns (engine torque [N m], clutch, projected)."""
     torque, clutch, projected = decode_action(veh, wheel_speed_rad_per_s, k, x)
     efficient = series_torque_nm(veh, charge_level(veh))
     torque = jnp.where(jnp.asarray(charge, bool) & (torque <= 0.0), efficient, torque)
     lowest = series_torque_nm(veh, 0.0)
     torque = jnp.where(jnp.asarray(keep_on, bool) & (torque <= 0.0), lowest, torque)
-    torque, clutch = hold_reserve(veh, soc, wheel_speed_rad_per_s, demand_torque_nm, torque,
-                                  clutch, dt_s, RESERVE_SOC)
+    if float(reserve_soc) > 0.0:   # a Python float (static): no reserve, no rule to trace
+        torque, clutch = hold_reserve(veh, soc, wheel_speed_rad_per_s, demand_torque_nm, torque,
+                                      clutch, dt_s, reserve_soc)
     return torque, clutch, projected
 
 
@@ -65,14 +66,15 @@ def keep_running(engine_on, engine_on_s, min_on_s):
     return jnp.asarray(engine_on, bool) & (engine_on_s < min_on_s)
 
 
-def keep_charging(veh: Vehicle, engine_on, soc, charge_band):
+def keep_charging(veh: Vehicle, engine_on, soc, charge_band, reserve_soc=RESERVE_SOC):
     """Whether a running engine must keep charging: it ran on the previous step and SOC is
-    below ``soc_min + RESERVE_SOC + charge_band`` [-] (``charge_band`` 0: never). A hysteresis
+    below ``soc_min + reserve_soc + charge_band`` [-] (``charge_band`` 0: never; ``reserve_soc``
+    RESERVE_SOC unless given). A hysteresis
     above the reserve band: once the engine runs at a low SOC it charges the battery at its most
     efficient series power up to that SOC, as DP does (a few long charging runs at ~45 kW),
     instead of the reserve rule's load following (the generator at the motor's power, low and
     inefficient, with a start every time SOC leaves the band)."""
-    top = veh.battery.soc_min + RESERVE_SOC + charge_band
+    top = veh.battery.soc_min + reserve_soc + charge_band
     return jnp.asarray(engine_on, bool) & (soc < top) & (charge_band > 0)
 
 

@@ -22,9 +22,16 @@ POLICY_CRITICS = ("mean", "first")
 
 
 CHARGE_BAND = 0.005
-"""The agent's charging hysteresis above its charge reserve [-] (EnvConfig.charge_band): ~65 Wh
-of the built-in battery, a minute of charging at ~40 kW series; 0.01 and 0.02 measured about the
-same (docs/pdqn_td3.md, "Charging hysteresis")."""
+"""The agent's charging hysteresis above its charge reserve [-] (EnvConfig.charge_band): ~40 Wh
+of the built-in battery, half a minute of charging at ~40 kW series; 0.01 and 0.02 measured
+about the same (docs/pdqn_td3.md, "Charging hysteresis"; 0.01 again without the reserve, "Stop
+31: no charge reserve")."""
+
+AGENT_RESERVE_SOC = 0.0
+"""The agent's charge reserve above the usable floor [-] (EnvConfig.reserve_soc): none since
+stop 31. The common step's projection keeps the car on the trace at the floor (docs/model.md,
+14.1), and the reserve rule's load following in the band cost the DP teacher 0.85 % on 3xWLTC
+and the agent ~0.9 points over the ten cases (docs/pdqn_td3.md, "Stop 31: no charge reserve")."""
 
 
 OBS_DIM = 3
@@ -36,15 +43,16 @@ def _agent_env() -> E.EnvConfig:
     (``trip_ends``) and start anywhere in the first 80 % of the part before it
     (``trip_start_max``), the trip observation, and the
     reward shaped with DP's cost-to-go of the training cycle (``shaping="dp"``: minus DP's
-    advantage of the action, scaled by 100), and the charging hysteresis (``charge_band``
-    0.005: a running engine below SOC 0.315 keeps charging at its most efficient series power);
+    advantage of the action, scaled by 100), the charging hysteresis (``charge_band``
+    0.005: a running engine below SOC 0.305 keeps charging at its most efficient series power)
+    and no charge reserve (``reserve_soc`` 0, stop 31; the environment's default keeps 0.01);
     docs/pdqn_td3.md, "Sample efficiency", "On the final model", "DP-shaped reward",
     "Charging hysteresis" and "Stop 28: twelve trip ends" (six before). The ECMS-style weight
     settings (equivalence factor 2.0, trip_gain 5, floor_gain 10) are those of the reward before
     the shaping; the shaped reward does not use them (``shaping="none"`` does)."""
     return E.EnvConfig(equivalence_factor=2.0, observation="trip", trip_gain=5.0,
                        floor_gain=10.0, trip_start_max=0.8, shaping="dp", reward_scale=100.0,
-                       trip_ends=12, charge_band=CHARGE_BAND)
+                       trip_ends=12, charge_band=CHARGE_BAND, reserve_soc=AGENT_RESERVE_SOC)
 
 
 @dataclass(frozen=True)

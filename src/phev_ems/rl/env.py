@@ -39,6 +39,7 @@ from ..runfolder import save_npz, verify_npz
 from ..simulation import CycleArrays, check_soc0, cycle_arrays
 from ..vehicle import Vehicle
 from .actions import (  # noqa: F401
+    RESERVE_SOC,
     decode_action,
     decode_with_reserve,
     keep_charging,
@@ -130,6 +131,8 @@ class EnvParams:
     n_copies: int = field(default=1, metadata=dict(static=True))
     """Copies of the training cycle along the step axis: the cycle and its jittered copies
     (EnvConfig.jitter_copies + 1), each of n_steps / n_copies steps."""
+    reserve_soc: float = field(default=RESERVE_SOC, metadata=dict(static=True))
+    """The charge reserve above the usable floor [-] (EnvConfig.reserve_soc; 0: none)."""
 
     @property
     def n_steps(self) -> int:
@@ -213,6 +216,12 @@ class EnvConfig:
     chosen on the cycle itself."""
     jitter_mps: float = 0.3
     """Standard deviation of the jittered copies' speed noise [m/s] (jitter_copies)."""
+    reserve_soc: float = RESERVE_SOC
+    """The charge reserve above the usable floor [-] (:func:`~phev_ems.rl.actions.
+    decode_with_reserve`): below ``soc_min + reserve_soc`` a traction request that draws on the
+    battery is replaced by the step's correction with no battery power allowed; 0: no reserve
+    (the common step's projection alone keeps the floor). The trained policy applies the same
+    rule."""
     charge_band: float = 0.0
     """Charging hysteresis [-]: a running engine whose SOC is below the usable floor plus the
     charge reserve plus ``charge_band`` keeps running, an engine-off request replaced by series
@@ -263,6 +272,8 @@ class EnvConfig:
             raise InputError(f"jitter_mps must be in (0, 5] m/s, got {self.jitter_mps!r}")
         if not 0.0 <= float(self.charge_band) <= 0.2:
             raise InputError(f"charge_band must be in [0, 0.2], got {self.charge_band}")
+        if not 0.0 <= float(self.reserve_soc) <= 0.2:
+            raise InputError(f"reserve_soc must be in [0, 0.2], got {self.reserve_soc}")
         for name in ("trip_gain", "floor_gain", "min_on_s"):
             g = float(getattr(self, name))
             if not (np.isfinite(g) and g >= 0.0):
@@ -309,7 +320,7 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
                      float(s.trip_start_max), pot, pot_soc, jnp.asarray(all_ends, jnp.int32),
                      float(s.charge_band),
                      f(trip_distance_m(ca.demand_torque_nm, ca.dt_s)),  # the same running sum
-                     begins, len(cycles))
+                     begins, len(cycles), float(s.reserve_soc))
 
 
 def dp_potential(vehicle: Vehicle, cycle, ends=None, file=None):
@@ -642,8 +653,9 @@ def step(p: EnvParams, s: EnvState, k, x):
     w = p.wheel_speed_rad_per_s[t]
     td = p.demand_torque_nm[t]
     hold = keep_running(s.engine_on, s.engine_on_s, p.min_on_s)
-    charge = keep_charging(veh, s.engine_on, s.soc, p.charge_band)
-    torque, clutch, projected = decode_with_reserve(veh, s.soc, w, td, k, x, p.dt_s, hold, charge)
+    charge = keep_charging(veh, s.engine_on, s.soc, p.charge_band, p.reserve_soc)
+    torque, clutch, projected = decode_with_reserve(veh, s.soc, w, td, k, x, p.dt_s, hold, charge,
+                                                    p.reserve_soc)
     out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s, s.engine_on)
     soc_next = out.batt.soc_next
     infeasible = projected | ~out.feasible
@@ -772,6 +784,7 @@ class DMiEnv(gym.Env):
     ``"history"``, ``"runs"`` or ``"demand"``,
     ``min_on_s=0.0`` (minimum engine on-time [s]), ``shaping="none"`` or ``"dp"``,
     ``charge_band=0.0`` (the charging hysteresis [-], :func:`~phev_ems.rl.actions.keep_charging`),
+    ``reserve_soc=0.01`` (the charge reserve above the floor [-], EnvConfig; 0: none),
     ``jitter_copies=0`` (jittered copies of the cycle to draw episodes from, EnvConfig).
 
     ## Version History
@@ -783,7 +796,7 @@ class DMiEnv(gym.Env):
     def __init__(self, cycle="wltc", repeat=3, soc0=None, soc0_range=(0.3, 0.8), vehicle=None,
                  reward_scale=10.0, equivalence_factor=1.0, equivalence_soc=(0.31, 0.8),
                  observation="paper", trip_gain=0.0, floor_gain=0.0, min_on_s=0.0,
-                 shaping="none", charge_band=0.0, jitter_copies=0):
+                 shaping="none", charge_band=0.0, jitter_copies=0, reserve_soc=RESERVE_SOC):
         from ..cycles import load_cycle
         from ..vehicle import load_vehicle
 
@@ -797,7 +810,7 @@ class DMiEnv(gym.Env):
                              equivalence_soc_high=equivalence_soc[1], observation=observation,
                              trip_gain=trip_gain, floor_gain=floor_gain, min_on_s=min_on_s,
                              shaping=shaping, charge_band=charge_band,
-                             jitter_copies=jitter_copies)
+                             jitter_copies=jitter_copies, reserve_soc=reserve_soc)
         self.params = make_env_params(veh, cyc, settings)
         lo, hi = OBS_BOUNDS[observation]
         self.observation_space = spaces.Box(low=lo, high=hi, dtype=np.float32)

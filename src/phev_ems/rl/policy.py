@@ -21,6 +21,7 @@ from ..strategies.base import (
 from .actions import (
     MODE_PARAMS,
     PARAM_DIM,
+    RESERVE_SOC,
     decode_with_reserve,
     keep_charging,
     keep_running,
@@ -61,6 +62,8 @@ class PolicyStrategy(Strategy):
     """The minimum engine on-time the policy was trained with [s] (EnvConfig.min_on_s)."""
     charge_band: float = field(default=0.0, metadata=dict(static=True))
     """The charging hysteresis the policy was trained with [-] (EnvConfig.charge_band)."""
+    reserve_soc: float = field(default=RESERVE_SOC, metadata=dict(static=True))
+    """The charge reserve the policy was trained with [-] (EnvConfig.reserve_soc)."""
 
     def init_state(self):
         return jnp.float32(0.0)   # time the engine has run since its last start [s]
@@ -106,7 +109,9 @@ class PolicyStrategy(Strategy):
         torque, clutch, _ = decode_with_reserve(veh, obs.soc, obs.wheel_speed_rad_per_s,
                                                 obs.demand_torque_nm, k, x, obs.dt_s,
                                                 keep_running(on, on_s, self.min_on_s),
-                                                keep_charging(veh, on, obs.soc, self.charge_band))
+                                                keep_charging(veh, on, obs.soc, self.charge_band,
+                                                              self.reserve_soc),
+                                                self.reserve_soc)
         return (on_s + obs.dt_s).astype(jnp.float32), Action(torque, clutch)
 
 
@@ -133,7 +138,8 @@ def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     info = dict(format=FORMAT, algo=policy.name, bound=policy.bound,
                 observation=policy.observation, min_on_s=float(policy.min_on_s),
-                charge_band=float(policy.charge_band), **(meta or {}))
+                charge_band=float(policy.charge_band), reserve_soc=float(policy.reserve_soc),
+                **(meta or {}))
     actor, critic = policy.actor, policy.critic
     arrays = {**_flatten("actor", actor), **_flatten("critic", critic)}
     save_npz(path, info, arrays)
@@ -189,6 +195,9 @@ def load_policy(path) -> PolicyStrategy:
     band = meta.get("charge_band", 0.0)
     if not (isinstance(band, (int, float)) and 0 <= band < 1):
         raise InputError(f"{path}: bad charge_band {band!r} in the policy file")
+    reserve = meta.get("reserve_soc", RESERVE_SOC)   # files before the option: the reserve
+    if not (isinstance(reserve, (int, float)) and 0 <= reserve < 1):
+        raise InputError(f"{path}: bad reserve_soc {reserve!r} in the policy file")
     return PolicyStrategy(actor, critic, multipass=algo == "mp-dqn", name=algo, bound=bound,
                           observation=observation, min_on_s=float(min_on_s),
-                          charge_band=float(band))
+                          charge_band=float(band), reserve_soc=float(reserve))
