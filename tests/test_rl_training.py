@@ -25,16 +25,17 @@ LEARN = dict(cycle="nedc", repeat=1, total_steps=8 * 1180, chunk_steps=1180, lea
 """The learning check's training (the defaults, DP teacher included, on NEDC). Every training
 of this file is one of it, shorter or with another seed, so all share one compiled chunk
 (pdqn_td3.train_chunk_jit: neither the seed nor the run's length is compiled in)."""
-RUN = dict(LEARN, total_steps=4 * 1180)
-"""4 chunks of LEARN: the determinism and resume tests."""
+RUN = dict(LEARN, total_steps=3 * 1180)
+"""3 chunks of LEARN: the determinism and resume tests."""
 
 
 def test_seeded_determinism_save_load_and_resume(veh, tmp_path):
     cfg = A.configure(A.Config(), **RUN)
     a = train_seed(cfg, veh, tmp_path / "a", progress=False)
-    # Interrupted after 2 chunks, resumed: the numbers of the uninterrupted run (which a
-    # training that is not deterministic for its seed would not give either).
-    r = train_seed(cfg, veh, tmp_path / "c", progress=False, stop_after_chunks=2)
+    # Interrupted after 1 chunk (learning since step 512), resumed for 2: the numbers of the
+    # uninterrupted run (which a training that is not deterministic for its seed would not give
+    # either).
+    r = train_seed(cfg, veh, tmp_path / "c", progress=False, stop_after_chunks=1)
     assert r.get("interrupted")
     c = train_seed(cfg, veh, tmp_path / "c", resume=True, progress=False)
     for s in ("0.8", "0.3"):
