@@ -66,21 +66,12 @@ def _cmd_train(args) -> int:
     from .vehicle import load_vehicle
 
     seeds = seed_list(args.seeds)
-    extra = {} if args.observation is None else dict(observation=args.observation)
-    if args.shaping is not None:
-        extra["shaping"] = args.shaping
-    if args.charge_band is not None:
-        extra["charge_band"] = args.charge_band
-    if args.reserve_soc is not None:
-        extra["reserve_soc"] = args.reserve_soc
-    if args.teacher_weight is not None:
-        extra["teacher_weight"] = args.teacher_weight
-    if args.jitter_copies is not None:
-        extra["jitter_copies"] = args.jitter_copies
-    if args.jitter_mps is not None:
-        extra["jitter_mps"] = args.jitter_mps
-    if args.steps is not None:
-        extra["total_steps"] = args.steps
+    # The flags given (None: the Config's), by their Config key.
+    flags = dict(observation=args.observation, shaping=args.shaping,
+                 charge_band=args.charge_band, reserve_soc=args.reserve_soc,
+                 teacher_weight=args.teacher_weight, jitter_copies=args.jitter_copies,
+                 jitter_mps=args.jitter_mps, total_steps=args.steps)
+    extra = {k: v for k, v in flags.items() if v is not None}
     cfg = configure(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
                     **extra).validate()
     if (args.teacher_weight or 0) > 0 and not cfg.teacher:   # asked for, and cannot serve

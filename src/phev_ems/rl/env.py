@@ -306,7 +306,7 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
         raise InputError(f"trip_ends = {s.trip_ends} leaves trips of fewer than 2 steps on this "
                          f"{n}-step cycle")
     pot, pot_soc = (None, None) if s.shaping == "none" else dp_potential(
-        vehicle, cycles if len(cycles) > 1 else cycle, ends, potential_file)
+        vehicle, cycles, ends, potential_file)
     # The copies one after the other: copy c's ends (and the trips that end there) lie in its
     # own steps c n .. (c + 1) n, the cycle's own first (end 0: the cycle's end).
     all_ends = [c * n + e for c in range(len(cycles)) for e in ends]
