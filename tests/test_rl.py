@@ -236,11 +236,12 @@ def test_policy_networks_online_or_target():
 
 
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 3), hidden=st.integers(1, 16),
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 3), hidden=st.sampled_from([1, 5, 16]),
        modes=st.sampled_from([2, 3]))
 def test_mean_critic_is_the_mean_of_the_critics(seed, n, hidden, modes):
     """mean_critic: one network whose values are the mean of the stacked critics' (n of them,
-    any width), at any input; one critic is itself."""
+    of widths from 1 to 16), at any input; one critic is itself. (Three widths, not every one:
+    each new shape compiles JAX's operations again, ~2 s an example.)"""
     k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
     critics = jax.vmap(lambda k: A.mlp_init(k, [9, hidden, hidden, modes]))(
         jax.random.split(k1, n))

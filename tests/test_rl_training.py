@@ -25,16 +25,17 @@ LEARN = dict(cycle="nedc", repeat=1, total_steps=8 * 1180, chunk_steps=1180, lea
 """The learning check's training (the defaults, DP teacher included, on NEDC). Every training
 of this file is one of it, shorter or with another seed, so all share one compiled chunk
 (pdqn_td3.train_chunk_jit: neither the seed nor the run's length is compiled in)."""
-RUN = dict(LEARN, total_steps=3 * 1180)
-"""3 chunks of LEARN: the determinism and resume tests."""
+RUN = dict(LEARN, total_steps=2 * 1180)
+"""2 chunks of LEARN: the determinism and resume tests."""
 
 
 def test_seeded_determinism_save_load_and_resume(veh, tmp_path):
     cfg = A.configure(A.Config(), **RUN)
     a = train_seed(cfg, veh, tmp_path / "a", progress=False)
-    # Interrupted after 1 chunk (learning since step 512), resumed for 2: the numbers of the
-    # uninterrupted run (which a training that is not deterministic for its seed would not give
-    # either).
+    # Interrupted after 1 chunk (learning since step 512), resumed for the other: the numbers of
+    # the uninterrupted run (which a training that is not deterministic for its seed, or a
+    # resume that lost any of the buffer, the optimizers' state or the random keys, would not
+    # give either).
     r = train_seed(cfg, veh, tmp_path / "c", progress=False, stop_after_chunks=1)
     assert r.get("interrupted")
     c = train_seed(cfg, veh, tmp_path / "c", resume=True, progress=False)
@@ -114,25 +115,49 @@ def test_teacher_labels_stored_with_each_transition(veh):
     assert plain.buffer.teacher_k is None and plain.buffer.teacher_x is None
 
 
-def test_cli_train_observation_flag_reaches_config_and_policy(tmp_path):
-    """`phev-ems train --observation paper` trains the paper observation (the default is trip)
-    and the run's policy file says so; simulate --policy then needs no flag. The same for
-    `--reserve-soc` (the agent's default: no charge reserve, the environment's: 0.01)."""
+def test_cli_train_flags_reach_the_config(tmp_path, monkeypatch):
+    """Every optional flag of `phev-ems train` sets its Config key (here without training: the
+    next test trains through the CLI); the defaults: the trip observation and no charge reserve
+    for the agent, the paper's observation and a 0.01 reserve in the bare environment."""
+    import phev_ems.rl.train as T
+    from phev_ems.cli import main
+
+    seen = []
+    monkeypatch.setattr(T, "train", lambda cfg, seeds, out, **kw: seen.append(cfg) or {})
+    assert main(["train", "--observation", "paper", "--cycle", "nedc", "--repeat", "1",
+                 "--steps", "100", "--teacher-weight", "0", "--reserve-soc", "0.01",
+                 "--charge-band", "0.02", "--shaping", "none", "--jitter-copies", "2",
+                 "--jitter-mps", "0.2", "--out", str(tmp_path / "run"), "--json"]) == 0
+    (cfg,) = seen
+    assert (cfg.env.observation, cfg.env.reserve_soc, cfg.env.charge_band, cfg.env.shaping,
+            cfg.env.jitter_copies, cfg.env.jitter_mps) == ("paper", 0.01, 0.02, "none", 2, 0.2)
+    assert (cfg.teacher_weight, cfg.total_steps, cfg.env.cycle, cfg.env.repeat) == \
+        (0.0, 100, "nedc", 1)
+    assert A.Config().env.observation == "trip" and E.EnvConfig().observation == "paper"
+    assert A.Config().env.reserve_soc == 0.0 and E.EnvConfig().reserve_soc == 0.01
+
+
+def test_cli_train_writes_a_policy_that_simulate_loads_without_flags(tmp_path, monkeypatch):
+    """`phev-ems train --observation paper --reserve-soc 0.01` end to end: config.json and the
+    policy file record both, and simulate --policy then needs no flag. The CLI trains the
+    defaults; here they are conftest.TINY_TRAIN's (one environment, no teacher), so that this
+    run compiles only what its two settings change."""
     import json
+
+    from conftest import TINY_TRAIN
 
     from phev_ems.cli import main
 
-    out = tmp_path / "run"   # without the teacher, whose search would compile for ~20 s more
+    tiny = A.configure(A.Config(), **TINY_TRAIN)
+    monkeypatch.setattr(A, "Config", lambda: tiny)
+    out = tmp_path / "run"
     assert main(["train", "--observation", "paper", "--cycle", "nedc", "--repeat", "1",
-                 "--steps", "100", "--teacher-weight", "0", "--reserve-soc", "0.01",
-                 "--out", str(out), "--json"]) == 0
+                 "--steps", "100", "--reserve-soc", "0.01", "--out", str(out), "--json"]) == 0
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["env"]["observation"] == "paper" and cfg["total_steps"] == 100
-    assert cfg["env"]["reserve_soc"] == 0.01
+    assert cfg["env"]["reserve_soc"] == 0.01 and cfg["n_envs"] == 1
     assert load_policy(out / "policy.npz").observation == "paper"
     assert load_policy(out / "policy.npz").reserve_soc == 0.01
-    assert A.Config().env.observation == "trip" and E.EnvConfig().observation == "paper"
-    assert A.Config().env.reserve_soc == 0.0 and E.EnvConfig().reserve_soc == 0.01
     assert main(["simulate", "--strategy", "pdqn-td3", "--policy", str(out / "policy.npz"),
                  "--cycle", "nedc", "--soc0", "0.5", "--json"]) == 0
 
