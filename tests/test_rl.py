@@ -286,6 +286,29 @@ def test_policy_critic_first_or_mean(tmp_path):
         replace(cfg, policy_critic="min").validate()
 
 
+def test_critics_may_have_a_width_of_their_own(tmp_path):
+    """Config.critic_hidden sets the critics' width (None: ``hidden``, the actor's; 128 in
+    the defaults); the policy, one network of the twins' mean, saves and loads with it; 0 is
+    refused."""
+    cfg = A.configure(A.Config(), critic_hidden=24)
+    ag = A.init_agent(cfg, jax.random.PRNGKey(1))
+    assert [layer["w"].shape for layer in ag.actor] == [(7, 64), (64, 64), (64, 2)]
+    assert [layer["w"].shape for layer in ag.critics] == [(2, 9, 24), (2, 24, 24), (2, 24, 3)]
+    same = A.init_agent(A.configure(A.Config(), critic_hidden=None), jax.random.PRNGKey(1))
+    assert [layer["w"].shape[1:] for layer in same.critics] == [(9, 64), (64, 64), (64, 3)]
+    default = A.init_agent(A.Config(), jax.random.PRNGKey(1))   # 128 since stop 32
+    assert [layer["w"].shape[1:] for layer in default.critics] == [(9, 128), (128, 128),
+                                                                     (128, 3)]
+    pol = PolicyStrategy(ag.actor, A.mean_critic(ag.critics), observation="trip")
+    back = load_policy(save_policy(tmp_path / "c24.npz", pol))
+    obs = jax.random.uniform(jax.random.PRNGKey(2), (32, 7))
+    for a, b in zip(A.greedy(cfg, pol.actor, pol.critic, obs),
+                    A.greedy(cfg, back.actor, back.critic, obs)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(phev_ems.InputError, match="critic_hidden must be >= 1"):
+        replace(cfg, critic_hidden=0).validate()
+
+
 def test_bad_policy_file(tmp_path):
     bad = tmp_path / "x.npz"
     bad.write_bytes(b"not a zip")

@@ -198,7 +198,7 @@ def test_reproduction_spec_chain():
     assert v["trip-starts"].config == apply_overrides(
         Config(), dict(shaping="none", reward_scale=10.0, trip_ends=1, charge_band=0.0,
                        teacher_weight=0.0, updates_per_step=2, actor_lr=1e-4, critic_lr=1e-3,
-                       policy_critic="first"))
+                       policy_critic="first", critic_hidden=64, batch_size=128))
     # One departure per row, each on the row above, but for the side branch measured and not
     # kept (a row nothing extends), which the next row skips.
     names = [x.name for x in spec.variants]

@@ -82,10 +82,19 @@ class Config:
     """Critic learning rate, Adam (Table 2: 1e-3; doubled as actor_lr)."""
     buffer_size: int = 200_000
     """Replay buffer capacity in transitions (Table 2)."""
-    batch_size: int = 128
-    """Minibatch size (Table 2)."""
+    batch_size: int = 64
+    """Minibatch size (Table 2: 128). 64 since stop 32, with critics twice as wide
+    (critic_hidden): the wider critics alone trained ~1.6x slower; with half the minibatch they
+    train as fast as the old defaults (docs/pdqn_td3.md, "Stop 32")."""
     hidden: int = 64
-    """Width of both hidden layers of actor and critics (Table 2: 64 x 64)."""
+    """Width of the actor's two hidden layers, and of the critics' unless critic_hidden says
+    otherwise (Table 2: 64 x 64)."""
+    critic_hidden: int | None = 128
+    """Width of the critics' two hidden layers (None: ``hidden``, the actor's; Table 2: 64 x
+    64). 128 since stop 32: most of the agent's gap to DP is in the critics' choice of the
+    discrete action, and with twice their width (and minibatches of 64, batch_size) 10 seeds
+    gave 3xWLTC 1.78 / 2.38 % against 1.89 / 2.55 and the ten cases of issue #12 2.59 %
+    against 2.74, at the same training speed (docs/pdqn_td3.md, "Stop 32")."""
     learning_starts: int = 512
     """Transitions collected with uniform random actions before updates start (Table 2)."""
     policy_noise: float = 0.05
@@ -184,6 +193,8 @@ class Config:
                      "teacher_every"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name} must be >= 1")
+        if self.critic_hidden is not None and int(self.critic_hidden) < 1:
+            raise InputError("critic_hidden must be >= 1 (or None: hidden)")
         self.env.validate()
         if self.actor_grad not in ("all", "own"):
             raise InputError(f"actor_grad must be all or own, got {self.actor_grad!r}")

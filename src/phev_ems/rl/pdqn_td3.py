@@ -119,9 +119,10 @@ def init_agent(cfg: Config, key) -> Agent:
     ka, kc = jax.random.split(key)
     n_critics = 2 if cfg.twin else 1
     h = cfg.hidden
+    hc = h if cfg.critic_hidden is None else cfg.critic_hidden
     d = cfg.obs_dim
     actor = mlp_init(ka, [d, h, h, PARAM_DIM])
-    critics = jax.vmap(lambda k: mlp_init(k, [d + PARAM_DIM, h, h, cfg.action_modes]))(
+    critics = jax.vmap(lambda k: mlp_init(k, [d + PARAM_DIM, hc, hc, cfg.action_modes]))(
         jax.random.split(kc, n_critics))
     a_opt, c_opt = optimizers(cfg)
     copy = lambda t: jax.tree_util.tree_map(jnp.array, t)  # noqa: E731  (distinct buffers)
