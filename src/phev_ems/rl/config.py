@@ -84,8 +84,8 @@ class Config:
     """Replay buffer capacity in transitions (Table 2)."""
     batch_size: int = 64
     """Minibatch size (Table 2: 128). 64 since stop 32, with critics twice as wide
-    (critic_hidden): the wider critics alone trained ~1.6x slower; with half the minibatch they
-    train as fast as the old defaults (docs/pdqn_td3.md, "Stop 32")."""
+    (critic_hidden): the wider critics alone trained ~1.6x slower than the old defaults, with
+    half the minibatch ~1.25x (docs/pdqn_td3.md, "Stop 32")."""
     hidden: int = 64
     """Width of the actor's two hidden layers, and of the critics' unless critic_hidden says
     otherwise (Table 2: 64 x 64)."""
@@ -94,7 +94,7 @@ class Config:
     64). 128 since stop 32: most of the agent's gap to DP is in the critics' choice of the
     discrete action, and with twice their width (and minibatches of 64, batch_size) 10 seeds
     gave 3xWLTC 1.78 / 2.38 % against 1.89 / 2.55 and the ten cases of issue #12 2.59 %
-    against 2.74, at the same training speed (docs/pdqn_td3.md, "Stop 32")."""
+    against 2.74, training ~20-30 % slower (docs/pdqn_td3.md, "Stop 32")."""
     learning_starts: int = 512
     """Transitions collected with uniform random actions before updates start (Table 2)."""
     policy_noise: float = 0.05
