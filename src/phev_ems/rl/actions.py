@@ -58,6 +58,20 @@ def decode_with_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_
     return torque, clutch, projected
 
 
+def decode_agent_action(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s,
+                        engine_on, engine_on_s, min_on_s, charge_band, reserve_soc):
+    """The action the environment and the trained policy apply, one rule for both: from the
+    engine's state before the step (``engine_on``, and since its start ``engine_on_s`` [s]),
+    :func:`decode_with_reserve` with the minimum on-time (:func:`keep_running`, ``min_on_s``
+    [s]), the charging hysteresis (:func:`keep_charging`, ``charge_band`` [-]) and the charge
+    reserve ``reserve_soc`` [-] of the training. Returns (engine torque [N m], clutch,
+    projected)."""
+    hold = keep_running(engine_on, engine_on_s, min_on_s)
+    charge = keep_charging(veh, engine_on, soc, charge_band, reserve_soc)
+    return decode_with_reserve(veh, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s,
+                               hold, charge, reserve_soc)
+
+
 def keep_running(engine_on, engine_on_s, min_on_s):
     """Whether a running engine must keep running: it ran on the previous step and has run for
     less than ``min_on_s`` [s] since its start (``engine_on_s`` [s]). A minimum on-time: a

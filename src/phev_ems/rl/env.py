@@ -41,6 +41,7 @@ from ..vehicle import Vehicle
 from .actions import (  # noqa: F401
     RESERVE_SOC,
     decode_action,
+    decode_agent_action,
     decode_with_reserve,
     keep_charging,
     keep_running,
@@ -652,9 +653,8 @@ def step(p: EnvParams, s: EnvState, k, x):
     t = s.t
     w = p.wheel_speed_rad_per_s[t]
     td = p.demand_torque_nm[t]
-    hold = keep_running(s.engine_on, s.engine_on_s, p.min_on_s)
-    charge = keep_charging(veh, s.engine_on, s.soc, p.charge_band, p.reserve_soc)
-    torque, clutch, projected = decode_with_reserve(veh, s.soc, w, td, k, x, p.dt_s, hold, charge,
+    torque, clutch, projected = decode_agent_action(veh, s.soc, w, td, k, x, p.dt_s, s.engine_on,
+                                                    s.engine_on_s, p.min_on_s, p.charge_band,
                                                     p.reserve_soc)
     out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s, s.engine_on)
     soc_next = out.batt.soc_next

@@ -22,9 +22,7 @@ from .actions import (
     MODE_PARAMS,
     PARAM_DIM,
     RESERVE_SOC,
-    decode_with_reserve,
-    keep_charging,
-    keep_running,
+    decode_agent_action,
     to_env_action,
 )
 from .env import (
@@ -106,11 +104,9 @@ class PolicyStrategy(Strategy):
         x = actor_apply(self.actor, o, self.bound)
         k = jnp.argmax(critic_apply(self.critic, o, x, self.multipass), axis=-1)
         k, x = to_env_action(n_modes(self.critic), k, x)
-        torque, clutch, _ = decode_with_reserve(veh, obs.soc, obs.wheel_speed_rad_per_s,
-                                                obs.demand_torque_nm, k, x, obs.dt_s,
-                                                keep_running(on, on_s, self.min_on_s),
-                                                keep_charging(veh, on, obs.soc, self.charge_band,
-                                                              self.reserve_soc),
+        torque, clutch, _ = decode_agent_action(veh, obs.soc, obs.wheel_speed_rad_per_s,
+                                                obs.demand_torque_nm, k, x, obs.dt_s, on, on_s,
+                                                self.min_on_s, self.charge_band,
                                                 self.reserve_soc)
         return (on_s + obs.dt_s).astype(jnp.float32), Action(torque, clutch)
 
