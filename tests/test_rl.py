@@ -844,8 +844,26 @@ def test_vectorized_training_chunk_counts_and_buffer(veh):
     # Updates start at the vectorized step that fills the buffer to learning_starts (256 / 4 =
     # step 64 of 295), updates_per_step each (1 in the defaults, 2 before stop 24).
     assert int(ts.agent.updates) == cfg.updates_per_step * (295 - 64 + 1)
+    assert int(ts.agent.updates) == A.n_updates(replace(cfg, total_steps=cfg.chunk_steps))
     with pytest.raises(phev_ems.InputError):
         replace(cfg, n_envs=7).validate()
+
+
+@pytest.mark.parametrize("n_envs, updates_per_step", [(1, 1), (4, 1), (4, 2)])
+def test_learning_rates_decay_over_the_updates_the_run_makes(n_envs, updates_per_step):
+    """lr_final_fraction is reached at the run's last update, however many environments share
+    an update (before stop 33 the schedule counted environment steps: with 4 environments the
+    rates ended at 78 % of their start, not at the fraction)."""
+    cfg = A.configure(A.Config(), n_envs=n_envs, updates_per_step=updates_per_step,
+                      lr_final_fraction=0.1, total_steps=172_800)
+    n = A.n_updates(cfg)
+    assert n == updates_per_step * (172_800 // n_envs - 512 // n_envs + 1)
+    actor_lr, critic_lr = A.learning_rates(cfg)
+    assert float(critic_lr(0)) == pytest.approx(cfg.critic_lr)
+    assert float(critic_lr(n)) == pytest.approx(0.1 * cfg.critic_lr)
+    assert float(critic_lr(n // 2)) == pytest.approx(0.55 * cfg.critic_lr, rel=1e-3)
+    assert float(actor_lr(n // cfg.delay)) == pytest.approx(0.1 * cfg.actor_lr)
+    assert A.learning_rates(replace(cfg, lr_final_fraction=1.0)) == (cfg.actor_lr, cfg.critic_lr)
 
 
 def test_trip_policy_file_records_observation(veh, tmp_path):

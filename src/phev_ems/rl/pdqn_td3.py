@@ -104,15 +104,32 @@ class Agent(NamedTuple):
     updates: jax.Array      # number of critic updates done
 
 
-def optimizers(cfg: Config):
-    """Adam for actor and critics, with the optional linear learning-rate decay."""
+def n_updates(cfg: Config) -> int:
+    """The critics' gradient updates over a run of ``cfg.total_steps`` environment steps:
+    ``updates_per_step`` after every vectorized step (``n_envs`` environment steps) from the
+    one that fills the buffer to ``learning_starts`` transitions on."""
+    vec = cfg.total_steps // cfg.n_envs
+    first = -(-cfg.learning_starts // cfg.n_envs)   # ceil: the first vectorized step, from 1
+    return max(vec - first + 1, 1) * cfg.updates_per_step
+
+
+def learning_rates(cfg: Config):
+    """The actor's and the critics' learning rates: constants, or linear schedules (in optimizer
+    steps) from ``actor_lr`` / ``critic_lr`` to ``lr_final_fraction`` of them at the run's last
+    update (:func:`n_updates`; the actor updates every ``delay``-th time)."""
     def lr(base, updates):
         if cfg.lr_final_fraction == 1.0:
             return base
         return optax.linear_schedule(base, base * cfg.lr_final_fraction, max(updates, 1))
 
-    n = max(cfg.total_steps - cfg.learning_starts, 1)
-    return (optax.adam(lr(cfg.actor_lr, n // cfg.delay)), optax.adam(lr(cfg.critic_lr, n)))
+    n = n_updates(cfg)
+    return lr(cfg.actor_lr, n // cfg.delay), lr(cfg.critic_lr, n)
+
+
+def optimizers(cfg: Config):
+    """Adam for actor and critics, at :func:`learning_rates`."""
+    actor_lr, critic_lr = learning_rates(cfg)
+    return optax.adam(actor_lr), optax.adam(critic_lr)
 
 
 def init_agent(cfg: Config, key) -> Agent:
