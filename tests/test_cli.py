@@ -168,6 +168,7 @@ def test_console_module_via_subprocess(tmp_path):
     (["--jitter-copies", "8"], "jitter_copies must be an integer in [0, 7]"),
     (["--jitter-mps", "0"], "jitter_mps must be in (0, 5]"),
     (["--reserve-soc", "0.5"], "reserve_soc must be in [0, 0.2]"),
+    (["--burst-reserve-soc", "-0.01"], "burst_reserve_soc must be in [0, 0.2]"),
 ])
 def test_train_teacher_settings_refused_in_one_line(tmp_path, capsys, argv, fragment):
     code, out, err = run_cli(["train", "--out", str(tmp_path / "run"), *argv], capsys)

@@ -84,6 +84,7 @@ def test_summary_json_has_every_key(quick_run):
                                        "soc0_low": 0.3, "soc0_high": 0.8, "trip_start_max": 0.8,
                                        "trip_ends": 12, "shaping": "dp",
                                        "charge_band": 0.005, "reserve_soc": 0.0,
+                                       "burst_reserve_soc": 0.01,
                                        "policy_critic": "mean"}
     assert doc["dp_study"] and "cost_cny" in doc["dp_study"][0]
 

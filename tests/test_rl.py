@@ -816,6 +816,67 @@ def test_vmapped_envs_equal_single_envs(veh):
             assert bool(states.engine_on[i]) == bool(singles[i].engine_on)
 
 
+def bursty_cycle():
+    """Standstill, 0 -> 90 km/h in 15 s (~70 kW at the wheel), a 10-minute cruise at 60 km/h
+    that an EV-only policy drives on the battery down to its floor, then 60 -> 100 km/h in 10 s
+    (~68 kW): the second burst asks for more than the engine-generator gives alone (~53 kW)."""
+    from phev_ems.cycles import cycle_from_arrays
+
+    v = np.concatenate([np.zeros(5), np.linspace(0, 90, 16)[1:], np.full(20, 90.0),
+                        np.linspace(90, 60, 11)[1:], np.full(600, 60.0),
+                        np.linspace(60, 100, 11)[1:], np.full(10, 100.0),
+                        np.linspace(100, 0, 21)[1:], np.zeros(5)])
+    return cycle_from_arrays("bursty", np.arange(v.size, dtype=float), v)
+
+
+def test_burst_reserve_follows_the_trace_after_a_burst(veh):
+    """The reserve once a trip has asked for a burst (burst_reserve_soc): an EV-only policy with
+    no reserve drains the battery to its floor on the cruise and misses demand at the second
+    burst; with a burst reserve of 0.01 the first burst switches the reserve on, the engine
+    covers the cruise below SOC 0.31, and the car follows the trace. Before the first burst the
+    two drive alike; the environment takes the same actions as the simulator; and no built-in
+    cycle asks for a burst (so the training on them is the same with the rule or without)."""
+    from phev_ems.simulation import cycle_arrays
+
+    cyc = bursty_cycle()
+    ca = cycle_arrays(veh, cyc)
+    power_w = ca.wheel_speed_rad_per_s * ca.demand_torque_nm
+    limit = float(X.burst_power_w(veh))
+    assert limit == pytest.approx(0.8 * 61.8e3, rel=1e-3)
+    over = np.flatnonzero(power_w > limit)
+    assert over[0] < 20 and over[-1] > 640           # both bursts
+    for name in phev_ems.BUILTIN_CYCLES:
+        c = cycle_arrays(veh, phev_ems.load_cycle(name))
+        assert np.max(c.wheel_speed_rad_per_s * c.demand_torque_nm) < 0.9 * limit, name
+    actor = [dict(w=jnp.zeros((7, 2)), b=jnp.array([0.5, 0.0]))]
+    critic = [dict(w=jnp.zeros((9, 3)), b=jnp.array([1.0, 0.0, -10.0]))]   # EV always
+    pol = PolicyStrategy(actor, critic, observation="trip", charge_band=0.005, reserve_soc=0.0)
+    soc0 = 0.34
+    bare = phev_ems.simulate(veh, cyc, pol, soc0)
+    kept = phev_ems.simulate(veh, cyc, replace(pol, burst_reserve_soc=0.01), soc0)
+    soc_bare, soc_kept = (np.asarray(r.trajectory["soc_next"]) for r in (bare, kept))
+    assert bare.summary["shortfall_s"] >= 1 and kept.summary["shortfall_s"] == 0
+    assert np.min(soc_bare) < veh.battery.soc_min + 1e-4
+    assert np.min(soc_kept[over[0]:]) > veh.battery.soc_min + 0.005
+    assert_allclose(soc_bare[:over[0]], soc_kept[:over[0]], atol=0)
+    # The environment (its state carries the burst) drives the same.
+    cfg = A.configure(A.Config(), observation="trip", trip_start_max=0.0, trip_ends=1,
+                      shaping="none", charge_band=0.005, reserve_soc=0.0)
+    assert cfg.env.burst_reserve_soc == 0.01
+    p = E.make_env_params(veh, cyc, cfg.env)
+
+    def run(carry, _):
+        s, o = carry
+        k, x = A.greedy(cfg, pol.actor, pol.critic, o)
+        s, o, _, _, info = E.step(p, s, *X.to_env_action(cfg.action_modes, k, x))
+        return (s, o), (info["soc"], s.burst)
+
+    s0, o0 = E.reset(p, jax.random.PRNGKey(0), soc0)
+    _, (soc, burst) = jax.jit(lambda c: jax.lax.scan(run, c, None, length=p.n_steps))((s0, o0))
+    assert_allclose(np.asarray(soc), soc_kept, atol=1e-5)
+    assert not np.any(np.asarray(burst)[:over[0]]) and np.all(np.asarray(burst)[over[0]:])
+
+
 def test_vectorized_training_chunk_counts_and_buffer(veh):
     """n_envs environments in the training chunk: chunk_steps environment steps in all, every
     transition stored once, the step counter at chunk_steps."""
@@ -922,6 +983,14 @@ def test_trip_policy_file_records_observation(veh, tmp_path):
         dict(meta, reserve_soc="none")))})
     with pytest.raises(phev_ems.InputError, match="reserve_soc"):
         load_policy(tmp_path / "badres.npz")
+    # The reserve after a burst as well; a file without it (before stop 33) has none.
+    burst = replace(none, burst_reserve_soc=0.02)
+    assert load_policy(save_policy(tmp_path / "burst.npz", burst)).burst_reserve_soc == 0.02
+    assert load_policy(tmp_path / "old.npz").burst_reserve_soc == 0.0
+    np.savez(tmp_path / "badburst.npz", **{**arrays, "meta": np.asarray(json.dumps(
+        dict(meta, burst_reserve_soc=[0.01])))})
+    with pytest.raises(phev_ems.InputError, match="burst_reserve_soc"):
+        load_policy(tmp_path / "badburst.npz")
     s4 = phev_ems.simulate(veh, cyc, load_policy(f4), 0.6).summary
     assert s4["engine_on_run_median_s"] >= 30 or s4["engine_starts"] <= 1
 

@@ -127,14 +127,17 @@ def test_cli_train_flags_reach_the_config(tmp_path, monkeypatch):
     assert main(["train", "--observation", "paper", "--cycle", "nedc", "--repeat", "1",
                  "--steps", "100", "--teacher-weight", "0", "--reserve-soc", "0.01",
                  "--charge-band", "0.02", "--shaping", "none", "--jitter-copies", "2",
-                 "--jitter-mps", "0.2", "--out", str(tmp_path / "run"), "--json"]) == 0
+                 "--jitter-mps", "0.2", "--burst-reserve-soc", "0.02",
+                 "--out", str(tmp_path / "run"), "--json"]) == 0
     (cfg,) = seen
     assert (cfg.env.observation, cfg.env.reserve_soc, cfg.env.charge_band, cfg.env.shaping,
-            cfg.env.jitter_copies, cfg.env.jitter_mps) == ("paper", 0.01, 0.02, "none", 2, 0.2)
+            cfg.env.jitter_copies, cfg.env.jitter_mps, cfg.env.burst_reserve_soc) == \
+        ("paper", 0.01, 0.02, "none", 2, 0.2, 0.02)
     assert (cfg.teacher_weight, cfg.total_steps, cfg.env.cycle, cfg.env.repeat) == \
         (0.0, 100, "nedc", 1)
     assert A.Config().env.observation == "trip" and E.EnvConfig().observation == "paper"
     assert A.Config().env.reserve_soc == 0.0 and E.EnvConfig().reserve_soc == 0.01
+    assert A.Config().env.burst_reserve_soc == 0.01 and E.EnvConfig().burst_reserve_soc == 0.0
 
 
 def test_cli_train_writes_a_policy_that_simulate_loads_without_flags(tmp_path, monkeypatch):

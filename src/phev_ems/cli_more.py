@@ -69,6 +69,7 @@ def _cmd_train(args) -> int:
     # The flags given (None: the Config's), by their Config key.
     flags = dict(observation=args.observation, shaping=args.shaping,
                  charge_band=args.charge_band, reserve_soc=args.reserve_soc,
+                 burst_reserve_soc=args.burst_reserve_soc,
                  teacher_weight=args.teacher_weight, jitter_copies=args.jitter_copies,
                  jitter_mps=args.jitter_mps, total_steps=args.steps)
     extra = {k: v for k, v in flags.items() if v is not None}
@@ -232,6 +233,10 @@ def add_commands(sub):
                         "that draws on the battery is covered by the engine instead (0: none, "
                         "the common step's projection alone keeps the floor); default: the "
                         "Config's")
+    t.add_argument("--burst-reserve-soc", type=float, default=None, metavar="SOC",
+                   help="the charge reserve once the trip has asked for a burst (a wheel power "
+                        "above 80 %% of the generator's full power), to the trip's end (0: "
+                        "none); default: the Config's (0.01)")
     t.add_argument("--teacher-weight", type=float, default=None, metavar="W",
                    help="weight of the DP teacher's losses (a margin on the critics, a squared "
                         "error on the actor, from DP's best action of a grid at each visited "

@@ -405,6 +405,7 @@ def _training_meta(cfg: CompareConfig) -> dict:
                 soc0_high=t.env.soc0_high, trip_start_max=t.env.trip_start_max,
                 trip_ends=t.env.trip_ends, shaping=t.env.shaping,
                 charge_band=t.env.charge_band, reserve_soc=t.env.reserve_soc,
+                burst_reserve_soc=t.env.burst_reserve_soc,
                 policy_critic=t.policy_critic)
 
 

@@ -31,6 +31,9 @@ def _what_was_run(meta: dict, summary: dict) -> list[str]:
                   if t.get("reserve_soc") else "; no charge reserve above the usable floor "
                   "(the common step's projection alone keeps the car on the trace there)"
                   if "reserve_soc" in t else "")
+               + (f", and one of {t['burst_reserve_soc']:g} once the trip has asked for a burst "
+                  "(a wheel power above 80 % of the generator's full power) to its end"
+                  if t.get("burst_reserve_soc") else "")
                + ("; the discrete action chosen by the mean of the twin critics (Q_1 alone in "
                   "the paper)" if t.get("policy_critic") == "mean" else ""))
     return [

@@ -38,6 +38,38 @@ the built-in 8.5 kWh battery is ~85 Wh, some 10 s of a 30 kW deficit beyond what
 gives (docs/pdqn_td3.md, "Aggressive and noisy trips": 0.02 was measured and not kept)."""
 
 
+BURST_FRACTION = 0.8
+"""A trip's demand counts as a burst above this fraction of the generator's full electric power
+in series, at the wheel (:func:`burst_power_w`): at the floor the engine-generator alone then
+barely follows it, or not at all."""
+
+
+def burst_power_w(veh: Vehicle):
+    """The wheel power [W] above which a step's demand is a burst: BURST_FRACTION of the
+    generator's full electric power in series (the built-in DM-i: 0.8 x 61.8 kW = 49.4 kW; the
+    peak of 3xWLTC is 41 kW, of US06 82 kW; with the battery at its floor the car meets up to
+    ~53 kW)."""
+    series = veh.engine.series_torque_by_power_nm
+    return BURST_FRACTION * (series.x0 + series.dx * (series.values.shape[0] - 1))
+
+
+def burst_seen(veh: Vehicle, seen, wheel_speed_rad_per_s, demand_torque_nm):
+    """Whether the trip has asked for a burst (:func:`burst_power_w`) up to and including this
+    step: ``seen`` (the previous steps') or this step's wheel power above it."""
+    power_w = jnp.asarray(wheel_speed_rad_per_s) * jnp.asarray(demand_torque_nm)
+    return jnp.asarray(seen, bool) | (power_w > burst_power_w(veh))
+
+
+def trip_reserve_soc(reserve_soc, burst_reserve_soc, burst):
+    """The charge reserve [-] of a step: ``reserve_soc``, or ``burst_reserve_soc`` if larger
+    once the trip has asked for a burst (``burst``, :func:`burst_seen`). A Python float when
+    ``burst_reserve_soc`` is 0 (static: the rule is traced only when it can apply)."""
+    if float(burst_reserve_soc) <= 0.0:
+        return reserve_soc
+    return jnp.where(jnp.asarray(burst, bool), max(float(reserve_soc), float(burst_reserve_soc)),
+                     jnp.float32(reserve_soc))
+
+
 def decode_with_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s,
                         keep_on=False, charge=False, reserve_soc=RESERVE_SOC):
     """:func:`decode_action`, then (``charge`` True: the engine keeps charging, see
@@ -52,20 +84,23 @@ def decode_with_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_
     torque = jnp.where(jnp.asarray(charge, bool) & (torque <= 0.0), efficient, torque)
     lowest = series_torque_nm(veh, 0.0)
     torque = jnp.where(jnp.asarray(keep_on, bool) & (torque <= 0.0), lowest, torque)
-    if float(reserve_soc) > 0.0:   # a Python float (static): no reserve, no rule to trace
+    if isinstance(reserve_soc, jax.Array) or float(reserve_soc) > 0.0:  # 0 (static): no rule
         torque, clutch = hold_reserve(veh, soc, wheel_speed_rad_per_s, demand_torque_nm, torque,
                                       clutch, dt_s, reserve_soc)
     return torque, clutch, projected
 
 
 def decode_agent_action(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s,
-                        engine_on, engine_on_s, min_on_s, charge_band, reserve_soc):
+                        engine_on, engine_on_s, min_on_s, charge_band, reserve_soc,
+                        burst_reserve_soc=0.0, burst=False):
     """The action the environment and the trained policy apply, one rule for both: from the
     engine's state before the step (``engine_on``, and since its start ``engine_on_s`` [s]),
     :func:`decode_with_reserve` with the minimum on-time (:func:`keep_running`, ``min_on_s``
     [s]), the charging hysteresis (:func:`keep_charging`, ``charge_band`` [-]) and the charge
-    reserve ``reserve_soc`` [-] of the training. Returns (engine torque [N m], clutch,
-    projected)."""
+    reserve of the training: ``reserve_soc`` [-], or ``burst_reserve_soc`` [-] once the trip
+    has asked for a burst (``burst``, :func:`burst_seen` up to this step; :func:`trip_reserve_soc`).
+    Returns (engine torque [N m], clutch, projected)."""
+    reserve_soc = trip_reserve_soc(reserve_soc, burst_reserve_soc, burst)
     hold = keep_running(engine_on, engine_on_s, min_on_s)
     charge = keep_charging(veh, engine_on, soc, charge_band, reserve_soc)
     return decode_with_reserve(veh, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s,

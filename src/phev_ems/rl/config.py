@@ -33,6 +33,14 @@ stop 31. The common step's projection keeps the car on the trace at the floor (d
 14.1), and the reserve rule's load following in the band cost the DP teacher 0.85 % on 3xWLTC
 and the agent ~0.9 points over the ten cases (docs/pdqn_td3.md, "Stop 31: no charge reserve")."""
 
+AGENT_BURST_RESERVE_SOC = 0.01
+"""The agent's charge reserve once the trip has asked for a burst [-] (EnvConfig.
+burst_reserve_soc; actions.RESERVE_SOC, ~85 Wh of the built-in battery): the reserve of stops
+15-30, held only on a trip that has asked for more than ~80 % of what the engine-generator gives.
+No standard cycle comes near that, so the training on 3xWLTC and its results there are the same
+to the bit; on US06 it follows the trace (docs/pdqn_td3.md, "Stop 33: a reserve once a trip has
+asked for a burst")."""
+
 
 OBS_DIM = 3
 """Observation length of the paper's observation (Config.obs_dim gives the configured one)."""
@@ -45,14 +53,16 @@ def _agent_env() -> E.EnvConfig:
     reward shaped with DP's cost-to-go of the training cycle (``shaping="dp"``: minus DP's
     advantage of the action, scaled by 100), the charging hysteresis (``charge_band``
     0.005: a running engine below SOC 0.305 keeps charging at its most efficient series power)
-    and no charge reserve (``reserve_soc`` 0, stop 31; the environment's default keeps 0.01);
+    and no charge reserve (``reserve_soc`` 0, stop 31; the environment's default keeps 0.01)
+    until the trip asks for a burst (``burst_reserve_soc`` 0.01, stop 33);
     docs/pdqn_td3.md, "Sample efficiency", "On the final model", "DP-shaped reward",
     "Charging hysteresis" and "Stop 28: twelve trip ends" (six before). The ECMS-style weight
     settings (equivalence factor 2.0, trip_gain 5, floor_gain 10) are those of the reward before
     the shaping; the shaped reward does not use them (``shaping="none"`` does)."""
     return E.EnvConfig(equivalence_factor=2.0, observation="trip", trip_gain=5.0,
                        floor_gain=10.0, trip_start_max=0.8, shaping="dp", reward_scale=100.0,
-                       trip_ends=12, charge_band=CHARGE_BAND, reserve_soc=AGENT_RESERVE_SOC)
+                       trip_ends=12, charge_band=CHARGE_BAND, reserve_soc=AGENT_RESERVE_SOC,
+                       burst_reserve_soc=AGENT_BURST_RESERVE_SOC)
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,7 @@ from ..simulation import CycleArrays, check_soc0, cycle_arrays
 from ..vehicle import Vehicle
 from .actions import (  # noqa: F401
     RESERVE_SOC,
+    burst_seen,
     decode_action,
     decode_agent_action,
     decode_with_reserve,
@@ -134,6 +135,9 @@ class EnvParams:
     (EnvConfig.jitter_copies + 1), each of n_steps / n_copies steps."""
     reserve_soc: float = field(default=RESERVE_SOC, metadata=dict(static=True))
     """The charge reserve above the usable floor [-] (EnvConfig.reserve_soc; 0: none)."""
+    burst_reserve_soc: float = field(default=0.0, metadata=dict(static=True))
+    """The charge reserve once the trip has asked for a burst [-] (EnvConfig.burst_reserve_soc;
+    0: none)."""
 
     @property
     def n_steps(self) -> int:
@@ -150,6 +154,7 @@ class EnvState(NamedTuple):
     d0: jax.Array = 0.0           # distance of the cycle before the trip's start [m]
     end: jax.Array = 0            # index of the trip's end in EnvParams.trip_end_steps (0: the cycle's)
     t0: jax.Array = 0             # step where the car started (the ``history`` observation's past)
+    burst: jax.Array = False      # the trip asked for a burst before this step (actions.burst_seen)
 
 
 @dataclass(frozen=True)
@@ -223,6 +228,14 @@ class EnvConfig:
     battery is replaced by the step's correction with no battery power allowed; 0: no reserve
     (the common step's projection alone keeps the floor). The trained policy applies the same
     rule."""
+    burst_reserve_soc: float = 0.0
+    """The charge reserve [-] once the trip has asked for a burst, a wheel power above
+    :func:`~phev_ems.rl.actions.burst_power_w` (80 % of the generator's full power: no standard
+    cycle of this project comes near it, US06 does within 90 s); from that step to the trip's end
+    it replaces ``reserve_soc`` if larger (:func:`~phev_ems.rl.actions.trip_reserve_soc`). A trip
+    that asks for one asks for more (US06, the logged drives of docs/results/other_cycles.md),
+    and with the battery at its floor the engine-generator alone cannot follow them. 0: none.
+    The trained policy applies the same rule."""
     charge_band: float = 0.0
     """Charging hysteresis [-]: a running engine whose SOC is below the usable floor plus the
     charge reserve plus ``charge_band`` keeps running, an engine-off request replaced by series
@@ -273,8 +286,10 @@ class EnvConfig:
             raise InputError(f"jitter_mps must be in (0, 5] m/s, got {self.jitter_mps!r}")
         if not 0.0 <= float(self.charge_band) <= 0.2:
             raise InputError(f"charge_band must be in [0, 0.2], got {self.charge_band}")
-        if not 0.0 <= float(self.reserve_soc) <= 0.2:
-            raise InputError(f"reserve_soc must be in [0, 0.2], got {self.reserve_soc}")
+        for name in ("reserve_soc", "burst_reserve_soc"):
+            r = float(getattr(self, name))
+            if not 0.0 <= r <= 0.2:
+                raise InputError(f"{name} must be in [0, 0.2], got {getattr(self, name)}")
         for name in ("trip_gain", "floor_gain", "min_on_s"):
             g = float(getattr(self, name))
             if not (np.isfinite(g) and g >= 0.0):
@@ -321,7 +336,7 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
                      float(s.trip_start_max), pot, pot_soc, jnp.asarray(all_ends, jnp.int32),
                      float(s.charge_band),
                      f(trip_distance_m(ca.demand_torque_nm, ca.dt_s)),  # the same running sum
-                     begins, len(cycles), float(s.reserve_soc))
+                     begins, len(cycles), float(s.reserve_soc), float(s.burst_reserve_soc))
 
 
 def dp_potential(vehicle: Vehicle, cycle, ends=None, file=None):
@@ -633,7 +648,7 @@ def reset(p: EnvParams, key, soc0=None):
     t0 = (first + jnp.where(p.trip_start_max > 0, t0, 0)).astype(jnp.int32)
     d0 = p.distance_m[t0] if p.distance_m is not None else jnp.float32(0.0)
     s = EnvState(t0, soc0, jnp.float32(0.0), jnp.float32(0.0), jnp.asarray(False),
-                 jnp.float32(0.0), jnp.asarray(d0, jnp.float32), end, t0)
+                 jnp.float32(0.0), jnp.asarray(d0, jnp.float32), end, t0, jnp.asarray(False))
     return s, _obs_at(p, s.t, soc0, s.engine_on, s.d0, s.end, s.t0, s.engine_on_s)
 
 
@@ -653,9 +668,10 @@ def step(p: EnvParams, s: EnvState, k, x):
     t = s.t
     w = p.wheel_speed_rad_per_s[t]
     td = p.demand_torque_nm[t]
+    burst = burst_seen(veh, s.burst, w, td)
     torque, clutch, projected = decode_agent_action(veh, s.soc, w, td, k, x, p.dt_s, s.engine_on,
                                                     s.engine_on_s, p.min_on_s, p.charge_band,
-                                                    p.reserve_soc)
+                                                    p.reserve_soc, p.burst_reserve_soc, burst)
     out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s, s.engine_on)
     soc_next = out.batt.soc_next
     infeasible = projected | ~out.feasible
@@ -674,7 +690,7 @@ def step(p: EnvParams, s: EnvState, k, x):
     done = t_next >= end_step(p, s.end)
     on_s = jnp.where(out.mech.engine_on, s.engine_on_s + p.dt_s, 0.0).astype(jnp.float32)
     ns = EnvState(t_next, soc_next, s.ep_cost + out.cost_cny, s.ep_return + reward,
-                  out.mech.engine_on, on_s, s.d0, s.end, s.t0)
+                  out.mech.engine_on, on_s, s.d0, s.end, s.t0, burst)
     info = dict(cost_cny=out.cost_cny, infeasible=infeasible, soc=soc_next,
                 engine_torque_nm=out.mech.engine_torque_nm, clutch=out.mech.clutch)
     return (ns, _obs_at(p, t_next, soc_next, ns.engine_on, ns.d0, ns.end, ns.t0, ns.engine_on_s),
@@ -785,6 +801,7 @@ class DMiEnv(gym.Env):
     ``min_on_s=0.0`` (minimum engine on-time [s]), ``shaping="none"`` or ``"dp"``,
     ``charge_band=0.0`` (the charging hysteresis [-], :func:`~phev_ems.rl.actions.keep_charging`),
     ``reserve_soc=0.01`` (the charge reserve above the floor [-], EnvConfig; 0: none),
+    ``burst_reserve_soc=0.0`` (the reserve once the trip has asked for a burst [-], EnvConfig),
     ``jitter_copies=0`` (jittered copies of the cycle to draw episodes from, EnvConfig).
 
     ## Version History
@@ -796,7 +813,8 @@ class DMiEnv(gym.Env):
     def __init__(self, cycle="wltc", repeat=3, soc0=None, soc0_range=(0.3, 0.8), vehicle=None,
                  reward_scale=10.0, equivalence_factor=1.0, equivalence_soc=(0.31, 0.8),
                  observation="paper", trip_gain=0.0, floor_gain=0.0, min_on_s=0.0,
-                 shaping="none", charge_band=0.0, jitter_copies=0, reserve_soc=RESERVE_SOC):
+                 shaping="none", charge_band=0.0, jitter_copies=0, reserve_soc=RESERVE_SOC,
+                 burst_reserve_soc=0.0):
         from ..cycles import load_cycle
         from ..vehicle import load_vehicle
 
@@ -810,7 +828,8 @@ class DMiEnv(gym.Env):
                              equivalence_soc_high=equivalence_soc[1], observation=observation,
                              trip_gain=trip_gain, floor_gain=floor_gain, min_on_s=min_on_s,
                              shaping=shaping, charge_band=charge_band,
-                             jitter_copies=jitter_copies, reserve_soc=reserve_soc)
+                             jitter_copies=jitter_copies, reserve_soc=reserve_soc,
+                             burst_reserve_soc=burst_reserve_soc)
         self.params = make_env_params(veh, cyc, settings)
         lo, hi = OBS_BOUNDS[observation]
         self.observation_space = spaces.Box(low=lo, high=hi, dtype=np.float32)

@@ -22,6 +22,7 @@ from .actions import (
     MODE_PARAMS,
     PARAM_DIM,
     RESERVE_SOC,
+    burst_seen,
     decode_agent_action,
     to_env_action,
 )
@@ -62,9 +63,12 @@ class PolicyStrategy(Strategy):
     """The charging hysteresis the policy was trained with [-] (EnvConfig.charge_band)."""
     reserve_soc: float = field(default=RESERVE_SOC, metadata=dict(static=True))
     """The charge reserve the policy was trained with [-] (EnvConfig.reserve_soc)."""
+    burst_reserve_soc: float = field(default=0.0, metadata=dict(static=True))
+    """The reserve once the trip has asked for a burst [-] (EnvConfig.burst_reserve_soc)."""
 
     def init_state(self):
-        return jnp.float32(0.0)   # time the engine has run since its last start [s]
+        # the time the engine has run since its last start [s]; a burst seen before the step
+        return jnp.float32(0.0), jnp.asarray(False)
 
     def prepare(self, veh, obs: Observation):
         """``trip``: the distance driven before each step and the trip's total [m], from the
@@ -89,7 +93,8 @@ class PolicyStrategy(Strategy):
 
     def act(self, veh, state, obs: Observation):
         on = jnp.asarray(False if obs.engine_on is None else obs.engine_on, bool)
-        on_s = jnp.where(on, state, 0.0)   # the engine's time on to the previous step [s]
+        on_s = jnp.where(on, state[0], 0.0)   # the engine's time on to the previous step [s]
+        burst = burst_seen(veh, state[1], obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
         if self.observation in ("trip", "history", "runs", "demand"):
             o = observe_trip(veh, obs.speed_mps, obs.demand_torque_nm, obs.soc,
                              obs.prep["distance_m"], obs.prep["trip_m"], obs.engine_on)
@@ -107,8 +112,8 @@ class PolicyStrategy(Strategy):
         torque, clutch, _ = decode_agent_action(veh, obs.soc, obs.wheel_speed_rad_per_s,
                                                 obs.demand_torque_nm, k, x, obs.dt_s, on, on_s,
                                                 self.min_on_s, self.charge_band,
-                                                self.reserve_soc)
-        return (on_s + obs.dt_s).astype(jnp.float32), Action(torque, clutch)
+                                                self.reserve_soc, self.burst_reserve_soc, burst)
+        return ((on_s + obs.dt_s).astype(jnp.float32), burst), Action(torque, clutch)
 
 
 def _flatten(prefix, layers):
@@ -135,6 +140,7 @@ def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
     info = dict(format=FORMAT, algo=policy.name, bound=policy.bound,
                 observation=policy.observation, min_on_s=float(policy.min_on_s),
                 charge_band=float(policy.charge_band), reserve_soc=float(policy.reserve_soc),
+                burst_reserve_soc=float(policy.burst_reserve_soc),
                 **(meta or {}))
     actor, critic = policy.actor, policy.critic
     arrays = {**_flatten("actor", actor), **_flatten("critic", critic)}
@@ -194,6 +200,10 @@ def load_policy(path) -> PolicyStrategy:
     reserve = meta.get("reserve_soc", RESERVE_SOC)   # files before the option: the reserve
     if not (isinstance(reserve, (int, float)) and 0 <= reserve < 1):
         raise InputError(f"{path}: bad reserve_soc {reserve!r} in the policy file")
+    burst = meta.get("burst_reserve_soc", 0.0)   # files before the option: none
+    if not (isinstance(burst, (int, float)) and 0 <= burst < 1):
+        raise InputError(f"{path}: bad burst_reserve_soc {burst!r} in the policy file")
     return PolicyStrategy(actor, critic, multipass=algo == "mp-dqn", name=algo, bound=bound,
                           observation=observation, min_on_s=float(min_on_s),
-                          charge_band=float(band), reserve_soc=float(reserve))
+                          charge_band=float(band), reserve_soc=float(reserve),
+                          burst_reserve_soc=float(burst))

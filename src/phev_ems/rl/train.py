@@ -191,7 +191,8 @@ def policy_of(cfg: Config, ts: TrainState) -> PolicyStrategy:
                           multipass=cfg.multipass, name=cfg.algo, bound=cfg.bound,
                           observation=cfg.env.observation, min_on_s=float(cfg.env.min_on_s),
                           charge_band=float(cfg.env.charge_band),
-                          reserve_soc=float(cfg.env.reserve_soc))
+                          reserve_soc=float(cfg.env.reserve_soc),
+                          burst_reserve_soc=float(cfg.env.burst_reserve_soc))
 
 
 def _metrics_row(cfg: Config, m: dict, step: int, sps: float, last_cost: float, ev: dict) -> dict:
