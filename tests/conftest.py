@@ -322,3 +322,14 @@ def generated_cycle(seed: int, n: int = 900):
     """A random trip of n + 1 samples within the car's reach: accelerations up to +-1.5 m/s^2,
     stops, up to 110 km/h (:func:`phev_ems.cycles.noisy_trip`)."""
     return phev_ems.cycles.noisy_trip(seed, n, name=f"gen{seed}")
+
+
+def bursty_cycle():
+    """Standstill, 0 -> 90 km/h in 15 s (~70 kW at the wheel), a 10-minute cruise at 60 km/h
+    that an EV-only policy drives on the battery down to its floor, then 60 -> 100 km/h in 10 s
+    (~68 kW): the second burst asks for more than the engine-generator gives alone (~53 kW)."""
+    v = np.concatenate([np.zeros(5), np.linspace(0, 90, 16)[1:], np.full(20, 90.0),
+                        np.linspace(90, 60, 11)[1:], np.full(600, 60.0),
+                        np.linspace(60, 100, 11)[1:], np.full(10, 100.0),
+                        np.linspace(100, 0, 21)[1:], np.zeros(5)])
+    return phev_ems.cycles.cycle_from_arrays("bursty", np.arange(v.size, dtype=float), v)

@@ -100,7 +100,7 @@ def test_act_is_the_argmin_over_the_common_step(veh):
     from phev_ems.powertrain import battery, mechanics, regen_allowed
     from phev_ems.powertrain.step import start_cost_cny
 
-    strat = ECMS()
+    strat = ECMS(burst_reserve_soc=0.0)   # the choice alone: this trip asks for bursts
     cyc = cycle_from_arrays("small", np.arange(len(SMALL_KMH), dtype=float), SMALL_KMH)
     obs, ca = obs_of(veh, cyc)
     prep = jax.jit(strat.prepare, static_argnums=0)(veh, obs)
@@ -109,7 +109,7 @@ def test_act_is_the_argmin_over_the_common_step(veh):
     impossible = 0
     for t in range(ca.speed_mps.size):
         for soc in (0.3, 0.31, 0.5, 0.8, 0.9):
-            _, a = act(veh, (), one_step(obs, prep, t, soc))      # engine off before the step
+            _, a = act(veh, strat.init_state(), one_step(obs, prep, t, soc))  # engine off before
             m = mechanics(veh, ca.wheel_speed_rad_per_s[t], ca.demand_torque_nm[t], torque,
                           clutch, regen_allowed(veh, soc))
             b = battery(veh, jnp.float32(soc), m.battery_power_w, ca.dt_s)
@@ -174,11 +174,37 @@ def test_two_second_cycle(veh, wltc):
     (dict(soc_target=float("nan")), "soc_target"),
     (dict(torque_points=1), "torque_points"),
     (dict(torque_points=2.5), "torque_points"),
+    (dict(burst_reserve_soc=-0.01), "burst_reserve_soc"),
+    (dict(burst_reserve_soc=0.5), "burst_reserve_soc"),
+    (dict(burst_reserve_soc="0.01"), "burst_reserve_soc"),
 ])
 def test_bad_parameters(kwargs, fragment):
     with pytest.raises(InputError, match=fragment) as exc:
         ECMS(**kwargs)
     assert "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("name", ["ecms", "ecms-trip"])
+def test_burst_reserve_holds_charge_after_a_burst(veh, name):
+    """Once the trip has asked for a burst (conftest.bursty_cycle's first acceleration), ECMS
+    and ECMS-trip keep ~0.01 of SOC above the floor on the cruise that follows (without the rule
+    both sustain at the floor itself), so the battery is there for the second burst; before the
+    first burst they drive alike, and on a built-in cycle (no burst) the rule changes nothing."""
+    from conftest import bursty_cycle
+
+    cyc = bursty_cycle()
+    kind = type(get_strategy(name))
+    assert kind().burst_reserve_soc == 0.01
+    runs = [simulate(veh, cyc, kind(burst_reserve_soc=r), 0.34) for r in (0.0, 0.01)]
+    (bare, kept) = (np.asarray(r.trajectory["soc_next"]) for r in runs)
+    cruise = slice(60, 645)
+    assert np.min(bare[cruise]) < veh.battery.soc_min + 0.002
+    assert np.min(kept[cruise]) > veh.battery.soc_min + 0.008
+    assert np.array_equal(bare[:15], kept[:15])
+    assert runs[1].summary["shortfall_s"] == 0
+    nedc = phev_ems.load_cycle("nedc")
+    a, b = (simulate(veh, nedc, kind(burst_reserve_soc=r), 0.3).summary for r in (0.0, 0.01))
+    assert a["cost_corrected_cny"] == pytest.approx(b["cost_corrected_cny"], rel=1e-9)
 
 
 def test_cli_simulate_ecms_json(capsys):

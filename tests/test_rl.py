@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_TRAIN
+from conftest import TINY_TRAIN, bursty_cycle
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
@@ -814,19 +814,6 @@ def test_vmapped_envs_equal_single_envs(veh):
             assert float(states.soc[i]) == pytest.approx(float(singles[i].soc), abs=1e-7)
             assert int(states.t[i]) == int(singles[i].t) and bool(done[i]) == bool(di)
             assert bool(states.engine_on[i]) == bool(singles[i].engine_on)
-
-
-def bursty_cycle():
-    """Standstill, 0 -> 90 km/h in 15 s (~70 kW at the wheel), a 10-minute cruise at 60 km/h
-    that an EV-only policy drives on the battery down to its floor, then 60 -> 100 km/h in 10 s
-    (~68 kW): the second burst asks for more than the engine-generator gives alone (~53 kW)."""
-    from phev_ems.cycles import cycle_from_arrays
-
-    v = np.concatenate([np.zeros(5), np.linspace(0, 90, 16)[1:], np.full(20, 90.0),
-                        np.linspace(90, 60, 11)[1:], np.full(600, 60.0),
-                        np.linspace(60, 100, 11)[1:], np.full(10, 100.0),
-                        np.linspace(100, 0, 21)[1:], np.zeros(5)])
-    return cycle_from_arrays("bursty", np.arange(v.size, dtype=float), v)
 
 
 def test_burst_reserve_follows_the_trace_after_a_burst(veh):

@@ -35,6 +35,12 @@ produces inf or NaN."""
 
 # --------------------------------------------------------------------------- strategies
 
+BURST_RESERVE_SOC = 0.01
+"""The charge reserve [-] the causal strategies (ECMS, ECMS-trip, the trained agent) hold above
+the usable floor once a trip has asked for a burst (powertrain.burst_seen), to its end: ~85 Wh of
+the built-in battery, some 10 s of a 30 kW deficit beyond what the engine-generator gives alone
+(docs/pdqn_td3.md, "Stop 33: a reserve once a trip has asked for a burst")."""
+
 TORQUE_POINTS = 121
 """Engine torque grid points over [0, max torque] of DP and ECMS (paper: 121)."""
 SOC_POINTS = 241

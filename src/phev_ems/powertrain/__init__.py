@@ -19,6 +19,8 @@ from .step import (
                    SERIES,
                    Mechanics,
                    StepOut,
+                   burst_power_w,
+                   burst_seen,
                    engine_limits,
                    hold_reserve,
                    join_start_fuel,
@@ -28,11 +30,13 @@ from .step import (
                    start_cost_cny,
                    step,
                    step_cost_cny,
+                   trip_reserve_soc,
 )
 
 __all__ = [
     "wheel_demand", "mechanics", "battery", "power_limits", "stored_energy_kwh", "end_soc_credit_cny", "step", "step_cost_cny",
-    "engine_limits", "hold_reserve", "regen_allowed", "Mechanics", "StepOut", "BatteryStep", "MODE_NAMES", "EV",
+    "engine_limits", "hold_reserve", "burst_power_w", "burst_seen", "trip_reserve_soc",
+    "regen_allowed", "Mechanics", "StepOut", "BatteryStep", "MODE_NAMES", "EV",
     "SERIES", "PARALLEL", "ENGINE_DIRECT", "REGEN", "MECH_BRAKE",
     "split_start_fuel", "join_start_fuel", "start_cost_cny",
 ]

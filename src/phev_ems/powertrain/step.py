@@ -282,6 +282,40 @@ def hold_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, eng
             jnp.where(use, k_f, jnp.asarray(clutch, jnp.float32)))
 
 
+BURST_FRACTION = 0.8
+"""A trip's demand counts as a burst above this fraction of the generator's full electric power
+in series, at the wheel (:func:`burst_power_w`): at the floor the engine-generator alone then
+barely follows it, or not at all."""
+
+
+def burst_power_w(veh: Vehicle):
+    """The wheel power [W] above which a step's demand is a burst: BURST_FRACTION of the
+    generator's full electric power in series (the built-in DM-i: 0.8 x 61.8 kW = 49.4 kW; the
+    peak of 3xWLTC is 41 kW, of US06 82 kW; with the battery at its floor the car meets up to
+    ~53 kW)."""
+    series = veh.engine.series_torque_by_power_nm
+    return BURST_FRACTION * (series.x0 + series.dx * (series.values.shape[0] - 1))
+
+
+def burst_seen(veh: Vehicle, seen, wheel_speed_rad_per_s, demand_torque_nm):
+    """Whether the trip has asked for a burst (:func:`burst_power_w`) up to and including this
+    step: ``seen`` (the previous steps') or this step's wheel power above it."""
+    power_w = jnp.asarray(wheel_speed_rad_per_s) * jnp.asarray(demand_torque_nm)
+    return jnp.asarray(seen, bool) | (power_w > burst_power_w(veh))
+
+
+def trip_reserve_soc(reserve_soc, burst_reserve_soc, burst):
+    """The charge reserve [-] of a step: ``reserve_soc``, or ``burst_reserve_soc`` if larger
+    once the trip has asked for a burst (``burst``, :func:`burst_seen`): a trip that asks for
+    one asks for more (US06), and with the battery at its floor the engine-generator alone cannot
+    follow them. A Python float when ``burst_reserve_soc`` is 0 (static: the rule is traced only
+    when it can apply)."""
+    if float(burst_reserve_soc) <= 0.0:
+        return reserve_soc
+    return jnp.where(jnp.asarray(burst, bool), max(float(reserve_soc), float(burst_reserve_soc)),
+                     jnp.float32(reserve_soc))
+
+
 def _pick(use, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(use, x, y), a, b)
 

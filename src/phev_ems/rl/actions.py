@@ -14,7 +14,14 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ..powertrain import engine_limits, hold_reserve, mechanics
+from ..powertrain import (  # noqa: F401  (burst_power_w: the rule's threshold, for callers)
+    burst_power_w,
+    burst_seen,
+    engine_limits,
+    hold_reserve,
+    mechanics,
+    trip_reserve_soc,
+)
 from ..vehicle import Vehicle
 
 N_DISCRETE = 2
@@ -36,38 +43,6 @@ RESERVE_SOC = 0.01
 """The agent's charge reserve above the usable floor [-] (:func:`decode_with_reserve`): 0.01 of
 the built-in 8.5 kWh battery is ~85 Wh, some 10 s of a 30 kW deficit beyond what the generator
 gives (docs/pdqn_td3.md, "Aggressive and noisy trips": 0.02 was measured and not kept)."""
-
-
-BURST_FRACTION = 0.8
-"""A trip's demand counts as a burst above this fraction of the generator's full electric power
-in series, at the wheel (:func:`burst_power_w`): at the floor the engine-generator alone then
-barely follows it, or not at all."""
-
-
-def burst_power_w(veh: Vehicle):
-    """The wheel power [W] above which a step's demand is a burst: BURST_FRACTION of the
-    generator's full electric power in series (the built-in DM-i: 0.8 x 61.8 kW = 49.4 kW; the
-    peak of 3xWLTC is 41 kW, of US06 82 kW; with the battery at its floor the car meets up to
-    ~53 kW)."""
-    series = veh.engine.series_torque_by_power_nm
-    return BURST_FRACTION * (series.x0 + series.dx * (series.values.shape[0] - 1))
-
-
-def burst_seen(veh: Vehicle, seen, wheel_speed_rad_per_s, demand_torque_nm):
-    """Whether the trip has asked for a burst (:func:`burst_power_w`) up to and including this
-    step: ``seen`` (the previous steps') or this step's wheel power above it."""
-    power_w = jnp.asarray(wheel_speed_rad_per_s) * jnp.asarray(demand_torque_nm)
-    return jnp.asarray(seen, bool) | (power_w > burst_power_w(veh))
-
-
-def trip_reserve_soc(reserve_soc, burst_reserve_soc, burst):
-    """The charge reserve [-] of a step: ``reserve_soc``, or ``burst_reserve_soc`` if larger
-    once the trip has asked for a burst (``burst``, :func:`burst_seen`). A Python float when
-    ``burst_reserve_soc`` is 0 (static: the rule is traced only when it can apply)."""
-    if float(burst_reserve_soc) <= 0.0:
-        return reserve_soc
-    return jnp.where(jnp.asarray(burst, bool), max(float(reserve_soc), float(burst_reserve_soc)),
-                     jnp.float32(reserve_soc))
 
 
 def decode_with_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s,

@@ -8,7 +8,7 @@ import difflib
 import math
 from dataclasses import dataclass, field, fields, replace
 
-from ..defaults import ALGOS, TRAIN_STEPS
+from ..defaults import ALGOS, BURST_RESERVE_SOC, TRAIN_STEPS
 from ..errors import InputError
 from . import env as E
 from .actions import MODE_PARAMS
@@ -33,10 +33,11 @@ stop 31. The common step's projection keeps the car on the trace at the floor (d
 14.1), and the reserve rule's load following in the band cost the DP teacher 0.85 % on 3xWLTC
 and the agent ~0.9 points over the ten cases (docs/pdqn_td3.md, "Stop 31: no charge reserve")."""
 
-AGENT_BURST_RESERVE_SOC = 0.01
+AGENT_BURST_RESERVE_SOC = BURST_RESERVE_SOC
 """The agent's charge reserve once the trip has asked for a burst [-] (EnvConfig.
-burst_reserve_soc; actions.RESERVE_SOC, ~85 Wh of the built-in battery): the reserve of stops
-15-30, held only on a trip that has asked for more than ~80 % of what the engine-generator gives.
+burst_reserve_soc; defaults.BURST_RESERVE_SOC, 0.01, ~85 Wh of the built-in battery): the
+reserve of stops 15-30, held only on a trip that has asked for more than ~80 % of what the
+engine-generator gives.
 No standard cycle comes near that, so the training on 3xWLTC and its results there are the same
 to the bit; on US06 it follows the trace (docs/pdqn_td3.md, "Stop 33: a reserve once a trip has
 asked for a burst")."""

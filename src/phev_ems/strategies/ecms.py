@@ -20,11 +20,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..defaults import BURST_RESERVE_SOC, POWER_TOL_W, TORQUE_POINTS
 from ..defaults import INFEASIBLE_COST_CNY as BIG
-from ..defaults import POWER_TOL_W, TORQUE_POINTS
 from ..errors import InputError
 from ..powertrain.controls import at_soc, control_grid, tabulate
-from ..powertrain.step import start_cost_cny
+from ..powertrain.step import burst_seen, hold_reserve, start_cost_cny, trip_reserve_soc
 from .base import Action, Observation, Strategy, static, trip_distances_m
 from .registry import register_strategy
 
@@ -61,6 +61,13 @@ class ECMS(Strategy):
     torque_points : int, default 121 (static)
         Engine torque grid points over [0, max torque], as in DP's control grid
         (:func:`phev_ems.powertrain.controls.control_grid`): 2 x ``torque_points`` controls per step.
+    burst_reserve_soc : float, default 0.01 (static) [-]
+        Once the trip has asked for a burst (a wheel power above 80 % of the generator's full
+        power, :func:`phev_ems.powertrain.burst_seen`), the chosen control is passed through the
+        charge-reserve rule :func:`phev_ems.powertrain.hold_reserve` with this reserve above
+        ``soc_min`` to the trip's end: below it, the engine covers all the traction it can. The
+        trained agent's rule (its ``burst_reserve_soc``); no built-in cycle asks for a burst.
+        0: none (the strategy before stop 33).
 
     Per step, the controls are tabulated once for the whole cycle in :meth:`prepare`
     (:func:`phev_ems.powertrain.controls.tabulate`: fuel cost, battery power with and without
@@ -76,11 +83,17 @@ class ECMS(Strategy):
     k_soc: float = 2.0
     soc_target: float = 0.31
     torque_points: int = static(TORQUE_POINTS)
+    burst_reserve_soc: float = static(BURST_RESERVE_SOC)
 
     def __post_init__(self):
         tp = self.torque_points
         if isinstance(tp, bool) or not isinstance(tp, (int, np.integer)) or tp < 2:
             raise InputError(f"{self.name}: torque_points must be an integer >= 2, got {tp!r}")
+        r = self.burst_reserve_soc
+        if (isinstance(r, (bool, str)) or not isinstance(r, (int, float, np.number))
+                or not 0.0 <= float(r) <= 0.2):
+            raise InputError(f"{self.name}: burst_reserve_soc must be a number in [0, 0.2], "
+                             f"got {r!r}")
         for label, ok, what in self._checks():
             raw = getattr(self, label)
             v = _number(label, raw)
@@ -102,8 +115,24 @@ class ECMS(Strategy):
         """lambda(SOC) [-], the weight on the electricity cost."""
         return jnp.maximum(self.lambda0 + self.k_soc * (self.soc_target - soc), 0.0)
 
+    def init_state(self):
+        return jnp.asarray(False)   # the trip asked for a burst before this step
+
     def act(self, veh, state, obs: Observation):
-        return state, self.choose(veh, obs.prep, obs, self.equivalence_factor(obs.soc))
+        burst = burst_seen(veh, state, obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
+        act = self.choose(veh, obs.prep, obs, self.equivalence_factor(obs.soc))
+        return burst, self.hold(veh, obs, act, burst)
+
+    def hold(self, veh, obs: Observation, act: Action, burst) -> Action:
+        """``act`` through the charge-reserve rule once the trip has asked for a burst
+        (``burst``; :func:`~phev_ems.powertrain.hold_reserve` with ``burst_reserve_soc``)."""
+        if float(self.burst_reserve_soc) <= 0.0:
+            return act
+        reserve = trip_reserve_soc(0.0, self.burst_reserve_soc, burst)
+        torque, clutch = hold_reserve(veh, obs.soc, obs.wheel_speed_rad_per_s,
+                                      obs.demand_torque_nm, act.engine_torque_nm, act.clutch,
+                                      obs.dt_s, reserve)
+        return Action(torque, clutch)
 
     def choose(self, veh, table, obs: Observation, lam, keep_on=False) -> Action:
         """The admissible control of least ``J`` with the electricity weight ``lam`` [-];
@@ -183,18 +212,21 @@ class ECMSTrip(ECMS):
                                     ("min_on_s", lambda v: v >= 0.0, ">= 0"))
 
     def init_state(self):
-        # (SOC0, set on the first step [-]; time the engine has run since its start [s])
-        return jnp.float32(-1.0), jnp.float32(0.0)
+        # (SOC0, set on the first step [-]; time the engine has run since its start [s]; a
+        # burst asked for before the step)
+        return jnp.float32(-1.0), jnp.float32(0.0), jnp.asarray(False)
 
     def prepare(self, veh, obs: Observation):
         done_m, trip_m = trip_distances_m(obs)
         return TripPrep(super().prepare(veh, obs), done_m / jnp.maximum(trip_m, 1.0))
 
     def act(self, veh, state, obs: Observation):
-        soc0, on_s = state
+        soc0, on_s, burst = state
         soc0 = jnp.where(soc0 < 0, obs.soc, soc0)
         ref = soc0 - (soc0 - self.soc_end) * obs.prep.progress
         lam = jnp.maximum(self.lambda0 + self.k_soc * (ref - obs.soc), 0.0)
         act = self.choose(veh, obs.prep.table, obs, lam, keep_on=on_s < self.min_on_s)
+        burst = burst_seen(veh, burst, obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
+        act = self.hold(veh, obs, act, burst)
         on_s = jnp.where(act.engine_torque_nm > 0, on_s + obs.dt_s, 0.0)
-        return (soc0, on_s.astype(jnp.float32)), act
+        return (soc0, on_s.astype(jnp.float32), burst), act
