@@ -851,6 +851,9 @@ def test_burst_reserve_follows_the_trace_after_a_burst(veh):
                       shaping="none", charge_band=0.005, reserve_soc=0.0)
     assert cfg.env.burst_reserve_soc == 0.01
     p = E.make_env_params(veh, cyc, cfg.env)
+    assert p.burst_reserve_soc == 0.01
+    # On a cycle that never asks for a burst the rule is not traced at all.
+    assert E.make_env_params(veh, phev_ems.load_cycle("nedc"), cfg.env).burst_reserve_soc == 0
 
     def run(carry, _):
         s, o = carry

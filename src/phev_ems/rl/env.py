@@ -137,7 +137,7 @@ class EnvParams:
     """The charge reserve above the usable floor [-] (EnvConfig.reserve_soc; 0: none)."""
     burst_reserve_soc: float = field(default=0.0, metadata=dict(static=True))
     """The charge reserve once the trip has asked for a burst [-] (EnvConfig.burst_reserve_soc;
-    0: none)."""
+    0: none, and 0 where no step of the cycle asks for one: :func:`make_env_params`)."""
 
     @property
     def n_steps(self) -> int:
@@ -321,6 +321,13 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
     if min(ends) < 2:
         raise InputError(f"trip_ends = {s.trip_ends} leaves trips of fewer than 2 steps on this "
                          f"{n}-step cycle")
+    # No step of the cycle (or of its copies) asks for a burst: the burst reserve can never
+    # apply, so it is not traced (the same numbers; on the built-in cycles the step and the
+    # teacher's candidates then skip the reserve rule's second pass through the mechanics).
+    burst_reserve = float(s.burst_reserve_soc)
+    if burst_reserve > 0.0 and not bool(jnp.any(burst_seen(
+            vehicle, False, f(ca.wheel_speed_rad_per_s), f(ca.demand_torque_nm)))):
+        burst_reserve = 0.0
     pot, pot_soc = (None, None) if s.shaping == "none" else dp_potential(
         vehicle, cycles, ends, potential_file)
     # The copies one after the other: copy c's ends (and the trips that end there) lie in its
@@ -336,7 +343,7 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
                      float(s.trip_start_max), pot, pot_soc, jnp.asarray(all_ends, jnp.int32),
                      float(s.charge_band),
                      f(trip_distance_m(ca.demand_torque_nm, ca.dt_s)),  # the same running sum
-                     begins, len(cycles), float(s.reserve_soc), float(s.burst_reserve_soc))
+                     begins, len(cycles), float(s.reserve_soc), burst_reserve)
 
 
 def dp_potential(vehicle: Vehicle, cycle, ends=None, file=None):
