@@ -41,10 +41,6 @@ from phev_ems.powertrain import (
     REGEN,
     SERIES,
     battery,
-    burst_init,
-    burst_power_w,
-    burst_seen,
-    cycle_may_burst,
     mechanics,
     step,
     step_cost_cny,
@@ -393,34 +389,3 @@ def test_projection_switches_a_capped_clutched_engine_to_series(veh):
     capped, _, lack_capped = _evaluate(veh, soc, w, d, t, k, 1.0)
     assert not bool(met) and float(k) == 1.0 and float(lack_capped) > 3000.0
 
-
-
-@settings(max_examples=30, deadline=None)
-@given(hnp.arrays(np.float64, st.integers(1, 40),
-                  elements=st.floats(-40e3, 90e3, allow_nan=False)))
-def test_burst_rule_is_a_trailing_five_step_mean(veh, power_w):
-    """powertrain.burst_seen, step by step along a trip: seen from the first step whose mean
-    wheel power over the last 5 steps (zeros before the trip's start) exceeds burst_power_w, and
-    for ever after; one step of a high peak alone (a driver's speed noise) is not a burst; and
-    cycle_may_burst, the check that lets the rule be left out, is an upper bound of it."""
-    limit = float(burst_power_w(veh))
-    p = power_w.astype(np.float32)
-    state, seen = burst_init(), []
-    for x in p:      # wheel speed 1 rad/s: the demand torque is the power
-        state = burst_seen(veh, state, 1.0, float(x))
-        seen.append(bool(state.seen))
-    mean = np.convolve(p.astype(float), np.ones(5) / 5)[:p.size]
-    first = np.flatnonzero(mean > limit * (1 + 1e-6))
-    expect = np.zeros(p.size, bool)
-    if first.size:
-        expect[first[0]:] = True
-    close = np.abs(mean - limit) <= 1e-6 * limit          # float32 rounding at the limit
-    assert np.all((np.array(seen) == expect) | np.maximum.accumulate(close))
-    if any(seen):
-        assert cycle_may_burst(veh, np.ones(p.size), p)
-    for trace, burst in ((np.r_[np.full(10, 30e3), 72e3, np.full(10, 30e3)], False),
-                         (np.r_[np.full(10, 30e3), np.full(5, 55e3), np.full(10, 30e3)], True)):
-        state = burst_init()
-        for x in trace:   # one second at 72 kW in 30 kW driving (noise); five at 55 kW
-            state = burst_seen(veh, state, 1.0, float(x))
-        assert bool(state.seen) is burst

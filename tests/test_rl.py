@@ -830,14 +830,11 @@ def test_burst_reserve_follows_the_trace_after_a_burst(veh):
     power_w = ca.wheel_speed_rad_per_s * ca.demand_torque_nm
     limit = float(X.burst_power_w(veh))
     assert limit == pytest.approx(0.8 * 61.8e3, rel=1e-3)
-    mean5 = np.convolve(power_w, np.ones(5) / 5)[:power_w.size]   # zeros before the start
-    over = np.flatnonzero(mean5 > limit)
-    assert 10 < over[0] < 20 and over[-1] > 640          # both bursts, over 5 s
+    over = np.flatnonzero(power_w > limit)
+    assert over[0] < 20 and over[-1] > 640           # both bursts
     for name in phev_ems.BUILTIN_CYCLES:
         c = cycle_arrays(veh, phev_ems.load_cycle(name))
         assert np.max(c.wheel_speed_rad_per_s * c.demand_torque_nm) < 0.9 * limit, name
-        assert not X.cycle_may_burst(veh, c.wheel_speed_rad_per_s, c.demand_torque_nm)
-    assert X.cycle_may_burst(veh, ca.wheel_speed_rad_per_s, ca.demand_torque_nm)
     actor = [dict(w=jnp.zeros((7, 2)), b=jnp.array([0.5, 0.0]))]
     critic = [dict(w=jnp.zeros((9, 3)), b=jnp.array([1.0, 0.0, -10.0]))]   # EV always
     pol = PolicyStrategy(actor, critic, observation="trip", charge_band=0.005, reserve_soc=0.0)
@@ -862,7 +859,7 @@ def test_burst_reserve_follows_the_trace_after_a_burst(veh):
         s, o = carry
         k, x = A.greedy(cfg, pol.actor, pol.critic, o)
         s, o, _, _, info = E.step(p, s, *X.to_env_action(cfg.action_modes, k, x))
-        return (s, o), (info["soc"], s.burst.seen)
+        return (s, o), (info["soc"], s.burst)
 
     s0, o0 = E.reset(p, jax.random.PRNGKey(0), soc0)
     _, (soc, burst) = jax.jit(lambda c: jax.lax.scan(run, c, None, length=p.n_steps))((s0, o0))

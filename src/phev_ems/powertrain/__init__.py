@@ -17,13 +17,10 @@ from .step import (
                    PARALLEL,
                    REGEN,
                    SERIES,
-                   BurstState,
                    Mechanics,
                    StepOut,
-                   burst_init,
                    burst_power_w,
                    burst_seen,
-                   cycle_may_burst,
                    engine_limits,
                    hold_reserve,
                    join_start_fuel,
@@ -38,8 +35,7 @@ from .step import (
 
 __all__ = [
     "wheel_demand", "mechanics", "battery", "power_limits", "stored_energy_kwh", "end_soc_credit_cny", "step", "step_cost_cny",
-    "engine_limits", "hold_reserve", "BurstState", "burst_init", "burst_power_w", "burst_seen",
-    "cycle_may_burst", "trip_reserve_soc",
+    "engine_limits", "hold_reserve", "burst_power_w", "burst_seen", "trip_reserve_soc",
     "regen_allowed", "Mechanics", "StepOut", "BatteryStep", "MODE_NAMES", "EV",
     "SERIES", "PARALLEL", "ENGINE_DIRECT", "REGEN", "MECH_BRAKE",
     "split_start_fuel", "join_start_fuel", "start_cost_cny",

@@ -283,64 +283,25 @@ def hold_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, eng
 
 
 BURST_FRACTION = 0.8
-"""A trip's demand counts as a burst where its mean wheel power over BURST_WINDOW_STEPS exceeds
-this fraction of the generator's full electric power in series (:func:`burst_power_w`): at the
-floor the engine-generator alone then barely follows it, or not at all."""
-
-BURST_WINDOW_STEPS = 5
-"""Steps of the burst's mean wheel power (5 s on the 1 s steps of every cycle here): a sustained
-demand, what a 0.01 reserve (~85 Wh, ~10 s of a 30 kW deficit) is for. The 1 s peaks of a
-driver's speed noise do not count: 3xWLTC driven with 1 km/h of it (cycles.jittered, 0.3 m/s)
-peaks at 68-82 kW for a second but stays below 47 kW over 5 s, while US06 holds 56 kW over 5 s,
-and 2xNREL13 60 kW."""
-
-
-class BurstState(NamedTuple):
-    """What the burst rule (:func:`burst_seen`) carries from step to step of a trip."""
-
-    seen: jax.Array
-    """The trip has asked for a burst (bool)."""
-    recent_w: jax.Array
-    """Wheel power of the trip's last BURST_WINDOW_STEPS - 1 steps, oldest first [W] (0 before
-    the trip's start)."""
-
-
-def burst_init() -> BurstState:
-    """The burst rule's state at a trip's start: nothing seen, no power before it."""
-    return BurstState(jnp.asarray(False), jnp.zeros(BURST_WINDOW_STEPS - 1, jnp.float32))
+"""A trip's demand counts as a burst above this fraction of the generator's full electric power
+in series, at the wheel (:func:`burst_power_w`): at the floor the engine-generator alone then
+barely follows it, or not at all."""
 
 
 def burst_power_w(veh: Vehicle):
-    """The mean wheel power [W] over BURST_WINDOW_STEPS above which a trip asks for a burst:
-    BURST_FRACTION of the generator's full electric power in series (the built-in DM-i:
-    0.8 x 61.8 kW = 49.4 kW; 3xWLTC peaks at 41 kW, US06 at 82 kW; with the battery at its floor
-    the car meets up to ~53 kW)."""
+    """The wheel power [W] above which a step's demand is a burst: BURST_FRACTION of the
+    generator's full electric power in series (the built-in DM-i: 0.8 x 61.8 kW = 49.4 kW; the
+    peak of 3xWLTC is 41 kW, of US06 82 kW; with the battery at its floor the car meets up to
+    ~53 kW)."""
     series = veh.engine.series_torque_by_power_nm
     return BURST_FRACTION * (series.x0 + series.dx * (series.values.shape[0] - 1))
 
 
-def burst_seen(veh: Vehicle, state: BurstState, wheel_speed_rad_per_s,
-               demand_torque_nm) -> BurstState:
-    """The burst rule's state after this step (``state``: before it, :func:`burst_init` at the
-    trip's start): ``seen`` once the mean wheel power of the trip's last BURST_WINDOW_STEPS
-    steps, this one included, has exceeded :func:`burst_power_w`."""
-    power_w = (jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
-               * jnp.asarray(demand_torque_nm, jnp.float32))
-    recent = jnp.asarray(state.recent_w, jnp.float32)
-    mean_w = (jnp.sum(recent, axis=-1) + power_w) / BURST_WINDOW_STEPS
-    seen = jnp.asarray(state.seen, bool) | (mean_w > burst_power_w(veh))
-    return BurstState(seen, jnp.concatenate([recent[..., 1:], power_w[..., None]], axis=-1))
-
-
-def cycle_may_burst(veh: Vehicle, wheel_speed_rad_per_s, demand_torque_nm) -> bool:
-    """Whether some trip on this cycle (from any step) could ask for a burst: a mean over
-    BURST_WINDOW_STEPS of the positive wheel powers above :func:`burst_power_w`, an upper bound
-    of :func:`burst_seen`'s means (in float64, with a margin of 1e-5). False: the burst rule can
-    be left out."""
-    p = np.maximum(np.asarray(wheel_speed_rad_per_s, float) * np.asarray(demand_torque_nm, float),
-                   0.0)
-    mean = np.convolve(p, np.ones(BURST_WINDOW_STEPS) / BURST_WINDOW_STEPS)[:p.size]
-    return bool(np.any(mean > float(burst_power_w(veh)) * (1.0 - 1e-5)))
+def burst_seen(veh: Vehicle, seen, wheel_speed_rad_per_s, demand_torque_nm):
+    """Whether the trip has asked for a burst (:func:`burst_power_w`) up to and including this
+    step: ``seen`` (the previous steps') or this step's wheel power above it."""
+    power_w = jnp.asarray(wheel_speed_rad_per_s) * jnp.asarray(demand_torque_nm)
+    return jnp.asarray(seen, bool) | (power_w > burst_power_w(veh))
 
 
 def trip_reserve_soc(reserve_soc, burst_reserve_soc, burst):

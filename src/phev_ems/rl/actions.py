@@ -14,10 +14,9 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ..powertrain import (  # noqa: F401  (the burst rule's parts, for callers)
+from ..powertrain import (  # noqa: F401  (burst_power_w: the rule's threshold, for callers)
     burst_power_w,
     burst_seen,
-    cycle_may_burst,
     engine_limits,
     hold_reserve,
     mechanics,

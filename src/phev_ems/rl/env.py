@@ -33,21 +33,14 @@ from ..defaults import (
     TORQUE_TOL_NM,
 )
 from ..errors import InputError
-from ..powertrain import (
-    BurstState,
-    burst_init,
-    burst_seen,
-    cycle_may_burst,
-    mechanics,
-    step_cost_cny,
-)
+from ..powertrain import mechanics, step_cost_cny
 from ..powertrain import step as pt_step
-from ..powertrain.step import BURST_WINDOW_STEPS
 from ..runfolder import save_npz, verify_npz
 from ..simulation import CycleArrays, check_soc0, cycle_arrays
 from ..vehicle import Vehicle
 from .actions import (  # noqa: F401
     RESERVE_SOC,
+    burst_seen,
     decode_action,
     decode_agent_action,
     decode_with_reserve,
@@ -161,8 +154,7 @@ class EnvState(NamedTuple):
     d0: jax.Array = 0.0           # distance of the cycle before the trip's start [m]
     end: jax.Array = 0            # index of the trip's end in EnvParams.trip_end_steps (0: the cycle's)
     t0: jax.Array = 0             # step where the car started (the ``history`` observation's past)
-    burst: BurstState = BurstState(False, (0.0,) * (BURST_WINDOW_STEPS - 1))  # the burst rule's
-    # state before this step (powertrain.burst_seen; carried only where the rule can apply)
+    burst: jax.Array = False      # the trip asked for a burst before this step (actions.burst_seen)
 
 
 @dataclass(frozen=True)
@@ -329,12 +321,12 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
     if min(ends) < 2:
         raise InputError(f"trip_ends = {s.trip_ends} leaves trips of fewer than 2 steps on this "
                          f"{n}-step cycle")
-    # No trip on the cycle (or its copies) can ask for a burst: the burst reserve can never
+    # No step of the cycle (or of its copies) asks for a burst: the burst reserve can never
     # apply, so it is not traced (the same numbers; on the built-in cycles the step and the
     # teacher's candidates then skip the reserve rule's second pass through the mechanics).
     burst_reserve = float(s.burst_reserve_soc)
-    if burst_reserve > 0.0 and not cycle_may_burst(vehicle, ca.wheel_speed_rad_per_s,
-                                                   ca.demand_torque_nm):
+    if burst_reserve > 0.0 and not bool(jnp.any(burst_seen(
+            vehicle, False, f(ca.wheel_speed_rad_per_s), f(ca.demand_torque_nm)))):
         burst_reserve = 0.0
     pot, pot_soc = (None, None) if s.shaping == "none" else dp_potential(
         vehicle, cycles, ends, potential_file)
@@ -663,7 +655,7 @@ def reset(p: EnvParams, key, soc0=None):
     t0 = (first + jnp.where(p.trip_start_max > 0, t0, 0)).astype(jnp.int32)
     d0 = p.distance_m[t0] if p.distance_m is not None else jnp.float32(0.0)
     s = EnvState(t0, soc0, jnp.float32(0.0), jnp.float32(0.0), jnp.asarray(False),
-                 jnp.float32(0.0), jnp.asarray(d0, jnp.float32), end, t0, burst_init())
+                 jnp.float32(0.0), jnp.asarray(d0, jnp.float32), end, t0, jnp.asarray(False))
     return s, _obs_at(p, s.t, soc0, s.engine_on, s.d0, s.end, s.t0, s.engine_on_s)
 
 
@@ -683,11 +675,10 @@ def step(p: EnvParams, s: EnvState, k, x):
     t = s.t
     w = p.wheel_speed_rad_per_s[t]
     td = p.demand_torque_nm[t]
-    burst = burst_seen(veh, s.burst, w, td) if p.burst_reserve_soc > 0 else s.burst
+    burst = burst_seen(veh, s.burst, w, td)
     torque, clutch, projected = decode_agent_action(veh, s.soc, w, td, k, x, p.dt_s, s.engine_on,
                                                     s.engine_on_s, p.min_on_s, p.charge_band,
-                                                    p.reserve_soc, p.burst_reserve_soc,
-                                                    burst.seen)
+                                                    p.reserve_soc, p.burst_reserve_soc, burst)
     out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s, s.engine_on)
     soc_next = out.batt.soc_next
     infeasible = projected | ~out.feasible

@@ -10,7 +10,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError
-from ..powertrain import burst_init, burst_seen
 from ..runfolder import save_npz, verify_npz
 from ..strategies.base import (
     Action,
@@ -23,6 +22,7 @@ from .actions import (
     MODE_PARAMS,
     PARAM_DIM,
     RESERVE_SOC,
+    burst_seen,
     decode_agent_action,
     to_env_action,
 )
@@ -67,8 +67,8 @@ class PolicyStrategy(Strategy):
     """The reserve once the trip has asked for a burst [-] (EnvConfig.burst_reserve_soc)."""
 
     def init_state(self):
-        # the time the engine has run since its last start [s]; the burst rule's state
-        return jnp.float32(0.0), burst_init()
+        # the time the engine has run since its last start [s]; a burst seen before the step
+        return jnp.float32(0.0), jnp.asarray(False)
 
     def prepare(self, veh, obs: Observation):
         """``trip``: the distance driven before each step and the trip's total [m], from the
@@ -94,8 +94,7 @@ class PolicyStrategy(Strategy):
     def act(self, veh, state, obs: Observation):
         on = jnp.asarray(False if obs.engine_on is None else obs.engine_on, bool)
         on_s = jnp.where(on, state[0], 0.0)   # the engine's time on to the previous step [s]
-        burst = (burst_seen(veh, state[1], obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
-                 if self.burst_reserve_soc > 0 else state[1])
+        burst = burst_seen(veh, state[1], obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
         if self.observation in ("trip", "history", "runs", "demand"):
             o = observe_trip(veh, obs.speed_mps, obs.demand_torque_nm, obs.soc,
                              obs.prep["distance_m"], obs.prep["trip_m"], obs.engine_on)
@@ -113,8 +112,7 @@ class PolicyStrategy(Strategy):
         torque, clutch, _ = decode_agent_action(veh, obs.soc, obs.wheel_speed_rad_per_s,
                                                 obs.demand_torque_nm, k, x, obs.dt_s, on, on_s,
                                                 self.min_on_s, self.charge_band,
-                                                self.reserve_soc, self.burst_reserve_soc,
-                                                burst.seen)
+                                                self.reserve_soc, self.burst_reserve_soc, burst)
         return ((on_s + obs.dt_s).astype(jnp.float32), burst), Action(torque, clutch)
 
 

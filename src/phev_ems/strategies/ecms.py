@@ -24,13 +24,7 @@ from ..defaults import BURST_RESERVE_SOC, POWER_TOL_W, TORQUE_POINTS
 from ..defaults import INFEASIBLE_COST_CNY as BIG
 from ..errors import InputError
 from ..powertrain.controls import at_soc, control_grid, tabulate
-from ..powertrain.step import (
-    burst_init,
-    burst_seen,
-    hold_reserve,
-    start_cost_cny,
-    trip_reserve_soc,
-)
+from ..powertrain.step import burst_seen, hold_reserve, start_cost_cny, trip_reserve_soc
 from .base import Action, Observation, Strategy, static, trip_distances_m
 from .registry import register_strategy
 
@@ -122,24 +116,23 @@ class ECMS(Strategy):
         return jnp.maximum(self.lambda0 + self.k_soc * (self.soc_target - soc), 0.0)
 
     def init_state(self):
-        return burst_init()   # the burst rule's state
+        return jnp.asarray(False)   # the trip asked for a burst before this step
 
     def act(self, veh, state, obs: Observation):
+        burst = burst_seen(veh, state, obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
         act = self.choose(veh, obs.prep, obs, self.equivalence_factor(obs.soc))
-        return self.hold(veh, state, obs, act)
+        return burst, self.hold(veh, obs, act, burst)
 
-    def hold(self, veh, burst, obs: Observation, act: Action):
-        """(the burst rule's state after the step, ``act`` through the charge-reserve rule once
-        the trip has asked for a burst: :func:`~phev_ems.powertrain.hold_reserve` with
-        ``burst_reserve_soc``), from the rule's state ``burst`` before the step."""
+    def hold(self, veh, obs: Observation, act: Action, burst) -> Action:
+        """``act`` through the charge-reserve rule once the trip has asked for a burst
+        (``burst``; :func:`~phev_ems.powertrain.hold_reserve` with ``burst_reserve_soc``)."""
         if float(self.burst_reserve_soc) <= 0.0:
-            return burst, act
-        burst = burst_seen(veh, burst, obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
-        reserve = trip_reserve_soc(0.0, self.burst_reserve_soc, burst.seen)
+            return act
+        reserve = trip_reserve_soc(0.0, self.burst_reserve_soc, burst)
         torque, clutch = hold_reserve(veh, obs.soc, obs.wheel_speed_rad_per_s,
                                       obs.demand_torque_nm, act.engine_torque_nm, act.clutch,
                                       obs.dt_s, reserve)
-        return burst, Action(torque, clutch)
+        return Action(torque, clutch)
 
     def choose(self, veh, table, obs: Observation, lam, keep_on=False) -> Action:
         """The admissible control of least ``J`` with the electricity weight ``lam`` [-];
@@ -219,9 +212,9 @@ class ECMSTrip(ECMS):
                                     ("min_on_s", lambda v: v >= 0.0, ">= 0"))
 
     def init_state(self):
-        # (SOC0, set on the first step [-]; time the engine has run since its start [s]; the
-        # burst rule's state)
-        return jnp.float32(-1.0), jnp.float32(0.0), burst_init()
+        # (SOC0, set on the first step [-]; time the engine has run since its start [s]; a
+        # burst asked for before the step)
+        return jnp.float32(-1.0), jnp.float32(0.0), jnp.asarray(False)
 
     def prepare(self, veh, obs: Observation):
         done_m, trip_m = trip_distances_m(obs)
@@ -233,6 +226,7 @@ class ECMSTrip(ECMS):
         ref = soc0 - (soc0 - self.soc_end) * obs.prep.progress
         lam = jnp.maximum(self.lambda0 + self.k_soc * (ref - obs.soc), 0.0)
         act = self.choose(veh, obs.prep.table, obs, lam, keep_on=on_s < self.min_on_s)
-        burst, act = self.hold(veh, burst, obs, act)
+        burst = burst_seen(veh, burst, obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
+        act = self.hold(veh, obs, act, burst)
         on_s = jnp.where(act.engine_torque_nm > 0, on_s + obs.dt_s, 0.0)
         return (soc0, on_s.astype(jnp.float32), burst), act
