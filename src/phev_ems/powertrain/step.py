@@ -272,14 +272,24 @@ def hold_reserve(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, eng
     strategy's action (the trained agent's, :mod:`phev_ems.rl.actions`), not of the physics: the
     returned action is what the simulator applies and records.
     """
-    w = jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
-    d = jnp.asarray(demand_torque_nm, jnp.float32)
-    m = mechanics(veh, w, d, engine_torque_nm, clutch, regen_allowed(veh, soc))
-    t_f, k_f = _fallback(veh, soc, w, m, dt_s, p_max_w=0.0, rescue=False)
-    use = (soc < veh.battery.soc_min + reserve_soc) & (m.motor_power_w > 0) & (
-        m.battery_power_w > 0)
-    return (jnp.where(use, t_f, engine_torque_nm),
-            jnp.where(use, k_f, jnp.asarray(clutch, jnp.float32)))
+    def held():
+        w = jnp.asarray(wheel_speed_rad_per_s, jnp.float32)
+        d = jnp.asarray(demand_torque_nm, jnp.float32)
+        m = mechanics(veh, w, d, engine_torque_nm, clutch, regen_allowed(veh, soc))
+        t_f, k_f = _fallback(veh, soc, w, m, dt_s, p_max_w=0.0, rescue=False)
+        use = (soc < veh.battery.soc_min + reserve_soc) & (m.motor_power_w > 0) & (
+            m.battery_power_w > 0)
+        return (jnp.where(use, t_f, engine_torque_nm).astype(jnp.float32),
+                jnp.where(use, k_f, jnp.asarray(clutch, jnp.float32)))
+
+    if isinstance(reserve_soc, jax.Array) and jnp.ndim(reserve_soc) == 0:
+        # A reserve that one step has and the next has not (trip_reserve_soc): the rule's pass
+        # through the mechanics only where there is one (in a sequential simulation the other
+        # branch is skipped; under vmap both run). Without one no action is changed.
+        unchanged = lambda: (jnp.asarray(engine_torque_nm, jnp.float32),  # noqa: E731
+                             jnp.asarray(clutch, jnp.float32))
+        return jax.lax.cond(reserve_soc > 0, held, unchanged)
+    return held()
 
 
 BURST_FRACTION = 0.8
