@@ -37,9 +37,8 @@ AGENT_BURST_RESERVE_SOC = BURST_RESERVE_SOC
 """The agent's charge reserve once the trip has asked for a burst [-] (EnvConfig.
 burst_reserve_soc; defaults.BURST_RESERVE_SOC, 0.01, ~85 Wh of the built-in battery): the
 reserve of stops 15-30, held only on a trip that has asked for more than ~80 % of what the
-engine-generator gives.
-No standard cycle comes near that, so the training on 3xWLTC and its results there are the same
-to the bit; on US06 it follows the trace (docs/pdqn_td3.md, "Stop 33: a reserve once a trip has
+engine-generator gives. No standard cycle comes near that, so the training on 3xWLTC and its
+results there are the same to the bit; on US06 it follows the trace (docs/pdqn_td3.md, "Stop 33: a reserve once a trip has
 asked for a burst")."""
 
 

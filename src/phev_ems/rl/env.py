@@ -154,7 +154,8 @@ class EnvState(NamedTuple):
     d0: jax.Array = 0.0           # distance of the cycle before the trip's start [m]
     end: jax.Array = 0            # index of the trip's end in EnvParams.trip_end_steps (0: the cycle's)
     t0: jax.Array = 0             # step where the car started (the ``history`` observation's past)
-    burst: jax.Array = False      # the trip asked for a burst before this step (actions.burst_seen)
+    burst: jax.Array = False      # the trip asked for a burst before this step (powertrain.
+    # burst_seen; tracked only where the burst reserve can apply, EnvParams.burst_reserve_soc)
 
 
 @dataclass(frozen=True)
@@ -230,9 +231,9 @@ class EnvConfig:
     rule."""
     burst_reserve_soc: float = 0.0
     """The charge reserve [-] once the trip has asked for a burst, a wheel power above
-    :func:`~phev_ems.rl.actions.burst_power_w` (80 % of the generator's full power: no standard
+    :func:`~phev_ems.powertrain.burst_power_w` (80 % of the generator's full power: no standard
     cycle of this project comes near it, US06 does within 90 s); from that step to the trip's end
-    it replaces ``reserve_soc`` if larger (:func:`~phev_ems.rl.actions.trip_reserve_soc`). A trip
+    it replaces ``reserve_soc`` if larger (:func:`~phev_ems.powertrain.trip_reserve_soc`). A trip
     that asks for one asks for more (US06, the logged drives of docs/results/other_cycles.md),
     and with the battery at its floor the engine-generator alone cannot follow them. 0: none.
     The trained policy applies the same rule."""
@@ -675,7 +676,7 @@ def step(p: EnvParams, s: EnvState, k, x):
     t = s.t
     w = p.wheel_speed_rad_per_s[t]
     td = p.demand_torque_nm[t]
-    burst = burst_seen(veh, s.burst, w, td)
+    burst = burst_seen(veh, s.burst, w, td) if p.burst_reserve_soc > 0 else s.burst
     torque, clutch, projected = decode_agent_action(veh, s.soc, w, td, k, x, p.dt_s, s.engine_on,
                                                     s.engine_on_s, p.min_on_s, p.charge_band,
                                                     p.reserve_soc, p.burst_reserve_soc, burst)

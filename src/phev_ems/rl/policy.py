@@ -94,7 +94,8 @@ class PolicyStrategy(Strategy):
     def act(self, veh, state, obs: Observation):
         on = jnp.asarray(False if obs.engine_on is None else obs.engine_on, bool)
         on_s = jnp.where(on, state[0], 0.0)   # the engine's time on to the previous step [s]
-        burst = burst_seen(veh, state[1], obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
+        burst = (burst_seen(veh, state[1], obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
+                 if self.burst_reserve_soc > 0 else state[1])
         if self.observation in ("trip", "history", "runs", "demand"):
             o = observe_trip(veh, obs.speed_mps, obs.demand_torque_nm, obs.soc,
                              obs.prep["distance_m"], obs.prep["trip_m"], obs.engine_on)

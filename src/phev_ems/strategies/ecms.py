@@ -119,20 +119,21 @@ class ECMS(Strategy):
         return jnp.asarray(False)   # the trip asked for a burst before this step
 
     def act(self, veh, state, obs: Observation):
-        burst = burst_seen(veh, state, obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
         act = self.choose(veh, obs.prep, obs, self.equivalence_factor(obs.soc))
-        return burst, self.hold(veh, obs, act, burst)
+        return self.hold(veh, state, obs, act)
 
-    def hold(self, veh, obs: Observation, act: Action, burst) -> Action:
-        """``act`` through the charge-reserve rule once the trip has asked for a burst
-        (``burst``; :func:`~phev_ems.powertrain.hold_reserve` with ``burst_reserve_soc``)."""
+    def hold(self, veh, burst, obs: Observation, act: Action):
+        """(whether the trip has asked for a burst up to this step, ``act`` through the
+        charge-reserve rule once it has: :func:`~phev_ems.powertrain.hold_reserve` with
+        ``burst_reserve_soc``), from ``burst`` before the step; the rule off: both unchanged."""
         if float(self.burst_reserve_soc) <= 0.0:
-            return act
+            return burst, act
+        burst = burst_seen(veh, burst, obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
         reserve = trip_reserve_soc(0.0, self.burst_reserve_soc, burst)
         torque, clutch = hold_reserve(veh, obs.soc, obs.wheel_speed_rad_per_s,
                                       obs.demand_torque_nm, act.engine_torque_nm, act.clutch,
                                       obs.dt_s, reserve)
-        return Action(torque, clutch)
+        return burst, Action(torque, clutch)
 
     def choose(self, veh, table, obs: Observation, lam, keep_on=False) -> Action:
         """The admissible control of least ``J`` with the electricity weight ``lam`` [-];
@@ -226,7 +227,6 @@ class ECMSTrip(ECMS):
         ref = soc0 - (soc0 - self.soc_end) * obs.prep.progress
         lam = jnp.maximum(self.lambda0 + self.k_soc * (ref - obs.soc), 0.0)
         act = self.choose(veh, obs.prep.table, obs, lam, keep_on=on_s < self.min_on_s)
-        burst = burst_seen(veh, burst, obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
-        act = self.hold(veh, obs, act, burst)
+        burst, act = self.hold(veh, burst, obs, act)
         on_s = jnp.where(act.engine_torque_nm > 0, on_s + obs.dt_s, 0.0)
         return (soc0, on_s.astype(jnp.float32), burst), act
