@@ -105,6 +105,9 @@ class Config:
     discrete action, and with twice their width (and minibatches of 64, batch_size) 10 seeds
     gave 3xWLTC 1.78 / 2.38 % against 1.89 / 2.55 and the ten cases of issue #12 2.59 %
     against 2.74, training ~20-30 % slower (docs/pdqn_td3.md, "Stop 32")."""
+    critic_norm: bool = False
+    """Layer normalization (no learned scale or shift) on the critics' hidden layers, before
+    each ReLU (Ba et al. 2016; as in RLPD's critics, Ball et al. 2023)."""
     learning_starts: int = 512
     """Transitions collected with uniform random actions before updates start (Table 2)."""
     policy_noise: float = 0.05

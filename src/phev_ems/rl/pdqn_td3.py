@@ -57,9 +57,26 @@ def mlp_init(key, sizes):
     return params
 
 
-def mlp(params, x):
+LAYER_NORM_EPS = 1e-5
+"""The variance floor of :func:`layer_norm`."""
+
+
+def layer_norm(h, groups: int):
+    """Layer normalization without a learned scale or shift (Ba et al. 2016): each of
+    ``groups`` equal blocks of the last axis to mean 0 and variance 1. One block per network;
+    more for the twin critics laid side by side as one network (:func:`mean_critic`)."""
+    blocks = h.reshape(h.shape[:-1] + (groups, h.shape[-1] // groups))
+    mean = jnp.mean(blocks, axis=-1, keepdims=True)
+    var = jnp.mean((blocks - mean) ** 2, axis=-1, keepdims=True)
+    return ((blocks - mean) * jax.lax.rsqrt(var + LAYER_NORM_EPS)).reshape(h.shape)
+
+
+def mlp(params, x, norm_groups: int = 0):
+    """Dense layers with ReLU between them; ``norm_groups`` > 0: :func:`layer_norm` in that
+    many blocks on every hidden layer, before its ReLU."""
     for layer in params[:-1]:
-        x = jax.nn.relu(x @ layer["w"] + layer["b"])
+        h = x @ layer["w"] + layer["b"]
+        x = jax.nn.relu(layer_norm(h, norm_groups) if norm_groups else h)
     return x @ params[-1]["w"] + params[-1]["b"]
 
 
@@ -75,20 +92,23 @@ def n_modes(critic) -> int:
     return critic[-1]["b"].shape[-1]
 
 
-def critic_apply(params, obs, x, multipass: bool):
+def critic_apply(params, obs, x, multipass: bool, norm_groups: int = 0):
     """Q(s, ., x): one value per discrete action. Multi-pass: Q_k from the input with only the
-    parameter of action k (MODE_PARAMS)."""
+    parameter of action k (MODE_PARAMS). ``norm_groups``: see :func:`mlp` (0: none; with
+    ``Config.critic_norm`` 1 for one critic, n for n critics as one network)."""
     if not multipass:
-        return mlp(params, jnp.concatenate([obs, x], axis=-1))
+        return mlp(params, jnp.concatenate([obs, x], axis=-1), norm_groups)
     n = n_modes(params)
     masks = jnp.asarray(MODE_PARAMS[n], dtype=x.dtype)
-    passes = jax.vmap(lambda m: mlp(params, jnp.concatenate([obs, x * m], axis=-1)))(masks)
+    passes = jax.vmap(lambda m: mlp(params, jnp.concatenate([obs, x * m], axis=-1),
+                                    norm_groups))(masks)
     return jnp.stack([passes[k, ..., k] for k in range(n)], axis=-1)
 
 
-def critics_apply(critics, obs, x, multipass: bool):
-    """All critics at once (params stacked on a leading axis): shape (n_critics, ..., 2)."""
-    return jax.vmap(lambda p: critic_apply(p, obs, x, multipass))(critics)
+def critics_apply(critics, obs, x, multipass: bool, norm: bool = False):
+    """All critics at once (params stacked on a leading axis): shape (n_critics, ..., 2);
+    ``norm``: each with layer normalization (``Config.critic_norm``)."""
+    return jax.vmap(lambda p: critic_apply(p, obs, x, multipass, int(norm)))(critics)
 
 
 # --------------------------------------------------------------------------- agent state
@@ -156,7 +176,8 @@ def td_target(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
         noise = jnp.clip(cfg.policy_noise * jax.random.normal(key, x_next.shape),
                          -cfg.noise_clip, cfg.noise_clip)
         x_next = jnp.clip(x_next + noise, -1.0, 1.0)
-    q_next = critics_apply(agent.critics_target, batch.next_obs, x_next, cfg.multipass)
+    q_next = critics_apply(agent.critics_target, batch.next_obs, x_next, cfg.multipass,
+                           cfg.critic_norm)
     q_next = jnp.min(q_next, axis=0).max(axis=-1)
     g = cfg.gamma if discount is None else discount
     return batch.reward + g * (1.0 - batch.done) * q_next
@@ -209,7 +230,7 @@ def _taught(cfg: Config, batch: Batch | None) -> bool:
 def critic_loss(critics, cfg: Config, batch: Batch, y):
     """Sum over critics of the mean squared TD error of the taken discrete action (plus, with
     the teacher, :func:`teacher_margin_loss` on the same forward pass)."""
-    q = critics_apply(critics, batch.obs, batch.x, cfg.multipass)           # (n, B, 2)
+    q = critics_apply(critics, batch.obs, batch.x, cfg.multipass, cfg.critic_norm)  # (n, B, 2)
     q_taken = jnp.take_along_axis(q, batch.k[None, :, None], axis=-1)[..., 0]  # (n, B)
     loss = jnp.sum(jnp.mean((q_taken - y[None]) ** 2, axis=-1))
     if _taught(cfg, batch):
@@ -221,7 +242,7 @@ def critic_loss(critics, cfg: Config, batch: Batch, y):
 def actor_loss(actor, critics, cfg: Config, obs):
     """-sum_k Q_1(s, k, x(s)), averaged over the batch."""
     q1 = critic_apply(jax.tree_util.tree_map(lambda a: a[0], critics), obs,
-                      actor_apply(actor, obs, cfg.bound), cfg.multipass)
+                      actor_apply(actor, obs, cfg.bound), cfg.multipass, int(cfg.critic_norm))
     return -jnp.mean(jnp.sum(q1, axis=-1))
 
 
@@ -252,10 +273,12 @@ def actor_loss_and_grad(actor, critics, cfg: Config, obs, batch: Batch | None = 
 
         def q_sum(x):
             heads = [critic_apply(c1, obs, m * x + (1 - m) * jax.lax.stop_gradient(x),
-                                  cfg.multipass)[..., k] for k, m in enumerate(masks)]
+                                  cfg.multipass, int(cfg.critic_norm))[..., k]
+                     for k, m in enumerate(masks)]
             return jnp.sum(jnp.stack(heads, axis=-1))
     else:
-        q_sum = lambda x: jnp.sum(critic_apply(c1, obs, x, cfg.multipass))  # noqa: E731
+        q_sum = lambda x: jnp.sum(critic_apply(c1, obs, x, cfg.multipass,  # noqa: E731
+                                               int(cfg.critic_norm)))
     q, dq = jax.value_and_grad(q_sum)(p)
     n = obs.shape[0]
     cot = -dq / n if cfg.bound == "tanh" else -dq * jnp.where(
@@ -305,7 +328,7 @@ def greedy(cfg: Config, actor, critic, obs):
     """Deterministic policy: x = x(s), k = argmax_k Q(s, k, x), Q the policy's critic
     (:func:`policy_critic`)."""
     x = actor_apply(actor, obs, cfg.bound)
-    q = critic_apply(critic, obs, x, cfg.multipass)
+    q = critic_apply(critic, obs, x, cfg.multipass, policy_norm_groups(cfg))
     return jnp.argmax(q, axis=-1).astype(jnp.int32), x
 
 
@@ -340,6 +363,14 @@ def policy_critic(cfg: Config, critics):
     """The critic that picks the discrete action (``cfg.policy_critic``): the twins' mean
     (:func:`mean_critic`) or Q_1 (:func:`first_critic`)."""
     return mean_critic(critics) if cfg.policy_critic == "mean" else first_critic(critics)
+
+
+def policy_norm_groups(cfg: Config) -> int:
+    """The layer normalization's blocks in :func:`policy_critic`'s network: 0 without
+    ``critic_norm``, else one per critic it holds side by side (2 for the twins' mean)."""
+    if not cfg.critic_norm:
+        return 0
+    return 2 if cfg.twin and cfg.policy_critic == "mean" else 1
 
 
 def epsilon_at(cfg: Config, step):
