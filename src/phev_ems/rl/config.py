@@ -174,6 +174,12 @@ class Config:
     differs from the teacher's action's, so that the critics learn the start and stop
     decisions by a wider margin (None: pdqn_td3.TEACHER_MARGIN, 0.05, as for every action).
     Measured in stop 25 (docs/pdqn_td3.md)."""
+    all_actions: bool = False
+    """Counterfactual targets for every discrete action: where the teacher labels a stored
+    transition (``teacher``), the environment also steps its state with each of the other
+    discrete actions at the same parameters (the simulator, training only), and every critic
+    head learns its own one-step TD target there, not only the taken action's
+    (pdqn_td3.label_pending, critic_loss)."""
     policy_networks: str = "online"
     """The networks of the policy that is evaluated after each chunk, chosen as the best
     checkpoint and saved (``online``, or ``target``: the target actor and critics, the Polyak
@@ -227,6 +233,9 @@ class Config:
         if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float))
                               or not (math.isfinite(m) and m >= 0)):
             raise InputError(f"teacher_switch_margin must be a number >= 0 or None, got {m!r}")
+        if self.all_actions and not self.teacher:
+            raise InputError("all_actions needs the DP teacher (teacher_weight > 0 with the "
+                             "settings it serves), whose labelling pass steps the other actions")
         if self.policy_critic not in POLICY_CRITICS:
             raise InputError(f"unknown policy_critic {self.policy_critic!r} (available: "
                              f"{', '.join(POLICY_CRITICS)})")

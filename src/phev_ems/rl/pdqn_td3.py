@@ -183,6 +183,17 @@ def td_target(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
     return batch.reward + g * (1.0 - batch.done) * q_next
 
 
+def alt_targets(cfg: Config, agent: Agent, batch: Batch, key):
+    """The TD targets (B, K) of every discrete action at the stored parameters, from their
+    outcomes (``all_actions``: ``batch.alt_reward``, ``alt_next_obs``, ``alt_done``), as
+    :func:`td_target` makes the taken action's (its own smoothing noise)."""
+    b, m = batch.alt_reward.shape
+    flat = Batch(obs=None, k=None, x=None, reward=batch.alt_reward.reshape(b * m),
+                 next_obs=batch.alt_next_obs.reshape(b * m, -1),
+                 done=batch.alt_done.reshape(b * m))
+    return td_target(cfg, agent, flat, jax.random.fold_in(key, 1)).reshape(b, m)
+
+
 TEACHER_MARGIN = 0.05
 """The large-margin loss's margin [reward units, the shaped reward times reward_scale]: a
 discrete action other than the teacher's must score this much less (DQfD's l(a_E, a))."""
@@ -227,12 +238,18 @@ def _taught(cfg: Config, batch: Batch | None) -> bool:
     return cfg.teacher and batch is not None and batch.teacher_k is not None
 
 
-def critic_loss(critics, cfg: Config, batch: Batch, y):
+def critic_loss(critics, cfg: Config, batch: Batch, y, y_alt=None):
     """Sum over critics of the mean squared TD error of the taken discrete action (plus, with
-    the teacher, :func:`teacher_margin_loss` on the same forward pass)."""
+    the teacher, :func:`teacher_margin_loss` on the same forward pass). ``y_alt`` (B, K), with
+    ``all_actions``: the targets of every discrete action, used on the labelled samples
+    (teacher_k >= 0) in place of the taken action's alone."""
     q = critics_apply(critics, batch.obs, batch.x, cfg.multipass, cfg.critic_norm)  # (n, B, 2)
     q_taken = jnp.take_along_axis(q, batch.k[None, :, None], axis=-1)[..., 0]  # (n, B)
-    loss = jnp.sum(jnp.mean((q_taken - y[None]) ** 2, axis=-1))
+    se = (q_taken - y[None]) ** 2
+    if y_alt is not None:
+        labelled = (batch.teacher_k >= 0)[None]
+        se = jnp.where(labelled, jnp.sum((q - y_alt[None]) ** 2, axis=-1), se)
+    loss = jnp.sum(jnp.mean(se, axis=-1))
     if _taught(cfg, batch):
         loss = loss + teacher_margin_loss(q, batch.teacher_k, cfg.teacher_weight,
                                           cfg.teacher_switch_margin)
@@ -301,8 +318,9 @@ def update(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
     see td_target)."""
     a_opt, c_opt = optimizers(cfg)
     y = td_target(cfg, agent, batch, key, discount)
+    y_alt = alt_targets(cfg, agent, batch, key) if cfg.all_actions else None
     (c_loss, q_mean), grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        agent.critics, cfg, batch, y)
+        agent.critics, cfg, batch, y, y_alt)
     upd, c_state = c_opt.update(grads, agent.critic_opt, agent.critics)
     critics = optax.apply_updates(agent.critics, upd)
     n = agent.updates + 1
@@ -486,7 +504,20 @@ def label_pending(cfg: Config, params: E.EnvParams, buf: Buffer, pending: E.EnvS
     k, x = jax.vmap(lambda s: E.teacher_action(params, s, cfg.teacher_points))(flat)
     cap = buf.obs.shape[0]
     i = (buf.ptr - k.shape[0] + jnp.arange(k.shape[0])) % cap
-    return buf._replace(teacher_k=buf.teacher_k.at[i].set(k), teacher_x=buf.teacher_x.at[i].set(x))
+    buf = buf._replace(teacher_k=buf.teacher_k.at[i].set(k), teacher_x=buf.teacher_x.at[i].set(x))
+    if not cfg.all_actions:
+        return buf
+    modes = jnp.arange(cfg.action_modes, dtype=jnp.int32)
+
+    def outcomes(s, x_taken):   # each discrete action at the stored parameters, from state s
+        ka, xa = to_env_action(cfg.action_modes, modes, jnp.broadcast_to(x_taken, (modes.size, 2)))
+        _, obs2, r, done, _ = jax.vmap(lambda kk, xx: E.step(params, s, kk, xx))(ka, xa)
+        return r, obs2, done.astype(jnp.float32)
+
+    r, obs2, done = jax.vmap(outcomes)(flat, buf.x[i])
+    return buf._replace(alt_reward=buf.alt_reward.at[i].set(r),
+                        alt_next_obs=buf.alt_next_obs.at[i].set(obs2),
+                        alt_done=buf.alt_done.at[i].set(done))
 
 
 def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
