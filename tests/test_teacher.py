@@ -114,3 +114,59 @@ def test_no_teacher_where_it_cannot_serve(veh, change, why):
         replace(A.Config(), teacher_weight=-1.0).validate()
     with pytest.raises(phev_ems.InputError, match="teacher_points must be >= 1"):
         replace(A.Config(), teacher_points=0).validate()
+
+
+def test_all_action_targets_by_hand():
+    """all_actions: on a labelled sample every critic head's squared error to its own target
+    counts, on an unlabelled one (-1) only the taken action's; each action's target is the
+    one-step TD target from that action's stored outcome (no smoothing noise here, so exactly
+    td_target's)."""
+    rng = np.random.default_rng(1)
+    cfg = replace(A.Config(), all_actions=True, policy_noise=0.0)
+    agent = A.init_agent(cfg, jax.random.PRNGKey(4))
+    b, m, d = 5, 3, cfg.obs_dim
+    f = lambda *s: jnp.asarray(rng.uniform(0, 1, s), jnp.float32)  # noqa: E731
+    tk = jnp.asarray([0, 2, -1, 1, -1], jnp.int32)
+    batch = A.Batch(f(b, d), jnp.asarray([1, 2, 0, 1, 2], jnp.int32), f(b, 2) * 2 - 1, f(b),
+                    f(b, d), jnp.zeros(b), tk, f(b, 2), f(b, m), f(b, m, d),
+                    jnp.asarray(rng.uniform(0, 1, (b, m)) < 0.3, jnp.float32))
+    key = jax.random.PRNGKey(0)
+    y_alt = A.alt_targets(cfg, agent, batch, key)
+    for k in range(m):
+        one = batch._replace(reward=batch.alt_reward[:, k], next_obs=batch.alt_next_obs[:, k],
+                             done=batch.alt_done[:, k])
+        np.testing.assert_allclose(np.asarray(y_alt[:, k]),
+                                   np.asarray(A.td_target(cfg, agent, one, key)), rtol=1e-6)
+    y = A.td_target(cfg, agent, batch, key)
+    plain = replace(cfg, teacher_weight=0.0)   # the squared errors alone
+    q = np.asarray(A.critics_apply(agent.critics, batch.obs, batch.x, False))
+    want = sum(np.mean([np.sum((q[i, s] - np.asarray(y_alt[s])) ** 2) if int(tk[s]) >= 0
+                        else (q[i, s, int(batch.k[s])] - float(y[s])) ** 2 for s in range(b)])
+               for i in range(2))
+    got, _ = A.critic_loss(agent.critics, plain, batch, y, y_alt)
+    assert float(got) == pytest.approx(want, rel=1e-5)
+    taken_only, _ = A.critic_loss(agent.critics, plain, batch, y)
+    assert float(taken_only) < float(got)
+    with pytest.raises(phev_ems.InputError, match="all_actions needs the DP teacher"):
+        replace(A.Config(), all_actions=True, teacher_weight=0.0).validate()
+
+
+def test_all_action_outcomes_stored_with_each_transition(veh):
+    """all_actions: the labelling pass stores every discrete action's outcome at the stored
+    parameters; the taken action's is the stored transition itself (the environment is
+    deterministic), and the others differ from it (EV, series and clutched cost differently)."""
+    cfg = A.configure(A.Config(), cycle="nedc", repeat=1, chunk_steps=1180,
+                      learning_starts=256, all_actions=True)
+    p = E.make_env_params(veh, phev_ems.load_cycle("nedc"), cfg.env)
+    ts, _ = A.train_chunk_jit(cfg, p, A.init_train_state(cfg, p), cfg.chunk_steps)
+    bf = jax.tree_util.tree_map(np.asarray, ts.buffer)
+    n = int(bf.size)
+    rows = np.arange(n)
+    assert (bf.teacher_k[:n] >= 0).all()
+    np.testing.assert_allclose(bf.alt_reward[rows, bf.k[:n]], bf.reward[:n], atol=1e-4)
+    go = bf.done[:n] == 0
+    np.testing.assert_allclose(bf.alt_next_obs[rows, bf.k[:n]][go], bf.next_obs[:n][go],
+                               atol=1e-5)
+    np.testing.assert_array_equal(bf.alt_done[rows, bf.k[:n]], bf.done[:n])
+    moving = np.abs(np.asarray(p.demand_torque_nm)[:n // 4]).max() > 0
+    assert moving and np.mean(np.ptp(bf.alt_reward[:n], axis=1) > 1e-3) > 0.5
