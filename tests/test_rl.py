@@ -233,28 +233,22 @@ def test_policy_networks_online_or_target():
                                                             jax.tree_util.tree_leaves(want)))
     with pytest.raises(phev_ems.InputError, match="unknown policy_networks 'average'"):
         replace(cfg, policy_networks="average").validate()
-    # With layer-normalized critics the policy's network normalizes in one block per critic.
-    assert policy_of(cfg, ts).critic_norm_groups == 0
-    assert policy_of(replace(cfg, critic_norm=True), ts).critic_norm_groups == 2
-    assert policy_of(replace(cfg, critic_norm=True, policy_critic="first"),
-                     ts).critic_norm_groups == 1
 
 
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 3), hidden=st.sampled_from([1, 5, 16]),
-       modes=st.sampled_from([2, 3]), norm=st.booleans())
-def test_mean_critic_is_the_mean_of_the_critics(seed, n, hidden, modes, norm):
+       modes=st.sampled_from([2, 3]))
+def test_mean_critic_is_the_mean_of_the_critics(seed, n, hidden, modes):
     """mean_critic: one network whose values are the mean of the stacked critics' (n of them,
-    of widths from 1 to 16), at any input, with or without layer normalization (critic_norm:
-    then in n blocks, one per critic); one critic is itself. (Three widths, not every one:
+    of widths from 1 to 16), at any input; one critic is itself. (Three widths, not every one:
     each new shape compiles JAX's operations again, ~2 s an example.)"""
     k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
     critics = jax.vmap(lambda k: A.mlp_init(k, [9, hidden, hidden, modes]))(
         jax.random.split(k1, n))
     x = 3.0 * jax.random.normal(k2, (17, 9))
-    want = np.mean([np.asarray(A.mlp(jax.tree_util.tree_map(lambda a: a[i], critics), x,
-                                     int(norm))) for i in range(n)], axis=0)
-    got = np.asarray(A.mlp(A.mean_critic(critics), x, n if norm else 0))
+    want = np.mean([np.asarray(A.mlp(jax.tree_util.tree_map(lambda a: a[i], critics), x))
+                    for i in range(n)], axis=0)
+    got = np.asarray(A.mlp(A.mean_critic(critics), x))
     assert got.shape == want.shape == (17, modes)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     if n == 1:
@@ -987,15 +981,6 @@ def test_trip_policy_file_records_observation(veh, tmp_path):
         dict(meta, burst_reserve_soc=[0.01])))})
     with pytest.raises(phev_ems.InputError, match="burst_reserve_soc"):
         load_policy(tmp_path / "badburst.npz")
-    # The critic's layer normalization (critic_norm) too; a file without it has none.
-    normed = replace(none, critic=A.mean_critic(ag.critics), critic_norm_groups=2)
-    back = load_policy(save_policy(tmp_path / "norm.npz", normed))
-    assert back.critic_norm_groups == 2 and load_policy(tmp_path / "old.npz").critic_norm_groups == 0
-    for bad in (True, -1, 3, "2"):   # 3 does not divide the twins' 2 x width
-        np.savez(tmp_path / "badnorm.npz", **{**arrays, "meta": np.asarray(json.dumps(
-            dict(meta, critic_norm_groups=bad)))})
-        with pytest.raises(phev_ems.InputError, match="critic_norm_groups"):
-            load_policy(tmp_path / "badnorm.npz")
     s4 = phev_ems.simulate(veh, cyc, load_policy(f4), 0.6).summary
     assert s4["engine_on_run_median_s"] >= 30 or s4["engine_starts"] <= 1
 

@@ -22,9 +22,6 @@ class Batch(NamedTuple):
     done: jax.Array     # (B,) 1.0 at the episode's last step
     teacher_k: jax.Array = None   # (B,) int32: the DP teacher's discrete action (None: no teacher)
     teacher_x: jax.Array = None   # (B, 2): the teacher's parameters (that of teacher_k used)
-    alt_reward: jax.Array = None    # (B, K): every discrete action's reward at x (all_actions)
-    alt_next_obs: jax.Array = None  # (B, K, obs_dim): the observation after each
-    alt_done: jax.Array = None      # (B, K)
 
 
 class Buffer(NamedTuple):
@@ -38,9 +35,6 @@ class Buffer(NamedTuple):
     size: jax.Array
     teacher_k: jax.Array = None   # the teacher's labels (Config.teacher_weight > 0), else None
     teacher_x: jax.Array = None
-    alt_reward: jax.Array = None    # every discrete action's outcome (Config.all_actions)
-    alt_next_obs: jax.Array = None
-    alt_done: jax.Array = None
 
 
 def init_buffer(cfg) -> Buffer:
@@ -49,9 +43,6 @@ def init_buffer(cfg) -> Buffer:
     n = cfg.buffer_size
     z = lambda *s: jnp.zeros((n, *s), jnp.float32)  # noqa: E731
     labels = (jnp.zeros((n,), jnp.int32), z(PARAM_DIM)) if getattr(cfg, "teacher", False) else ()
-    if labels and getattr(cfg, "all_actions", False):
-        m = cfg.action_modes
-        labels += (z(m), z(m, cfg.obs_dim), z(m))
     return Buffer(z(cfg.obs_dim), jnp.zeros((n,), jnp.int32), z(PARAM_DIM), z(), z(cfg.obs_dim),
                   z(), jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32), *labels)
 
@@ -67,8 +58,6 @@ def buffer_add(b: Buffer, obs, k, x, r, next_obs, done) -> Buffer:
 def buffer_sample(b: Buffer, key, batch_size: int) -> Batch:
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(b.size, 1))
     labels = () if b.teacher_k is None else (b.teacher_k[idx], b.teacher_x[idx])
-    if b.alt_reward is not None:
-        labels += (b.alt_reward[idx], b.alt_next_obs[idx], b.alt_done[idx])
     return Batch(b.obs[idx], b.k[idx], b.x[idx], b.reward[idx], b.next_obs[idx], b.done[idx],
                  *labels)
 
@@ -106,8 +95,6 @@ def buffer_add_many(b: Buffer, obs, k, x, r, next_obs, done, labels=None) -> Buf
     i = (b.ptr + jnp.arange(m)) % n
     kept = () if labels is None else (b.teacher_k.at[i].set(labels[0]),
                                       b.teacher_x.at[i].set(labels[1]))
-    if b.alt_reward is not None:   # filled in with the teacher's labels (pdqn_td3.label_pending)
-        kept += (b.alt_reward, b.alt_next_obs, b.alt_done)
     return Buffer(b.obs.at[i].set(obs), b.k.at[i].set(k), b.x.at[i].set(x),
                   b.reward.at[i].set(r), b.next_obs.at[i].set(next_obs),
                   b.done.at[i].set(done), (b.ptr + m) % n, jnp.minimum(b.size + m, n), *kept)

@@ -105,9 +105,6 @@ class Config:
     discrete action, and with twice their width (and minibatches of 64, batch_size) 10 seeds
     gave 3xWLTC 1.78 / 2.38 % against 1.89 / 2.55 and the ten cases of issue #12 2.59 %
     against 2.74, training ~20-30 % slower (docs/pdqn_td3.md, "Stop 32")."""
-    critic_norm: bool = False
-    """Layer normalization (no learned scale or shift) on the critics' hidden layers, before
-    each ReLU (Ba et al. 2016; as in RLPD's critics, Ball et al. 2023)."""
     learning_starts: int = 512
     """Transitions collected with uniform random actions before updates start (Table 2)."""
     policy_noise: float = 0.05
@@ -174,12 +171,6 @@ class Config:
     differs from the teacher's action's, so that the critics learn the start and stop
     decisions by a wider margin (None: pdqn_td3.TEACHER_MARGIN, 0.05, as for every action).
     Measured in stop 25 (docs/pdqn_td3.md)."""
-    all_actions: bool = False
-    """Counterfactual targets for every discrete action: where the teacher labels a stored
-    transition (``teacher``), the environment also steps its state with each of the other
-    discrete actions at the same parameters (the simulator, training only), and every critic
-    head learns its own one-step TD target there, not only the taken action's
-    (pdqn_td3.label_pending, critic_loss)."""
     policy_networks: str = "online"
     """The networks of the policy that is evaluated after each chunk, chosen as the best
     checkpoint and saved (``online``, or ``target``: the target actor and critics, the Polyak
@@ -233,9 +224,6 @@ class Config:
         if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float))
                               or not (math.isfinite(m) and m >= 0)):
             raise InputError(f"teacher_switch_margin must be a number >= 0 or None, got {m!r}")
-        if self.all_actions and not self.teacher:
-            raise InputError("all_actions needs the DP teacher (teacher_weight > 0 with the "
-                             "settings it serves), whose labelling pass steps the other actions")
         if self.policy_critic not in POLICY_CRITICS:
             raise InputError(f"unknown policy_critic {self.policy_critic!r} (available: "
                              f"{', '.join(POLICY_CRITICS)})")

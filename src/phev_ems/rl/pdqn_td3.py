@@ -57,26 +57,9 @@ def mlp_init(key, sizes):
     return params
 
 
-LAYER_NORM_EPS = 1e-5
-"""The variance floor of :func:`layer_norm`."""
-
-
-def layer_norm(h, groups: int):
-    """Layer normalization without a learned scale or shift (Ba et al. 2016): each of
-    ``groups`` equal blocks of the last axis to mean 0 and variance 1. One block per network;
-    more for the twin critics laid side by side as one network (:func:`mean_critic`)."""
-    blocks = h.reshape(h.shape[:-1] + (groups, h.shape[-1] // groups))
-    mean = jnp.mean(blocks, axis=-1, keepdims=True)
-    var = jnp.mean((blocks - mean) ** 2, axis=-1, keepdims=True)
-    return ((blocks - mean) * jax.lax.rsqrt(var + LAYER_NORM_EPS)).reshape(h.shape)
-
-
-def mlp(params, x, norm_groups: int = 0):
-    """Dense layers with ReLU between them; ``norm_groups`` > 0: :func:`layer_norm` in that
-    many blocks on every hidden layer, before its ReLU."""
+def mlp(params, x):
     for layer in params[:-1]:
-        h = x @ layer["w"] + layer["b"]
-        x = jax.nn.relu(layer_norm(h, norm_groups) if norm_groups else h)
+        x = jax.nn.relu(x @ layer["w"] + layer["b"])
     return x @ params[-1]["w"] + params[-1]["b"]
 
 
@@ -92,23 +75,20 @@ def n_modes(critic) -> int:
     return critic[-1]["b"].shape[-1]
 
 
-def critic_apply(params, obs, x, multipass: bool, norm_groups: int = 0):
+def critic_apply(params, obs, x, multipass: bool):
     """Q(s, ., x): one value per discrete action. Multi-pass: Q_k from the input with only the
-    parameter of action k (MODE_PARAMS). ``norm_groups``: see :func:`mlp` (0: none; with
-    ``Config.critic_norm`` 1 for one critic, n for n critics as one network)."""
+    parameter of action k (MODE_PARAMS)."""
     if not multipass:
-        return mlp(params, jnp.concatenate([obs, x], axis=-1), norm_groups)
+        return mlp(params, jnp.concatenate([obs, x], axis=-1))
     n = n_modes(params)
     masks = jnp.asarray(MODE_PARAMS[n], dtype=x.dtype)
-    passes = jax.vmap(lambda m: mlp(params, jnp.concatenate([obs, x * m], axis=-1),
-                                    norm_groups))(masks)
+    passes = jax.vmap(lambda m: mlp(params, jnp.concatenate([obs, x * m], axis=-1)))(masks)
     return jnp.stack([passes[k, ..., k] for k in range(n)], axis=-1)
 
 
-def critics_apply(critics, obs, x, multipass: bool, norm: bool = False):
-    """All critics at once (params stacked on a leading axis): shape (n_critics, ..., 2);
-    ``norm``: each with layer normalization (``Config.critic_norm``)."""
-    return jax.vmap(lambda p: critic_apply(p, obs, x, multipass, int(norm)))(critics)
+def critics_apply(critics, obs, x, multipass: bool):
+    """All critics at once (params stacked on a leading axis): shape (n_critics, ..., 2)."""
+    return jax.vmap(lambda p: critic_apply(p, obs, x, multipass))(critics)
 
 
 # --------------------------------------------------------------------------- agent state
@@ -176,22 +156,10 @@ def td_target(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
         noise = jnp.clip(cfg.policy_noise * jax.random.normal(key, x_next.shape),
                          -cfg.noise_clip, cfg.noise_clip)
         x_next = jnp.clip(x_next + noise, -1.0, 1.0)
-    q_next = critics_apply(agent.critics_target, batch.next_obs, x_next, cfg.multipass,
-                           cfg.critic_norm)
+    q_next = critics_apply(agent.critics_target, batch.next_obs, x_next, cfg.multipass)
     q_next = jnp.min(q_next, axis=0).max(axis=-1)
     g = cfg.gamma if discount is None else discount
     return batch.reward + g * (1.0 - batch.done) * q_next
-
-
-def alt_targets(cfg: Config, agent: Agent, batch: Batch, key):
-    """The TD targets (B, K) of every discrete action at the stored parameters, from their
-    outcomes (``all_actions``: ``batch.alt_reward``, ``alt_next_obs``, ``alt_done``), as
-    :func:`td_target` makes the taken action's (its own smoothing noise)."""
-    b, m = batch.alt_reward.shape
-    flat = Batch(obs=None, k=None, x=None, reward=batch.alt_reward.reshape(b * m),
-                 next_obs=batch.alt_next_obs.reshape(b * m, -1),
-                 done=batch.alt_done.reshape(b * m))
-    return td_target(cfg, agent, flat, jax.random.fold_in(key, 1)).reshape(b, m)
 
 
 TEACHER_MARGIN = 0.05
@@ -238,18 +206,12 @@ def _taught(cfg: Config, batch: Batch | None) -> bool:
     return cfg.teacher and batch is not None and batch.teacher_k is not None
 
 
-def critic_loss(critics, cfg: Config, batch: Batch, y, y_alt=None):
+def critic_loss(critics, cfg: Config, batch: Batch, y):
     """Sum over critics of the mean squared TD error of the taken discrete action (plus, with
-    the teacher, :func:`teacher_margin_loss` on the same forward pass). ``y_alt`` (B, K), with
-    ``all_actions``: the targets of every discrete action, used on the labelled samples
-    (teacher_k >= 0) in place of the taken action's alone."""
-    q = critics_apply(critics, batch.obs, batch.x, cfg.multipass, cfg.critic_norm)  # (n, B, 2)
+    the teacher, :func:`teacher_margin_loss` on the same forward pass)."""
+    q = critics_apply(critics, batch.obs, batch.x, cfg.multipass)           # (n, B, 2)
     q_taken = jnp.take_along_axis(q, batch.k[None, :, None], axis=-1)[..., 0]  # (n, B)
-    se = (q_taken - y[None]) ** 2
-    if y_alt is not None:
-        labelled = (batch.teacher_k >= 0)[None]
-        se = jnp.where(labelled, jnp.sum((q - y_alt[None]) ** 2, axis=-1), se)
-    loss = jnp.sum(jnp.mean(se, axis=-1))
+    loss = jnp.sum(jnp.mean((q_taken - y[None]) ** 2, axis=-1))
     if _taught(cfg, batch):
         loss = loss + teacher_margin_loss(q, batch.teacher_k, cfg.teacher_weight,
                                           cfg.teacher_switch_margin)
@@ -259,7 +221,7 @@ def critic_loss(critics, cfg: Config, batch: Batch, y, y_alt=None):
 def actor_loss(actor, critics, cfg: Config, obs):
     """-sum_k Q_1(s, k, x(s)), averaged over the batch."""
     q1 = critic_apply(jax.tree_util.tree_map(lambda a: a[0], critics), obs,
-                      actor_apply(actor, obs, cfg.bound), cfg.multipass, int(cfg.critic_norm))
+                      actor_apply(actor, obs, cfg.bound), cfg.multipass)
     return -jnp.mean(jnp.sum(q1, axis=-1))
 
 
@@ -290,12 +252,10 @@ def actor_loss_and_grad(actor, critics, cfg: Config, obs, batch: Batch | None = 
 
         def q_sum(x):
             heads = [critic_apply(c1, obs, m * x + (1 - m) * jax.lax.stop_gradient(x),
-                                  cfg.multipass, int(cfg.critic_norm))[..., k]
-                     for k, m in enumerate(masks)]
+                                  cfg.multipass)[..., k] for k, m in enumerate(masks)]
             return jnp.sum(jnp.stack(heads, axis=-1))
     else:
-        q_sum = lambda x: jnp.sum(critic_apply(c1, obs, x, cfg.multipass,  # noqa: E731
-                                               int(cfg.critic_norm)))
+        q_sum = lambda x: jnp.sum(critic_apply(c1, obs, x, cfg.multipass))  # noqa: E731
     q, dq = jax.value_and_grad(q_sum)(p)
     n = obs.shape[0]
     cot = -dq / n if cfg.bound == "tanh" else -dq * jnp.where(
@@ -318,9 +278,8 @@ def update(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
     see td_target)."""
     a_opt, c_opt = optimizers(cfg)
     y = td_target(cfg, agent, batch, key, discount)
-    y_alt = alt_targets(cfg, agent, batch, key) if cfg.all_actions else None
     (c_loss, q_mean), grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        agent.critics, cfg, batch, y, y_alt)
+        agent.critics, cfg, batch, y)
     upd, c_state = c_opt.update(grads, agent.critic_opt, agent.critics)
     critics = optax.apply_updates(agent.critics, upd)
     n = agent.updates + 1
@@ -346,7 +305,7 @@ def greedy(cfg: Config, actor, critic, obs):
     """Deterministic policy: x = x(s), k = argmax_k Q(s, k, x), Q the policy's critic
     (:func:`policy_critic`)."""
     x = actor_apply(actor, obs, cfg.bound)
-    q = critic_apply(critic, obs, x, cfg.multipass, policy_norm_groups(cfg))
+    q = critic_apply(critic, obs, x, cfg.multipass)
     return jnp.argmax(q, axis=-1).astype(jnp.int32), x
 
 
@@ -381,14 +340,6 @@ def policy_critic(cfg: Config, critics):
     """The critic that picks the discrete action (``cfg.policy_critic``): the twins' mean
     (:func:`mean_critic`) or Q_1 (:func:`first_critic`)."""
     return mean_critic(critics) if cfg.policy_critic == "mean" else first_critic(critics)
-
-
-def policy_norm_groups(cfg: Config) -> int:
-    """The layer normalization's blocks in :func:`policy_critic`'s network: 0 without
-    ``critic_norm``, else one per critic it holds side by side (2 for the twins' mean)."""
-    if not cfg.critic_norm:
-        return 0
-    return 2 if cfg.twin and cfg.policy_critic == "mean" else 1
 
 
 def epsilon_at(cfg: Config, step):
@@ -504,20 +455,7 @@ def label_pending(cfg: Config, params: E.EnvParams, buf: Buffer, pending: E.EnvS
     k, x = jax.vmap(lambda s: E.teacher_action(params, s, cfg.teacher_points))(flat)
     cap = buf.obs.shape[0]
     i = (buf.ptr - k.shape[0] + jnp.arange(k.shape[0])) % cap
-    buf = buf._replace(teacher_k=buf.teacher_k.at[i].set(k), teacher_x=buf.teacher_x.at[i].set(x))
-    if not cfg.all_actions:
-        return buf
-    modes = jnp.arange(cfg.action_modes, dtype=jnp.int32)
-
-    def outcomes(s, x_taken):   # each discrete action at the stored parameters, from state s
-        ka, xa = to_env_action(cfg.action_modes, modes, jnp.broadcast_to(x_taken, (modes.size, 2)))
-        _, obs2, r, done, _ = jax.vmap(lambda kk, xx: E.step(params, s, kk, xx))(ka, xa)
-        return r, obs2, done.astype(jnp.float32)
-
-    r, obs2, done = jax.vmap(outcomes)(flat, buf.x[i])
-    return buf._replace(alt_reward=buf.alt_reward.at[i].set(r),
-                        alt_next_obs=buf.alt_next_obs.at[i].set(obs2),
-                        alt_done=buf.alt_done.at[i].set(done))
+    return buf._replace(teacher_k=buf.teacher_k.at[i].set(k), teacher_x=buf.teacher_x.at[i].set(x))
 
 
 def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):

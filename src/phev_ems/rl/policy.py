@@ -65,9 +65,6 @@ class PolicyStrategy(Strategy):
     """The charge reserve the policy was trained with [-] (EnvConfig.reserve_soc)."""
     burst_reserve_soc: float = field(default=0.0, metadata=dict(static=True))
     """The reserve once the trip has asked for a burst [-] (EnvConfig.burst_reserve_soc)."""
-    critic_norm_groups: int = field(default=0, metadata=dict(static=True))
-    """The critic's layer normalization (Config.critic_norm): 0 none, else its blocks per
-    hidden layer (pdqn_td3.policy_norm_groups: one per critic of the twins' mean)."""
 
     def init_state(self):
         # the time the engine has run since its last start [s]; a burst seen before the step
@@ -111,8 +108,7 @@ class PolicyStrategy(Strategy):
         else:
             o = observe(obs.speed_mps, obs.demand_torque_nm, obs.soc)
         x = actor_apply(self.actor, o, self.bound)
-        k = jnp.argmax(critic_apply(self.critic, o, x, self.multipass,
-                                   self.critic_norm_groups), axis=-1)
+        k = jnp.argmax(critic_apply(self.critic, o, x, self.multipass), axis=-1)
         k, x = to_env_action(n_modes(self.critic), k, x)
         torque, clutch, _ = decode_agent_action(veh, obs.soc, obs.wheel_speed_rad_per_s,
                                                 obs.demand_torque_nm, k, x, obs.dt_s, on, on_s,
@@ -146,7 +142,7 @@ def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
                 observation=policy.observation, min_on_s=float(policy.min_on_s),
                 charge_band=float(policy.charge_band), reserve_soc=float(policy.reserve_soc),
                 burst_reserve_soc=float(policy.burst_reserve_soc),
-                critic_norm_groups=int(policy.critic_norm_groups), **(meta or {}))
+                **(meta or {}))
     actor, critic = policy.actor, policy.critic
     arrays = {**_flatten("actor", actor), **_flatten("critic", critic)}
     save_npz(path, info, arrays)
@@ -208,13 +204,7 @@ def load_policy(path) -> PolicyStrategy:
     burst = meta.get("burst_reserve_soc", 0.0)   # files before the option: none
     if not (isinstance(burst, (int, float)) and 0 <= burst < 1):
         raise InputError(f"{path}: bad burst_reserve_soc {burst!r} in the policy file")
-    groups = meta.get("critic_norm_groups", 0)   # files before the option: none
-    width = critic[0]["w"].shape[1]
-    if not (isinstance(groups, int) and not isinstance(groups, bool) and groups >= 0
-            and (groups == 0 or width % groups == 0)):
-        raise InputError(f"{path}: bad critic_norm_groups {groups!r} in the policy file "
-                         f"(critic width {width})")
     return PolicyStrategy(actor, critic, multipass=algo == "mp-dqn", name=algo, bound=bound,
                           observation=observation, min_on_s=float(min_on_s),
                           charge_band=float(band), reserve_soc=float(reserve),
-                          burst_reserve_soc=float(burst), critic_norm_groups=groups)
+                          burst_reserve_soc=float(burst))

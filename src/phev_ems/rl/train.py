@@ -53,7 +53,6 @@ from .pdqn_td3 import (
     TrainState,
     init_train_state,
     policy_critic,
-    policy_norm_groups,
     train_chunk_jit,
 )
 from .policy import PolicyStrategy, save_policy
@@ -193,8 +192,7 @@ def policy_of(cfg: Config, ts: TrainState) -> PolicyStrategy:
                           observation=cfg.env.observation, min_on_s=float(cfg.env.min_on_s),
                           charge_band=float(cfg.env.charge_band),
                           reserve_soc=float(cfg.env.reserve_soc),
-                          burst_reserve_soc=float(cfg.env.burst_reserve_soc),
-                          critic_norm_groups=policy_norm_groups(cfg))
+                          burst_reserve_soc=float(cfg.env.burst_reserve_soc))
 
 
 def _metrics_row(cfg: Config, m: dict, step: int, sps: float, last_cost: float, ev: dict) -> dict:
