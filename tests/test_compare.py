@@ -147,7 +147,7 @@ def test_ecms_rows(quick_run):
             assert ec["comparable_with_dp"] is comparable(ec, doc["meta"]["dp"]["soc_low"])
             assert row["dp"]["cost_corrected_cny"] <= ec["cost_corrected_cny"] + 1e-6
     assert doc["meta"]["ecms"] == {"lambda0": 2.0, "k_soc": 2.0, "soc_target": 0.31,
-                                   "torque_points": 121}
+                                   "torque_points": 121, "min_on_s": 20.0}
 
 
 def test_tables_and_report(quick_run):

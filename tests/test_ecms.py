@@ -11,7 +11,7 @@ import pytest
 import phev_ems
 from phev_ems import InputError, simulate
 from phev_ems.cli import main
-from phev_ems.cycles import cycle_from_arrays
+from phev_ems.cycles import cycle_from_arrays, load_cycle
 from phev_ems.dp import solve_dp
 from phev_ems.powertrain import mechanics, step_cost_cny
 from phev_ems.powertrain.controls import control_grid
@@ -234,8 +234,9 @@ def wltc3():
 
 def test_ecms_trip_blends_over_the_trip(veh, wltc3):
     """From a full battery ECMS depletes first and then sustains; ECMS-trip follows its SOC
-    reference, spending the battery over the whole trip, reaches about soc_end at the trip's end,
-    and is cheaper (corrected cost) than ECMS."""
+    reference, spending the battery over the whole trip, and reaches about soc_end at the trip's
+    end. (It was cheaper than ECMS until ECMS kept a started engine on as well, stop 34: on
+    3xWLTC from 0.8 it now costs 19.05 against ECMS's 18.85 CNY; docs/model.md.)"""
     trip = simulate(veh, wltc3, "ecms-trip", 0.8)
     ecms = simulate(veh, wltc3, "ecms", 0.8)
     dist = np.cumsum(np.asarray(trip.trajectory["speed_mps"], float)) * wltc3.dt_s
@@ -245,20 +246,40 @@ def test_ecms_trip_blends_over_the_trip(veh, wltc3):
     half = np.searchsorted(dist, dist[-1] / 2)
     assert soc[half] > np.asarray(ecms.trajectory["soc"])[half] + 0.1
     assert abs(trip.summary["soc_end"] - 0.31) < 0.03
-    assert trip.summary["cost_corrected_cny"] < ecms.summary["cost_corrected_cny"]
     assert trip.summary["shortfall_s"] == 0
 
 
-def test_ecms_trip_keeps_a_started_engine_on(veh, wltc3):
-    """min_on_s: a started engine runs >= min_on_s (while it can), so far fewer starts than the
-    myopic ECMS in charge sustaining."""
-    s = simulate(veh, wltc3, "ecms-trip", 0.3)
+@pytest.mark.parametrize("name", ["ecms", "ecms-trip"])
+def test_ecms_keeps_a_started_engine_on(veh, wltc3, name):
+    """min_on_s (20 s for both): a started engine runs >= min_on_s (while it can), so far fewer
+    starts than the myopic choice of every step (min_on_s 0) in charge sustaining, at a lower
+    cost."""
+    kind = type(get_strategy(name))
+    s = simulate(veh, wltc3, kind(), 0.3)
     on = np.asarray(s.trajectory["engine_torque_nm"]) > 0
     edges = np.flatnonzero(np.diff(np.r_[0, on.astype(int), 0]))
     runs = (edges[1::2] - edges[::2]) * wltc3.dt_s
     assert np.mean(runs[:-1] >= 20.0) > 0.9
-    assert s.summary["engine_starts"] < 0.5 * simulate(veh, wltc3, "ecms", 0.3).summary[
-        "engine_starts"]
+    myopic = simulate(veh, wltc3, kind(min_on_s=0.0), 0.3).summary
+    assert s.summary["engine_starts"] < 0.5 * myopic["engine_starts"]
+    assert s.summary["cost_corrected_cny"] < myopic["cost_corrected_cny"]
+
+
+@pytest.mark.parametrize("name", ["ecms", "ecms-trip"])
+def test_ecms_cost_does_not_depend_on_the_sampling_rate(veh, name):
+    """The same trace sampled at 1 s and at 0.1 s costs the same to within 1 % from the SOC
+    floor (measured: 0.1 % for ECMS, 0.6 % for ECMS-trip), where the myopic choice of every step
+    (min_on_s 0) chatters: its cost grows by more than a third at 0.1 s (measured: +79 % and
+    +54 %, 759 and 536 starts on one WLTC)."""
+    wltc = load_cycle("wltc")
+    t = np.arange(0.0, wltc.time_s[-1] + 1e-9, 0.1)
+    fine = cycle_from_arrays("wltc_10hz", t, np.interp(t, wltc.time_s, wltc.speed_mps) * 3.6)
+    kind = type(get_strategy(name))
+    for strat, same in ((kind(), True), (kind(min_on_s=0.0), False)):
+        a, b = (simulate(veh, c, strat, 0.3).summary for c in (wltc, fine))
+        assert a["shortfall_s"] == b["shortfall_s"] == 0
+        ratio = b["cost_corrected_cny"] / a["cost_corrected_cny"]
+        assert (abs(ratio - 1) < 0.01) if same else ratio > 1.35, (name, strat.min_on_s, ratio)
 
 
 def test_ecms_trip_is_causal(veh, wltc):

@@ -413,7 +413,7 @@ def ecms_params(name: str = "ecms") -> dict:
     """An ECMS baseline's parameters (its defaults, as simulated here)."""
     e = get_strategy(name)
     out = dict(lambda0=float(e.lambda0), k_soc=float(e.k_soc), soc_target=float(e.soc_target),
-               torque_points=int(e.torque_points))
+               torque_points=int(e.torque_points), min_on_s=float(e.min_on_s))
     if name == "ecms-trip":
-        out.update(soc_end=float(e.soc_end), min_on_s=float(e.min_on_s))
+        out.update(soc_end=float(e.soc_end))
     return out

@@ -51,7 +51,8 @@ def _what_was_run(meta: dict, summary: dict) -> list[str]:
         f"* ECMS (causal baseline, not in the paper): equivalence factor {e['lambda0']:.1f} at SOC "
         f"{e['soc_target']:g} with a linear SOC feedback of {e['k_soc']:g} per unit SOC; per step "
         f"the least equivalent cost over DP's control grid ({2 * e['torque_points']} controls), a "
-        'start paid when a control starts the engine; docs/model.md "ECMS baseline".',
+        "start paid when a control starts the engine, a started engine kept on >= "
+        f"{e.get('min_on_s', 0.0):g} s; docs/model.md \"ECMS baseline\".",
         f"* ECMS-trip (the trip-aware agent's causal rival): the same controls, with a SOC "
         f"reference falling linearly with the distance driven from SOC0 to {et['soc_end']:g} at "
         f"the trip's end, equivalence factor {et['lambda0']:.1f} on it with a feedback of "

@@ -68,6 +68,13 @@ class ECMS(Strategy):
         ``soc_min`` to the trip's end: below it, the engine covers all the traction it can. The
         trained agent's rule (its ``burst_reserve_soc``); no built-in cycle asks for a burst.
         0: none (the strategy before stop 33).
+    min_on_s : float, default 20.0 [s]
+        A started engine keeps running at least this long (while a control with it running is
+        admissible), as in :class:`ECMSTrip`. 0: the myopic choice of every step (the strategy
+        before stop 34), which chatters at the SOC floor: in charge sustaining it restarted the
+        engine 263 times per 3 x WLTC trip, and its cost grew with the cycle's sampling rate
+        (WLTC from SOC0 0.3: 8.61 CNY at a 1 s step, 15.39 CNY and 759 starts at 0.1 s; with
+        20 s, 7.84 and 7.84; docs/model.md, "ECMS baseline").
 
     Per step, the controls are tabulated once for the whole cycle in :meth:`prepare`
     (:func:`phev_ems.powertrain.controls.tabulate`: fuel cost, battery power with and without
@@ -84,6 +91,7 @@ class ECMS(Strategy):
     soc_target: float = 0.31
     torque_points: int = static(TORQUE_POINTS)
     burst_reserve_soc: float = static(BURST_RESERVE_SOC)
+    min_on_s: float = 20.0
 
     def __post_init__(self):
         tp = self.torque_points
@@ -104,7 +112,8 @@ class ECMS(Strategy):
         """(parameter, test, what it must be) of every numeric parameter."""
         return (("lambda0", lambda v: v >= 0.0, ">= 0"),
                 ("k_soc", lambda v: v >= 0.0, ">= 0"),
-                ("soc_target", lambda v: (v > 0.0) & (v < 1.0), "in (0, 1)"))
+                ("soc_target", lambda v: (v > 0.0) & (v < 1.0), "in (0, 1)"),
+                ("min_on_s", lambda v: v >= 0.0, ">= 0"))
 
     def prepare(self, veh, obs: Observation):
         torque, clutch = control_grid(veh, self.torque_points)
@@ -116,11 +125,15 @@ class ECMS(Strategy):
         return jnp.maximum(self.lambda0 + self.k_soc * (self.soc_target - soc), 0.0)
 
     def init_state(self):
-        return jnp.asarray(False)   # the trip asked for a burst before this step
+        # (time the engine has run since its start [s]; a burst asked for before the step)
+        return jnp.float32(0.0), jnp.asarray(False)
 
     def act(self, veh, state, obs: Observation):
-        act = self.choose(veh, obs.prep, obs, self.equivalence_factor(obs.soc))
-        return self.hold(veh, state, obs, act)
+        on_s, burst = state
+        act = self.choose(veh, obs.prep, obs, self.equivalence_factor(obs.soc),
+                          keep_on=on_s < self.min_on_s)
+        burst, act = self.hold(veh, burst, obs, act)
+        return (engine_time_s(on_s, act, obs.dt_s), burst), act
 
     def hold(self, veh, burst, obs: Observation, act: Action):
         """(whether the trip has asked for a burst up to this step, ``act`` through the
@@ -161,6 +174,12 @@ class ECMS(Strategy):
         return Action(jnp.asarray(torque)[u], jnp.asarray(clutch)[u])
 
 
+def engine_time_s(on_s, act: Action, dt_s):
+    """The engine's time on since its start after the step [s], from ``on_s`` before it: 0 when
+    ``act`` leaves it off."""
+    return jnp.where(act.engine_torque_nm > 0, on_s + dt_s, 0.0).astype(jnp.float32)
+
+
 class TripPrep(NamedTuple):
     """What :class:`ECMSTrip` prepares per step: the control table and the trip's progress."""
 
@@ -195,22 +214,19 @@ class ECMSTrip(ECMS):
     soc_end : float, default 0.31 [-]
         SOC the reference reaches at the trip's end (just above the 0.3 floor).
     min_on_s : float, default 20.0 [s]
-        A started engine keeps running at least this long (while a control with it running is
-        admissible). Paying a start only when it happens, :class:`ECMS` stops and restarts the
-        engine every few seconds; a stop penalty instead (a restart's cost charged to a control
-        that stops the engine) keeps it running for ever, since one more second at low torque
-        always costs less than a start.
+        As :class:`ECMS`'s. Paying a start only when it happens, the choice of every step stops
+        and restarts the engine every few seconds; a stop penalty instead (a restart's cost
+        charged to a control that stops the engine) keeps it running for ever, since one more
+        second at low torque always costs less than a start.
     """
 
     lambda0: float = 2.0
     k_soc: float = 20.0
     soc_target: float = 0.31
     soc_end: float = 0.31
-    min_on_s: float = 20.0
 
     def _checks(self):
-        return super()._checks() + (("soc_end", lambda v: (v > 0.0) & (v < 1.0), "in (0, 1)"),
-                                    ("min_on_s", lambda v: v >= 0.0, ">= 0"))
+        return super()._checks() + (("soc_end", lambda v: (v > 0.0) & (v < 1.0), "in (0, 1)"),)
 
     def init_state(self):
         # (SOC0, set on the first step [-]; time the engine has run since its start [s]; a
@@ -228,5 +244,4 @@ class ECMSTrip(ECMS):
         lam = jnp.maximum(self.lambda0 + self.k_soc * (ref - obs.soc), 0.0)
         act = self.choose(veh, obs.prep.table, obs, lam, keep_on=on_s < self.min_on_s)
         burst, act = self.hold(veh, burst, obs, act)
-        on_s = jnp.where(act.engine_torque_nm > 0, on_s + obs.dt_s, 0.0)
-        return (soc0, on_s.astype(jnp.float32), burst), act
+        return (soc0, engine_time_s(on_s, act, obs.dt_s), burst), act
