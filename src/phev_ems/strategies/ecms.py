@@ -130,10 +130,17 @@ class ECMS(Strategy):
 
     def act(self, veh, state, obs: Observation):
         on_s, burst = state
-        act = self.choose(veh, obs.prep, obs, self.equivalence_factor(obs.soc),
-                          keep_on=on_s < self.min_on_s)
+        return self.decide(veh, obs.prep, obs, self.equivalence_factor(obs.soc), on_s, burst)
+
+    def decide(self, veh, table, obs: Observation, lam, on_s, burst):
+        """One step of both ECMS variants: :meth:`choose` with the electricity weight ``lam``,
+        a running engine kept on while it has run less than ``min_on_s`` (``on_s`` [s], its
+        time on before the step), then :meth:`hold`. Returns (on_s after the step, burst,
+        action)."""
+        act = self.choose(veh, table, obs, lam, keep_on=on_s < self.min_on_s)
         burst, act = self.hold(veh, burst, obs, act)
-        return (engine_time_s(on_s, act, obs.dt_s), burst), act
+        on_s = jnp.where(act.engine_torque_nm > 0, on_s + obs.dt_s, 0.0).astype(jnp.float32)
+        return (on_s, burst), act
 
     def hold(self, veh, burst, obs: Observation, act: Action):
         """(whether the trip has asked for a burst up to this step, ``act`` through the
@@ -172,12 +179,6 @@ class ECMS(Strategy):
         u_lack = jnp.argmin(jnp.where(table.engine_ok, lack, jnp.inf))
         u = jnp.where(score[u] < BIG, u, jnp.where(jnp.any(served), u_served, u_lack))
         return Action(jnp.asarray(torque)[u], jnp.asarray(clutch)[u])
-
-
-def engine_time_s(on_s, act: Action, dt_s):
-    """The engine's time on since its start after the step [s], from ``on_s`` before it: 0 when
-    ``act`` leaves it off."""
-    return jnp.where(act.engine_torque_nm > 0, on_s + dt_s, 0.0).astype(jnp.float32)
 
 
 class TripPrep(NamedTuple):
@@ -242,6 +243,5 @@ class ECMSTrip(ECMS):
         soc0 = jnp.where(soc0 < 0, obs.soc, soc0)
         ref = soc0 - (soc0 - self.soc_end) * obs.prep.progress
         lam = jnp.maximum(self.lambda0 + self.k_soc * (ref - obs.soc), 0.0)
-        act = self.choose(veh, obs.prep.table, obs, lam, keep_on=on_s < self.min_on_s)
-        burst, act = self.hold(veh, burst, obs, act)
-        return (soc0, engine_time_s(on_s, act, obs.dt_s), burst), act
+        (on_s, burst), act = self.decide(veh, obs.prep.table, obs, lam, on_s, burst)
+        return (soc0, on_s, burst), act
