@@ -8,6 +8,7 @@ Figures (issue targets in brackets):
 * dp_NxM_s: DP on 3xWLTC after compile, SOC x engine states (off/on), the paper grid 61 x 121
   [<= 1 s] and finer; dp_*_replay_error_pct; peak RSS [<= 2 GB]
 * rl_train_env_steps_per_s: PDQN-TD3 training throughput [>= 3000]
+* rl_train_hamiltonian_env_steps_per_s: the same with the Hamiltonian critic [no target: an option]
 """
 
 from __future__ import annotations
@@ -98,13 +99,15 @@ def main() -> None:
 
 
 def _report(rows: list, out: str) -> None:
-    print(f"{'benchmark':<34} {'value':>14} {'unit':<5} {'target':<16} ok")
+    print(f"{'benchmark':<38} {'value':>14} {'unit':<5} {'target':<16} ok")
     for name, value, unit, target, ok in rows:
-        print(f"{name:<34} {value:>14.4g} {unit:<5} {target:<16} {'yes' if ok else 'NO'}")
+        mark = "-" if ok is None else "yes" if ok else "NO"     # None: no target
+        print(f"{name:<38} {value:>14.4g} {unit:<5} {target:<16} {mark}")
     result = dict(
         machine=dict(platform=platform.platform(), processor=platform.processor(),
                      cpus=jax.local_device_count(), jax=jax.__version__, numpy=np.__version__),
-        results={name: dict(value=value, unit=unit, target=target, ok=bool(ok))
+        results={name: dict(value=value, unit=unit, target=target,
+                            ok=None if ok is None else bool(ok))
                  for name, value, unit, target, ok in rows},
     )
     Path(out).write_text(json.dumps(result, indent=2) + "\n")

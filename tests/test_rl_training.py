@@ -129,7 +129,11 @@ def test_cli_train_flags_reach_the_config(tmp_path, monkeypatch):
                  "--charge-band", "0.02", "--shaping", "none", "--jitter-copies", "2",
                  "--jitter-mps", "0.2", "--burst-reserve-soc", "0.02",
                  "--out", str(tmp_path / "run"), "--json"]) == 0
-    (cfg,) = seen
+    assert main(["train", "--critic-form", "hamiltonian", "--steps", "100",
+                 "--out", str(tmp_path / "ham"), "--json"]) == 0
+    cfg, ham = seen
+    assert (ham.critic_form, cfg.critic_form, A.Config().critic_form) == \
+        ("hamiltonian", "mlp", "mlp")
     assert (cfg.env.observation, cfg.env.reserve_soc, cfg.env.charge_band, cfg.env.shaping,
             cfg.env.jitter_copies, cfg.env.jitter_mps, cfg.env.burst_reserve_soc) == \
         ("paper", 0.01, 0.02, "none", 2, 0.2, 0.02)

@@ -234,6 +234,18 @@ def test_noisy_driving_spec_is_the_defaults_but_the_demand_input_and_a_jittered_
     assert spec.eval_cycles == (("wltc", 3), ("nedc", 5), ("cltc", 3), ("udds", 2), ("hwfet", 2))
 
 
+def test_hamiltonian_spec_is_the_defaults_but_the_critic_form():
+    """docs/pdqn_td3.md's "Stop 35" rows: today's defaults with the Hamiltonian critic, on the
+    issue's five cycles."""
+    spec = load_spec(ROOT / "sweeps" / "hamiltonian.toml")
+    (v,) = spec.variants
+    assert v.name == "hamiltonian"
+    assert v.config == apply_overrides(Config(), dict(critic_form="hamiltonian"))
+    assert Config().critic_form == "mlp"
+    assert spec.seeds == (0, 1, 2, 3, 4) and spec.eval_soc0 == (0.8, 0.3)
+    assert spec.eval_cycles == (("wltc", 3), ("nedc", 5), ("cltc", 3), ("udds", 2), ("hwfet", 2))
+
+
 def _saved_as(tmp_path, line: str, edit):
     """TINY's spec with ``line`` added, and in ``tmp_path`` the spec.json of a sweep that ran
     it with ``edit`` applied to every variant's config (a dict)."""

@@ -8,6 +8,7 @@ import sys
 from .cli_args import experiment_list, int_list, number, positive_int, seed_list
 from .defaults import (
     ALGOS,
+    CRITIC_FORMS,
     EVAL_SOC0,
     EXPERIMENTS,
     OBSERVATIONS,
@@ -71,7 +72,8 @@ def _cmd_train(args) -> int:
                  charge_band=args.charge_band, reserve_soc=args.reserve_soc,
                  burst_reserve_soc=args.burst_reserve_soc,
                  teacher_weight=args.teacher_weight, jitter_copies=args.jitter_copies,
-                 jitter_mps=args.jitter_mps, total_steps=args.steps)
+                 jitter_mps=args.jitter_mps, total_steps=args.steps,
+                 critic_form=args.critic_form)
     extra = {k: v for k, v in flags.items() if v is not None}
     cfg = configure(Config(), algo=args.algo, cycle=args.cycle, repeat=args.repeat,
                     **extra).validate()
@@ -242,6 +244,11 @@ def add_commands(sub):
                         "error on the actor, from DP's best action of a grid at each visited "
                         "state of the training cycle; needs shaping dp; 0: off); default: the "
                         "Config's")
+    t.add_argument("--critic-form", choices=CRITIC_FORMS, default=None,
+                   help="the critics: mlp (a network of the state and parameters per discrete "
+                        "action) or hamiltonian (the step's cost and the battery energy it adds "
+                        "from the common step, only their worth learned: Q = b - cost + lambda "
+                        "x energy); default: the Config's (mlp)")
     t.add_argument("--jitter-copies", type=int, default=None, metavar="N",
                    help="also train on N jittered copies of the training cycle (the same trace "
                         "with a driver's speed noise, phev_ems.cycles.jittered; checkpoints are "

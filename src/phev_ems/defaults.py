@@ -62,6 +62,8 @@ SHAPINGS = ("none", "dp")
 """Reward shapings of the RL environment (``EnvConfig.shaping``): ``none``, or ``dp``, minus
 DP's advantage of the action on the training cycle (potential-based shaping with DP's
 cost-to-go; :func:`phev_ems.rl.env.potential`)."""
+CRITIC_FORMS = ("mlp", "hamiltonian")
+"""What the agent's critics are (rl.config.Config.critic_form; see rl.pdqn_td3.hamiltonian_q)."""
 TRAIN_STEPS = 172_800
 """Default training budget per seed [environment steps, all environments together]: 32 episodes
 of 3 x WLTC, the paper's ~1.7e5 (docs/pdqn_td3.md, "Sample efficiency"): ``Config`` and

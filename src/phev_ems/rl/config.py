@@ -8,7 +8,7 @@ import difflib
 import math
 from dataclasses import dataclass, field, fields, replace
 
-from ..defaults import ALGOS, BURST_RESERVE_SOC, TRAIN_STEPS
+from ..defaults import ALGOS, BURST_RESERVE_SOC, CRITIC_FORMS, TRAIN_STEPS
 from ..errors import InputError
 from . import env as E
 from .actions import MODE_PARAMS
@@ -195,6 +195,16 @@ class Config:
     10 in stop 22; 30 trains ~15 % faster and measured the same (docs/pdqn_td3.md, "DP
     teacher")."""
 
+    critic_form: str = "mlp"
+    """What the critics are: ``mlp``, a network of (s, x) per discrete action (the paper's), or
+    ``hamiltonian``, Q_k = b_k(s) - priced_k(s, x) + lambda(s) added_k(s, x): the step's cost
+    and the battery energy it adds computed by the common step (exactly, from the state the trip
+    observation gives) and only the co-state lambda (the worth of a kWh in the battery, as
+    ECMS's equivalence factor) and b_k learned, from the state alone
+    (pdqn_td3.hamiltonian_q). Needs an
+    observation of the trip family (it holds the engine's state), no minimum on-time and one
+    network per critic (not mp-dqn). Measured in stop 35 (docs/pdqn_td3.md)."""
+
     def validate(self):
         if self.algo not in ALGOS:
             raise InputError(f"unknown algo '{self.algo}' (available: {', '.join(ALGOS)})")
@@ -227,6 +237,19 @@ class Config:
         if self.policy_critic not in POLICY_CRITICS:
             raise InputError(f"unknown policy_critic {self.policy_critic!r} (available: "
                              f"{', '.join(POLICY_CRITICS)})")
+        if self.critic_form not in CRITIC_FORMS:
+            raise InputError(f"unknown critic_form {self.critic_form!r} (available: "
+                             f"{', '.join(CRITIC_FORMS)})")
+        if self.critic_form == "hamiltonian":
+            if self.env.observation == "paper":
+                raise InputError("critic_form 'hamiltonian' needs an observation with the "
+                                 "engine's state (trip, history, runs or demand), not 'paper'")
+            if float(self.env.min_on_s) > 0:
+                raise InputError("critic_form 'hamiltonian' does not take a minimum on-time "
+                                 "(env.min_on_s must be 0)")
+            if self.algo == "mp-dqn":
+                raise InputError("critic_form 'hamiltonian' is one network per critic: not "
+                                 "with algo mp-dqn")
         if self.policy_networks not in POLICY_NETWORKS:
             raise InputError(f"unknown policy_networks {self.policy_networks!r} (available: "
                              f"{', '.join(POLICY_NETWORKS)})")

@@ -660,6 +660,47 @@ def reset(p: EnvParams, key, soc0=None):
     return s, _obs_at(p, s.t, soc0, s.engine_on, s.d0, s.end, s.t0, s.engine_on_s)
 
 
+def step_outcome(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, k, x, dt_s,
+                 engine_on, engine_on_s, burst, min_on_s, charge_band, reserve_soc,
+                 burst_reserve_soc):
+    """The environment's action ``(k, x)`` decoded by the agent's rules
+    (:func:`~phev_ems.rl.actions.decode_agent_action`) and applied by the common step from SOC
+    ``soc`` [-] on a step of wheel speed [rad/s] and demand torque [N m]: (StepOut, infeasible,
+    penalty [CNY]: the infeasibility, shortfall and SOC penalties of :func:`step`)."""
+    torque, clutch, projected = decode_agent_action(veh, soc, wheel_speed_rad_per_s,
+                                                    demand_torque_nm, k, x, dt_s, engine_on,
+                                                    engine_on_s, min_on_s, charge_band,
+                                                    reserve_soc, burst_reserve_soc, burst)
+    out = pt_step(veh, soc, wheel_speed_rad_per_s, demand_torque_nm, torque, clutch, dt_s,
+                  engine_on)
+    infeasible = projected | ~out.feasible
+    unmet = (out.mech.shortfall_nm > TORQUE_TOL_NM) | (out.batt.shortfall_w > POWER_TOL_W)
+    penalty = (jnp.where(infeasible, P_INFEASIBLE, 0.0) + jnp.where(unmet, P_SHORTFALL, 0.0)
+               + soc_penalty(out.batt.soc_next))
+    return out, infeasible, penalty
+
+
+def action_terms(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, engine_on,
+                 engine_on_s, burst, x, n_modes: int, dt_s, min_on_s, charge_band, reserve_soc,
+                 burst_reserve_soc):
+    """What the common step says of each of the agent's ``n_modes`` discrete actions at the
+    parameters ``x`` (2,) from one state: (priced [CNY], the step's cost plus its penalties,
+    and the battery energy it adds [kWh], (SOC_next - SOC) x the battery's energy), each of
+    shape (n_modes,). The Hamiltonian critic's exact part (pdqn_td3, ``critic_form``)."""
+    def one(k):
+        ke, xe = to_env_action(n_modes, k, x)
+        out, _, penalty = step_outcome(veh, soc, wheel_speed_rad_per_s, demand_torque_nm, ke, xe,
+                                       dt_s, engine_on, engine_on_s, burst, min_on_s,
+                                       charge_band, reserve_soc, burst_reserve_soc)
+        return (out.cost_cny + penalty,
+                (out.batt.soc_next - soc) * veh.battery.energy_kwh)
+
+    # One pass of the step over the actions (vmap), not one per action: on a CPU the step's
+    # cost is mostly in its number of operations, not their size.
+    priced, added = jax.vmap(one)(jnp.arange(n_modes, dtype=jnp.int32))
+    return priced, added
+
+
 def step(p: EnvParams, s: EnvState, k, x):
     """One step (of the cycle's time step): reward R = -(r_c - b_t + p_omega_e + p_soc) * reward_scale, eqs. (25)-(28).
 
@@ -677,15 +718,10 @@ def step(p: EnvParams, s: EnvState, k, x):
     w = p.wheel_speed_rad_per_s[t]
     td = p.demand_torque_nm[t]
     burst = burst_seen(veh, s.burst, w, td) if p.burst_reserve_soc > 0 else s.burst
-    torque, clutch, projected = decode_agent_action(veh, s.soc, w, td, k, x, p.dt_s, s.engine_on,
-                                                    s.engine_on_s, p.min_on_s, p.charge_band,
-                                                    p.reserve_soc, p.burst_reserve_soc, burst)
-    out = pt_step(veh, s.soc, w, td, torque, clutch, p.dt_s, s.engine_on)
+    out, infeasible, penalty = step_outcome(veh, s.soc, w, td, k, x, p.dt_s, s.engine_on,
+                                            s.engine_on_s, burst, p.min_on_s, p.charge_band,
+                                            p.reserve_soc, p.burst_reserve_soc)
     soc_next = out.batt.soc_next
-    infeasible = projected | ~out.feasible
-    unmet = (out.mech.shortfall_nm > TORQUE_TOL_NM) | (out.batt.shortfall_w > POWER_TOL_W)
-    penalty = (jnp.where(infeasible, P_INFEASIBLE, 0.0) + jnp.where(unmet, P_SHORTFALL, 0.0)
-               + soc_penalty(soc_next))
     t_next = t + 1
     if p.potential_cny is None:
         elec = step_cost_cny(veh, 0.0, out.batt.power_w, p.dt_s)

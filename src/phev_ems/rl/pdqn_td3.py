@@ -14,6 +14,9 @@ updates (paper Sections 3-4, Algorithm 1, Table 2). Readable top to bottom; pure
   (env.teacher_action, training only) labels each transition; the critics add a large-margin
   loss ranking its discrete action first (:func:`teacher_margin_loss`) and the actor a squared
   error to its parameter (:func:`teacher_bc_loss`).
+* ``critic_form="hamiltonian"`` (an option): Q_k(s, x) = b_k(s) - priced_k(s, x) +
+  lambda(s) added_k(s, x), the step's cost and the battery energy it adds from the common step
+  (:func:`step_model`), only the co-state lambda and b_k learned (:func:`hamiltonian_q`).
 * ``algo="pdqn"``: one critic, no smoothing, delay 1. ``algo="mp-dqn"``: multi-pass Q, so that
   Q_k sees only x_k (the other parameter zeroed), with twin critics as pdqn-td3.
 
@@ -70,14 +73,65 @@ def actor_apply(params, obs, bound: str = "tanh"):
     return jnp.tanh(out) if bound == "tanh" else jnp.clip(out, -1.0, 1.0)
 
 
-def n_modes(critic) -> int:
-    """Number of discrete actions of a critic (its output width; static under jit)."""
-    return critic[-1]["b"].shape[-1]
+def n_modes(critic, hamiltonian: bool = False) -> int:
+    """Number of discrete actions of a critic (its output width, less the Hamiltonian critic's
+    co-state output; static under jit)."""
+    return critic[-1]["b"].shape[-1] - int(hamiltonian)
 
 
-def critic_apply(params, obs, x, multipass: bool):
+LAMBDA_UNIT_CNY_PER_KWH = 1.0
+"""Scale of the Hamiltonian critic's co-state [CNY/kWh] (:func:`hamiltonian_q`): its first
+output 0 is this worth of a kWh in the battery beyond its tariff (DP's, charge-sustaining on
+the built-in car, is ~1-1.5)."""
+
+
+def hamiltonian_q(out, priced, added):
+    """The Hamiltonian critic's values from its network output ``out`` (..., 1 + K), a function
+    of the state alone, and the common step's exact terms of each discrete action at the
+    parameters x (:func:`step_model`, reward units): Q_k(s, x) = b_k(s) - priced_k(s, x) +
+    lambda(s) added_k(s, x), lambda = LAMBDA_UNIT (1 + out_0). The network learns only the
+    worth of the energy the step adds to the battery (the co-state lambda, as ECMS's
+    equivalence factor, here from the trip observation) and b_k (the worth of the engine's
+    state after the step, and what lambda's straight line misses); the step's own cost, which
+    depends sharply on the action, and so the actor's gradient are the model's: the actor
+    learns to minimize the Hamiltonian priced - lambda added (Pontryagin's principle, as ECMS
+    does by search)."""
+    lam = LAMBDA_UNIT_CNY_PER_KWH * (1.0 + out[..., :1])
+    return out[..., 1:] - priced + lam * added
+
+
+def step_model(cfg: Config, params: E.EnvParams):
+    """None (``critic_form`` mlp), or the Hamiltonian critic's exact part on the training
+    environment: ``terms(obs, x) -> (priced, added)``, each (..., K) in reward units
+    (:func:`~phev_ems.rl.env.action_terms` times the reward scale), at the state the trip
+    observation gives (its speed, demand torque, SOC and engine state; the trip has asked for
+    no burst, as on every built-in cycle)."""
+    if cfg.critic_form != "hamiltonian":
+        return None
+    veh = params.vehicle
+    # The rules' settings as the configuration's Python numbers, not the traced parameters:
+    # a reserve of 0 is then no rule at all (one pass through the mechanics less). With no burst
+    # asked for, the burst reserve never applies.
+    env = cfg.env
+
+    def one(o, x):
+        speed = o[0] * E.SPEED_SCALE_MPS
+        priced, added = E.action_terms(
+            veh, o[2], speed / veh.body.tyre_radius_m, o[1] * E.TORQUE_SCALE_NM, o[6] > 0.5,
+            0.0, False, x, cfg.action_modes, params.dt_s, float(env.min_on_s),
+            float(env.charge_band), float(env.reserve_soc), 0.0)
+        return priced * params.reward_scale, added * params.reward_scale
+
+    return jnp.vectorize(one, signature="(d),(p)->(k),(k)")
+
+
+def critic_apply(params, obs, x, multipass: bool, model=None, terms=None):
     """Q(s, ., x): one value per discrete action. Multi-pass: Q_k from the input with only the
-    parameter of action k (MODE_PARAMS)."""
+    parameter of action k (MODE_PARAMS). ``model`` (:func:`step_model`) or its ``terms`` at
+    (obs, x): the Hamiltonian critic (:func:`hamiltonian_q`)."""
+    if model is not None or terms is not None:   # the network sees the state only
+        out = mlp(params, obs)
+        return hamiltonian_q(out, *(model(obs, x) if terms is None else terms))
     if not multipass:
         return mlp(params, jnp.concatenate([obs, x], axis=-1))
     n = n_modes(params)
@@ -86,9 +140,11 @@ def critic_apply(params, obs, x, multipass: bool):
     return jnp.stack([passes[k, ..., k] for k in range(n)], axis=-1)
 
 
-def critics_apply(critics, obs, x, multipass: bool):
+def critics_apply(critics, obs, x, multipass: bool, model=None, terms=None):
     """All critics at once (params stacked on a leading axis): shape (n_critics, ..., 2)."""
-    return jax.vmap(lambda p: critic_apply(p, obs, x, multipass))(critics)
+    if terms is None and model is not None:
+        terms = model(obs, x)
+    return jax.vmap(lambda p: critic_apply(p, obs, x, multipass, terms=terms))(critics)
 
 
 # --------------------------------------------------------------------------- agent state
@@ -139,7 +195,9 @@ def init_agent(cfg: Config, key) -> Agent:
     hc = h if cfg.critic_hidden is None else cfg.critic_hidden
     d = cfg.obs_dim
     actor = mlp_init(ka, [d, h, h, PARAM_DIM])
-    critics = jax.vmap(lambda k: mlp_init(k, [d + PARAM_DIM, hc, hc, cfg.action_modes]))(
+    out = cfg.action_modes + int(cfg.critic_form == "hamiltonian")   # + the co-state
+    d_in = d if cfg.critic_form == "hamiltonian" else d + PARAM_DIM
+    critics = jax.vmap(lambda k: mlp_init(k, [d_in, hc, hc, out]))(
         jax.random.split(kc, n_critics))
     a_opt, c_opt = optimizers(cfg)
     copy = lambda t: jax.tree_util.tree_map(jnp.array, t)  # noqa: E731  (distinct buffers)
@@ -147,16 +205,26 @@ def init_agent(cfg: Config, key) -> Agent:
                  c_opt.init(critics), jnp.asarray(0, jnp.int32))
 
 
-def td_target(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
-    """y = r + gamma (1 - done) max_k min_i Q'_i(s', k, x~(s')). ``discount`` (per sample)
-    replaces gamma for n-step returns (r then the discounted n-step reward sum, s' the state
-    after its last step: gamma^n, or gamma^j when the episode ended after j steps)."""
-    x_next = actor_apply(agent.actor_target, batch.next_obs, cfg.bound)
+def target_action(cfg: Config, agent: Agent, next_obs, key):
+    """x~(s') = clip(x'(s') + clip(N(0, sigma), -c, c), -1, 1): the target actor's parameters,
+    smoothed (TD3's target policy smoothing; unsmoothed for algo pdqn)."""
+    x_next = actor_apply(agent.actor_target, next_obs, cfg.bound)
     if cfg.smoothing:
         noise = jnp.clip(cfg.policy_noise * jax.random.normal(key, x_next.shape),
                          -cfg.noise_clip, cfg.noise_clip)
         x_next = jnp.clip(x_next + noise, -1.0, 1.0)
-    q_next = critics_apply(agent.critics_target, batch.next_obs, x_next, cfg.multipass)
+    return x_next
+
+
+def td_target(cfg: Config, agent: Agent, batch: Batch, key, discount=None, model=None,
+              terms=None):
+    """y = r + gamma (1 - done) max_k min_i Q'_i(s', k, x~(s')). ``discount`` (per sample)
+    replaces gamma for n-step returns (r then the discounted n-step reward sum, s' the state
+    after its last step: gamma^n, or gamma^j when the episode ended after j steps). ``model``
+    or its ``terms`` at (s', x~): the Hamiltonian critic."""
+    x_next = target_action(cfg, agent, batch.next_obs, key)
+    q_next = critics_apply(agent.critics_target, batch.next_obs, x_next, cfg.multipass, model,
+                           terms)
     q_next = jnp.min(q_next, axis=0).max(axis=-1)
     g = cfg.gamma if discount is None else discount
     return batch.reward + g * (1.0 - batch.done) * q_next
@@ -206,10 +274,10 @@ def _taught(cfg: Config, batch: Batch | None) -> bool:
     return cfg.teacher and batch is not None and batch.teacher_k is not None
 
 
-def critic_loss(critics, cfg: Config, batch: Batch, y):
+def critic_loss(critics, cfg: Config, batch: Batch, y, model=None, terms=None):
     """Sum over critics of the mean squared TD error of the taken discrete action (plus, with
     the teacher, :func:`teacher_margin_loss` on the same forward pass)."""
-    q = critics_apply(critics, batch.obs, batch.x, cfg.multipass)           # (n, B, 2)
+    q = critics_apply(critics, batch.obs, batch.x, cfg.multipass, model, terms)  # (n, B, 2)
     q_taken = jnp.take_along_axis(q, batch.k[None, :, None], axis=-1)[..., 0]  # (n, B)
     loss = jnp.sum(jnp.mean((q_taken - y[None]) ** 2, axis=-1))
     if _taught(cfg, batch):
@@ -218,14 +286,15 @@ def critic_loss(critics, cfg: Config, batch: Batch, y):
     return loss, jnp.mean(q_taken)
 
 
-def actor_loss(actor, critics, cfg: Config, obs):
+def actor_loss(actor, critics, cfg: Config, obs, model=None):
     """-sum_k Q_1(s, k, x(s)), averaged over the batch."""
     q1 = critic_apply(jax.tree_util.tree_map(lambda a: a[0], critics), obs,
-                      actor_apply(actor, obs, cfg.bound), cfg.multipass)
+                      actor_apply(actor, obs, cfg.bound), cfg.multipass, model)
     return -jnp.mean(jnp.sum(q1, axis=-1))
 
 
-def actor_loss_and_grad(actor, critics, cfg: Config, obs, batch: Batch | None = None):
+def actor_loss_and_grad(actor, critics, cfg: Config, obs, batch: Batch | None = None,
+                        model=None):
     """The actor loss and its gradient. ``bound="inverting"``: Hausknecht & Stone's inverting
     gradients (2016) on the unsquashed parameters p: dQ/dp is scaled by (1 - p) / 2 where it
     pushes p up and by (p + 1) / 2 where it pushes p down, so that p approaches the bounds
@@ -241,21 +310,22 @@ def actor_loss_and_grad(actor, critics, cfg: Config, obs, batch: Batch | None = 
     taken unscaled by the inverting factor."""
     teach = _taught(cfg, batch)
     if cfg.bound == "tanh" and cfg.actor_grad == "all" and not teach:
-        return jax.value_and_grad(actor_loss)(actor, critics, cfg, obs)
+        return jax.value_and_grad(actor_loss)(actor, critics, cfg, obs, model)
     c1 = jax.tree_util.tree_map(lambda a: a[0], critics)
     if cfg.bound == "tanh":
         p, vjp = jax.vjp(lambda a: actor_apply(a, obs, "tanh"), actor)
     else:
         p, vjp = jax.vjp(lambda a: mlp(a, obs), actor)
     if cfg.actor_grad == "own":
-        masks = jnp.asarray(MODE_PARAMS[n_modes(c1)], jnp.float32)
+        masks = jnp.asarray(MODE_PARAMS[cfg.action_modes], jnp.float32)
 
         def q_sum(x):
             heads = [critic_apply(c1, obs, m * x + (1 - m) * jax.lax.stop_gradient(x),
-                                  cfg.multipass)[..., k] for k, m in enumerate(masks)]
+                                  cfg.multipass, model)[..., k]
+                     for k, m in enumerate(masks)]
             return jnp.sum(jnp.stack(heads, axis=-1))
     else:
-        q_sum = lambda x: jnp.sum(critic_apply(c1, obs, x, cfg.multipass))  # noqa: E731
+        q_sum = lambda x: jnp.sum(critic_apply(c1, obs, x, cfg.multipass, model))  # noqa: E731
     q, dq = jax.value_and_grad(q_sum)(p)
     n = obs.shape[0]
     cot = -dq / n if cfg.bound == "tanh" else -dq * jnp.where(
@@ -273,19 +343,26 @@ def soft_update(target, online, tau):
     return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
-def update(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
+def update(cfg: Config, agent: Agent, batch: Batch, key, discount=None, model=None):
     """One critic update; every ``delay`` updates also the actor and the targets (``discount``:
-    see td_target)."""
+    see td_target; ``model``: :func:`step_model`)."""
     a_opt, c_opt = optimizers(cfg)
-    y = td_target(cfg, agent, batch, key, discount)
+    now = later = None
+    if model is not None:   # the step's terms at (s, x) and (s', x~) in one pass
+        x_next = target_action(cfg, agent, batch.next_obs, key)
+        both = model(jnp.concatenate([batch.obs, batch.next_obs]),
+                     jnp.concatenate([batch.x, x_next]))
+        b = batch.obs.shape[0]
+        now, later = tuple(t[:b] for t in both), tuple(t[b:] for t in both)
+    y = td_target(cfg, agent, batch, key, discount, model, later)
     (c_loss, q_mean), grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        agent.critics, cfg, batch, y)
+        agent.critics, cfg, batch, y, model, now)
     upd, c_state = c_opt.update(grads, agent.critic_opt, agent.critics)
     critics = optax.apply_updates(agent.critics, upd)
     n = agent.updates + 1
 
     def delayed(_):
-        a_loss, g = actor_loss_and_grad(agent.actor, critics, cfg, batch.obs, batch)
+        a_loss, g = actor_loss_and_grad(agent.actor, critics, cfg, batch.obs, batch, model)
         u, a_state = a_opt.update(g, agent.actor_opt, agent.actor)
         actor = optax.apply_updates(agent.actor, u)
         return (actor, a_state, soft_update(agent.actor_target, actor, cfg.tau),
@@ -301,11 +378,11 @@ def update(cfg: Config, agent: Agent, batch: Batch, key, discount=None):
     return agent, dict(critic=c_loss, actor=a_loss, q=q_mean)
 
 
-def greedy(cfg: Config, actor, critic, obs):
+def greedy(cfg: Config, actor, critic, obs, model=None):
     """Deterministic policy: x = x(s), k = argmax_k Q(s, k, x), Q the policy's critic
     (:func:`policy_critic`)."""
     x = actor_apply(actor, obs, cfg.bound)
-    q = critic_apply(critic, obs, x, cfg.multipass)
+    q = critic_apply(critic, obs, x, cfg.multipass, model)
     return jnp.argmax(q, axis=-1).astype(jnp.int32), x
 
 
@@ -347,11 +424,11 @@ def epsilon_at(cfg: Config, step):
     return cfg.epsilon_start + frac * (cfg.epsilon_end - cfg.epsilon_start)
 
 
-def explore(cfg: Config, agent: Agent, obs, step, key):
+def explore(cfg: Config, agent: Agent, obs, step, key, model=None):
     """Acting while training: uniform random before learning_starts, then epsilon-greedy over k
     with Gaussian noise N(0, exploration_noise) on the parameters."""
     k1, k2, k3, k4, k5 = jax.random.split(key, 5)
-    k_greedy, x = greedy(cfg, agent.actor, policy_critic(cfg, agent.critics), obs)
+    k_greedy, x = greedy(cfg, agent.actor, policy_critic(cfg, agent.critics), obs, model)
     x = jnp.clip(x + cfg.exploration_noise * jax.random.normal(k1, x.shape), -1.0, 1.0)
     k_rand = jax.random.randint(k2, (), 0, cfg.action_modes)
     k = jnp.where(jax.random.uniform(k3) < epsilon_at(cfg, step), k_rand, k_greedy)
@@ -424,10 +501,11 @@ def _no_update(agent):
 def train_chunk(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
     """``n_steps`` of act / step / store / update, as one ``lax.scan``. Returns the new state and
     per-step metrics (reward, done, the episode's cost and return at its end, losses)."""
+    model = step_model(cfg, params)
 
     def body(ts: TrainState, _):
         key, k_act, k_upd, k_smp, k_rst = jax.random.split(ts.key, 5)
-        k, x = explore(cfg, ts.agent, ts.obs, ts.step, k_act)
+        k, x = explore(cfg, ts.agent, ts.obs, ts.step, k_act, model)
         es, obs2, r, done, info = E.step(params, ts.env_state,
                                          *to_env_action(cfg.action_modes, k, x))
         buf = buffer_add(ts.buffer, ts.obs, k, x, r, obs2, done.astype(jnp.float32))
@@ -437,7 +515,8 @@ def train_chunk(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
         obs2 = jnp.where(done, obs_reset, obs2)
 
         def learn(agent):
-            return update(cfg, agent, buffer_sample(buf, k_smp, cfg.batch_size), k_upd)
+            return update(cfg, agent, buffer_sample(buf, k_smp, cfg.batch_size), k_upd,
+                          model=model)
 
         agent, losses = jax.lax.cond(buf.size >= cfg.learning_starts, learn, _no_update, ts.agent)
         out = dict(reward=r, done=done, episode_cost=ep_cost, episode_return=ep_return,
@@ -465,12 +544,13 @@ def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: i
     axis of vectorized steps and one of environments."""
     m = cfg.n_envs
     every = cfg.teacher_every
+    model = step_model(cfg, params)
 
     def body(carry, i):
         ts, pending = carry
         key, k_act, k_upd, k_rst = jax.random.split(ts.key, 4)
         steps = ts.step + jnp.arange(m, dtype=jnp.int32)
-        k, x = jax.vmap(lambda o, s, kk: explore(cfg, ts.agent, o, s, kk))(
+        k, x = jax.vmap(lambda o, s, kk: explore(cfg, ts.agent, o, s, kk, model))(
             ts.obs, steps, jax.random.split(k_act, m))
         ka, xa = to_env_action(cfg.action_modes, k, x)
         es, obs2, r, done, info = jax.vmap(lambda s, kk, xx: E.step(params, s, kk, xx))(
@@ -495,8 +575,9 @@ def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: i
             if cfg.n_step > 1:
                 batch, disc = buffer_sample_nstep(buf, k_smp, cfg.batch_size, cfg.n_step, m,
                                                   cfg.gamma)
-                return update(cfg, agent, batch, k_u, disc)
-            return update(cfg, agent, buffer_sample(buf, k_smp, cfg.batch_size), k_u)
+                return update(cfg, agent, batch, k_u, disc, model)
+            return update(cfg, agent, buffer_sample(buf, k_smp, cfg.batch_size), k_u,
+                          model=model)
 
         def learn(agent):
             agent, losses = jax.lax.scan(one_update, agent,

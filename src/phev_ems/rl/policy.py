@@ -9,6 +9,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from ..defaults import CRITIC_FORMS
 from ..errors import InputError
 from ..runfolder import save_npz, verify_npz
 from ..strategies.base import (
@@ -30,6 +31,7 @@ from .env import (
     DEMAND_WINDOW_S,
     HISTORY_WINDOWS_S,
     OBSERVATIONS,
+    action_terms,
     obs_dim,
     observe,
     observe_demand,
@@ -65,6 +67,16 @@ class PolicyStrategy(Strategy):
     """The charge reserve the policy was trained with [-] (EnvConfig.reserve_soc)."""
     burst_reserve_soc: float = field(default=0.0, metadata=dict(static=True))
     """The reserve once the trip has asked for a burst [-] (EnvConfig.burst_reserve_soc)."""
+    critic_form: str = field(default="mlp", metadata=dict(static=True))
+    """The critic's form (Config.critic_form): ``hamiltonian`` adds the common step's exact terms
+    of each discrete action at this step (env.action_terms, at the car's true state)."""
+    reward_scale: float = field(default=1.0, metadata=dict(static=True))
+    """The training's reward scale (EnvConfig.reward_scale): the Hamiltonian critic's units."""
+
+    @property
+    def modes(self) -> int:
+        """The number of discrete actions of the critic."""
+        return n_modes(self.critic, self.critic_form == "hamiltonian")
 
     def init_state(self):
         # the time the engine has run since its last start [s]; a burst seen before the step
@@ -108,8 +120,15 @@ class PolicyStrategy(Strategy):
         else:
             o = observe(obs.speed_mps, obs.demand_torque_nm, obs.soc)
         x = actor_apply(self.actor, o, self.bound)
-        k = jnp.argmax(critic_apply(self.critic, o, x, self.multipass), axis=-1)
-        k, x = to_env_action(n_modes(self.critic), k, x)
+        terms = None
+        if self.critic_form == "hamiltonian":
+            priced, added = action_terms(veh, obs.soc, obs.wheel_speed_rad_per_s,
+                                         obs.demand_torque_nm, on, on_s, burst, x, self.modes,
+                                         obs.dt_s, self.min_on_s, self.charge_band,
+                                         self.reserve_soc, self.burst_reserve_soc)
+            terms = (priced * self.reward_scale, added * self.reward_scale)
+        k = jnp.argmax(critic_apply(self.critic, o, x, self.multipass, terms=terms), axis=-1)
+        k, x = to_env_action(self.modes, k, x)
         torque, clutch, _ = decode_agent_action(veh, obs.soc, obs.wheel_speed_rad_per_s,
                                                 obs.demand_torque_nm, k, x, obs.dt_s, on, on_s,
                                                 self.min_on_s, self.charge_band,
@@ -142,6 +161,7 @@ def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
                 observation=policy.observation, min_on_s=float(policy.min_on_s),
                 charge_band=float(policy.charge_band), reserve_soc=float(policy.reserve_soc),
                 burst_reserve_soc=float(policy.burst_reserve_soc),
+                critic_form=policy.critic_form, reward_scale=float(policy.reward_scale),
                 **(meta or {}))
     actor, critic = policy.actor, policy.critic
     arrays = {**_flatten("actor", actor), **_flatten("critic", critic)}
@@ -149,11 +169,13 @@ def save_policy(path, policy: PolicyStrategy, meta: dict | None = None) -> Path:
     return path
 
 
-def _check_shapes(actor, critic, observation="paper"):
+def _check_shapes(actor, critic, observation="paper", critic_form="mlp"):
     """Input and output sizes of the networks must be those of the environment."""
     d = obs_dim(observation)
+    ham = critic_form == "hamiltonian"   # the co-state besides each action; sees s only
+    outs = tuple(m + int(ham) for m in MODE_PARAMS)
     for name, layers, n_in, n_out in (("actor", actor, d, (PARAM_DIM,)),
-                                      ("critic", critic, d + PARAM_DIM, tuple(MODE_PARAMS))):
+                                      ("critic", critic, d + PARAM_DIM * (not ham), outs)):
         if not layers:
             raise ValueError(f"no {name} layers")
         shapes = [layer["w"].shape for layer in layers]
@@ -183,7 +205,15 @@ def load_policy(path) -> PolicyStrategy:
             observation = meta.get("observation", "paper")
             if observation not in OBSERVATIONS:
                 raise ValueError(f"unknown observation {observation!r}")
-            _check_shapes(actor, critic, observation)
+            critic_form = meta.get("critic_form", "mlp")   # files before it: mlp
+            if critic_form not in CRITIC_FORMS:
+                raise ValueError(f"unknown critic_form {critic_form!r}")
+            scale = meta.get("reward_scale", 1.0)
+            if not (isinstance(scale, (int, float)) and scale > 0):
+                raise ValueError(f"bad reward_scale {scale!r}")
+            if critic_form == "hamiltonian" and observation == "paper":
+                raise ValueError("a hamiltonian critic needs a trip observation")
+            _check_shapes(actor, critic, observation, critic_form)
             verify_npz(data, meta, p)
     except Exception as exc:  # not a zip, CRC error, truncated, bad JSON, missing entries
         raise InputError(f"{path}: not a readable phev-ems policy file "
@@ -207,4 +237,5 @@ def load_policy(path) -> PolicyStrategy:
     return PolicyStrategy(actor, critic, multipass=algo == "mp-dqn", name=algo, bound=bound,
                           observation=observation, min_on_s=float(min_on_s),
                           charge_band=float(band), reserve_soc=float(reserve),
-                          burst_reserve_soc=float(burst))
+                          burst_reserve_soc=float(burst), critic_form=critic_form,
+                          reward_scale=float(scale))

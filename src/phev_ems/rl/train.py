@@ -192,7 +192,8 @@ def policy_of(cfg: Config, ts: TrainState) -> PolicyStrategy:
                           observation=cfg.env.observation, min_on_s=float(cfg.env.min_on_s),
                           charge_band=float(cfg.env.charge_band),
                           reserve_soc=float(cfg.env.reserve_soc),
-                          burst_reserve_soc=float(cfg.env.burst_reserve_soc))
+                          burst_reserve_soc=float(cfg.env.burst_reserve_soc),
+                          critic_form=cfg.critic_form, reward_scale=float(cfg.env.reward_scale))
 
 
 def _metrics_row(cfg: Config, m: dict, step: int, sps: float, last_cost: float, ev: dict) -> dict:
