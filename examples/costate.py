@@ -50,7 +50,7 @@ def agent_costate(veh, pol, res, trip_m: float) -> np.ndarray:
     tr = res.trajectory
     speed = np.asarray(tr["speed_mps"], float)
     dt = float(np.diff(np.asarray(tr["time_s"], float))[0])
-    done_m = np.concatenate([[0.0], np.cumsum(speed * dt)])[:-1]
+    done_m = E.trip_distance_m(speed, dt)[:-1]          # driven before each step [m]
     on = np.asarray(tr["fuel_rate_g_per_s"]) > 0
     on_before = np.concatenate([[False], on[:-1]])
     obs = E.observe_trip(veh, jnp.asarray(speed, jnp.float32),

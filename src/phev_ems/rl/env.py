@@ -697,8 +697,7 @@ def action_terms(veh: Vehicle, soc, wheel_speed_rad_per_s, demand_torque_nm, eng
 
     # One pass of the step over the actions (vmap), not one per action: on a CPU the step's
     # cost is mostly in its number of operations, not their size.
-    priced, added = jax.vmap(one)(jnp.arange(n_modes, dtype=jnp.int32))
-    return priced, added
+    return jax.vmap(one)(jnp.arange(n_modes, dtype=jnp.int32))
 
 
 def step(p: EnvParams, s: EnvState, k, x):

@@ -217,12 +217,14 @@ def target_action(cfg: Config, agent: Agent, next_obs, key):
 
 
 def td_target(cfg: Config, agent: Agent, batch: Batch, key, discount=None, model=None,
-              terms=None):
+              terms=None, x_next=None):
     """y = r + gamma (1 - done) max_k min_i Q'_i(s', k, x~(s')). ``discount`` (per sample)
     replaces gamma for n-step returns (r then the discounted n-step reward sum, s' the state
     after its last step: gamma^n, or gamma^j when the episode ended after j steps). ``model``
-    or its ``terms`` at (s', x~): the Hamiltonian critic."""
-    x_next = target_action(cfg, agent, batch.next_obs, key)
+    or its ``terms`` at (s', x~): the Hamiltonian critic. ``x_next``: x~ if already drawn
+    (:func:`target_action` with this ``key``)."""
+    if x_next is None:
+        x_next = target_action(cfg, agent, batch.next_obs, key)
     q_next = critics_apply(agent.critics_target, batch.next_obs, x_next, cfg.multipass, model,
                            terms)
     q_next = jnp.min(q_next, axis=0).max(axis=-1)
@@ -347,14 +349,14 @@ def update(cfg: Config, agent: Agent, batch: Batch, key, discount=None, model=No
     """One critic update; every ``delay`` updates also the actor and the targets (``discount``:
     see td_target; ``model``: :func:`step_model`)."""
     a_opt, c_opt = optimizers(cfg)
-    now = later = None
+    now = later = x_next = None
     if model is not None:   # the step's terms at (s, x) and (s', x~) in one pass
         x_next = target_action(cfg, agent, batch.next_obs, key)
         both = model(jnp.concatenate([batch.obs, batch.next_obs]),
                      jnp.concatenate([batch.x, x_next]))
         b = batch.obs.shape[0]
         now, later = tuple(t[:b] for t in both), tuple(t[b:] for t in both)
-    y = td_target(cfg, agent, batch, key, discount, model, later)
+    y = td_target(cfg, agent, batch, key, discount, model, later, x_next)
     (c_loss, q_mean), grads = jax.value_and_grad(critic_loss, has_aux=True)(
         agent.critics, cfg, batch, y, model, now)
     upd, c_state = c_opt.update(grads, agent.critic_opt, agent.critics)
