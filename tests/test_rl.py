@@ -235,26 +235,38 @@ def test_policy_networks_online_or_target():
         replace(cfg, policy_networks="average").validate()
 
 
+def _np_mlp(params, x):
+    """The critics' forward pass in plain numpy (float64): the reference."""
+    for layer in params[:-1]:
+        x = np.maximum(x @ layer["w"] + layer["b"], 0.0)
+    return x @ params[-1]["w"] + params[-1]["b"]
+
+
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 3), hidden=st.sampled_from([1, 5, 16]),
        modes=st.sampled_from([2, 3]))
 def test_mean_critic_is_the_mean_of_the_critics(seed, n, hidden, modes):
     """mean_critic: one network whose values are the mean of the stacked critics' (n of them,
     of widths from 1 to 16), at any input; one critic is itself. (Three widths, not every one:
-    each new shape compiles JAX's operations again, ~2 s an example.)"""
-    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
-    critics = jax.vmap(lambda k: A.mlp_init(k, [9, hidden, hidden, modes]))(
-        jax.random.split(k1, n))
-    x = 3.0 * jax.random.normal(k2, (17, 9))
-    want = np.mean([np.asarray(A.mlp(jax.tree_util.tree_map(lambda a: a[i], critics), x))
-                    for i in range(n)], axis=0)
-    got = np.asarray(A.mlp(A.mean_critic(critics), x))
+    each new shape compiles JAX's operations again; the critics and the reference are numpy's.)"""
+    rng = np.random.default_rng(seed)
+    sizes = [9, hidden, hidden, modes]
+    critics = [dict(w=rng.uniform(-1, 1, (n, a, b)).astype(np.float32) / np.sqrt(a),
+                    b=rng.uniform(-1, 1, (n, b)).astype(np.float32) / np.sqrt(a))
+               for a, b in zip(sizes[:-1], sizes[1:])]
+    x = (3.0 * rng.standard_normal((17, 9))).astype(np.float32)
+    want = np.mean([_np_mlp([{k: v[i].astype(np.float64) for k, v in layer.items()}
+                             for layer in critics], x.astype(np.float64)) for i in range(n)],
+                   axis=0)
+    merged = A.mean_critic(jax.tree_util.tree_map(jnp.asarray, critics))
+    got = np.asarray(A.mlp(merged, x))
     assert got.shape == want.shape == (17, modes)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     if n == 1:
         assert all(np.array_equal(a, b) for a, b in zip(
-            jax.tree_util.tree_leaves(A.mean_critic(critics)),
-            jax.tree_util.tree_leaves(A.first_critic(critics))))
+            jax.tree_util.tree_leaves(merged),
+            jax.tree_util.tree_leaves(A.first_critic(jax.tree_util.tree_map(jnp.asarray,
+                                                                            critics)))))
 
 
 def test_policy_critic_first_or_mean(tmp_path):

@@ -385,7 +385,7 @@ def test_existing_folder_refused_and_resume_reruns_only_missing(process_run, tmp
     victim.unlink()
     kept = {p: p.stat().st_mtime_ns for p in out.glob("trials/*/*/trial.json")}
     capsys.readouterr()
-    doc2 = run_sweep(spec, out, backend="process", max_concurrent=1, resume=True)
+    doc2 = run_sweep(spec, out, backend="serial", resume=True)   # in this process
     text = capsys.readouterr().out
     assert "1 of 4 trials to run" in text and text.count("] ") == 1
     assert "longer seed 1" in text
@@ -399,7 +399,7 @@ def test_existing_folder_refused_and_resume_reruns_only_missing(process_run, tmp
     added.write_text(added.read_text() + '\n[[variant]]\nname = "added"\nextends = "base"\n'
                      'steps = 1180\n')
     capsys.readouterr()
-    doc3 = run_sweep(load_spec(added), out, backend="process", max_concurrent=1, resume=True)
+    doc3 = run_sweep(load_spec(added), out, backend="serial", resume=True)
     text = capsys.readouterr().out
     assert "2 of 6 trials to run" in text and "added seed 0" in text and "added seed 1" in text
     assert all(p.stat().st_mtime_ns == t for p, t in kept.items() if "longer" not in str(p)
@@ -414,10 +414,11 @@ def test_interrupted_trial_resumes_to_the_same_result(process_run, tmp_path):
     spec = load_spec(_spec(tmp_path, RUN), {"seeds": [1]})
     spec = replace(spec, variants=spec.variants[:1])
     out = tmp_path / "out"
-    d1 = run_sweep(spec, out, backend="process", progress=False, stop_after_chunks=1)
+    # In this process (serial): what is resumed is the trial's folder, whatever ran it.
+    d1 = run_sweep(spec, out, backend="serial", progress=False, stop_after_chunks=1)
     assert d1["n_finished"] == 0
     assert (out / "trials" / "base" / "seed_1" / "checkpoint.npz").is_file()
-    d2 = run_sweep(spec, out, backend="process", progress=False, resume=True)
+    d2 = run_sweep(spec, out, backend="serial", progress=False, resume=True)
     ref = {k: v for k, v in _costs(doc).items() if k[:2] == ("base", 1)}
     assert _costs(d2) == pytest.approx(ref, rel=1e-9)
 
@@ -549,13 +550,15 @@ def ray_address(jax_cache):
 def test_ray_cluster_backend_gives_the_same_costs(process_run, ray_address, tmp_path, capsys):
     _, doc, _ = process_run
     t0 = time.perf_counter()
+    # One seed of each variant (two trials, one per Ray worker), with the CLI's --set.
     assert main(["sweep", str(_spec(tmp_path, RUN)), "--out", str(tmp_path / "out"),
-                 "--address", ray_address, "--max-concurrent", "2"]) == 0
+                 "--address", ray_address, "--max-concurrent", "2", "--set", "seeds=[1]"]) == 0
     wall = time.perf_counter() - t0
     text = capsys.readouterr().out
-    assert f"on ray at {ray_address}" in text and text.count("] ") == 4
+    assert f"on ray at {ray_address}" in text and text.count("] ") == 2
     rdoc = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert rdoc["n_finished"] == 4
+    assert rdoc["n_finished"] == 2
     assert all("/" in r["node"] for r in rdoc["trials"])        # Ray node IP / id
-    assert _costs(rdoc) == pytest.approx(_costs(doc), rel=1e-9)
-    print(f"ray sweep of 4 tiny trials: {wall:.0f} s")
+    want = {k: v for k, v in _costs(doc).items() if k[1] == 1}
+    assert len(want) == 4 and _costs(rdoc) == pytest.approx(want, rel=1e-9)
+    print(f"ray sweep of 2 tiny trials: {wall:.0f} s")

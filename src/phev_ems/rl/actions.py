@@ -114,11 +114,18 @@ def charge_level(veh: Vehicle) -> float:
 def _charge_level(veh: Vehicle) -> float:
     with jax.ensure_compile_time_eval():
         levels = jnp.linspace(0.0, 1.0, 101)
-        t = series_torque_nm(veh, levels)
-        zero = jnp.zeros_like(t)
-        m = mechanics(veh, zero, zero, t, zero)
-        g_per_j = m.fuel_rate_g_per_s / jnp.maximum(m.generator_power_w, 1.0)
-        return float(levels[int(jnp.argmin(g_per_j))])
+        # One compiled program, evaluated now even inside a trace: op by op, each of its ~70
+        # operations compiled apart, ~6 s of every new process.
+        return float(levels[int(_least_fuel_per_kwh(veh, levels))])
+
+
+@jax.jit
+def _least_fuel_per_kwh(veh: Vehicle, levels):
+    """The index of the series level of least fuel per kWh of generator output."""
+    t = series_torque_nm(veh, levels)
+    zero = jnp.zeros_like(t)
+    m = mechanics(veh, zero, zero, t, zero)
+    return jnp.argmin(m.fuel_rate_g_per_s / jnp.maximum(m.generator_power_w, 1.0))
 
 
 def series_torque_nm(veh: Vehicle, level):
