@@ -248,3 +248,71 @@ def test_costate_example_draws_the_agents_and_dps(veh, nedc_params, tmp_path, mo
     with pytest.raises(phev_ems.InputError, match="no co-state to show"):
         ex.policies(tmp_path / "mlp.npz")
     assert list(ex.policies(f.parent.parent)) == ["seed_0"]
+
+
+def test_costate_loss_by_hand():
+    """The co-state teacher's loss: the weight times the mean over the labelled samples (the
+    teacher's k >= 0) of (lambda_i(s) - lambda_DP)^2, summed over the critics, with lambda_i =
+    LAMBDA_UNIT (1 + out_0) of each critic's network; unlabelled samples are left out."""
+    cfg = A.configure(A.Config(), **HAM)
+    critics = A.init_agent(cfg, jax.random.PRNGKey(3)).critics
+    rng = np.random.default_rng(1)
+    obs = jnp.asarray(rng.uniform(0, 1, (6, cfg.obs_dim)), jnp.float32)
+    tk = jnp.asarray([0, -1, 2, 1, -1, 0], jnp.int32)
+    lam_dp = jnp.asarray(rng.uniform(0.5, 1.5, 6), jnp.float32)
+    z = jnp.zeros(6)
+    batch = A.Batch(obs, jnp.zeros(6, jnp.int32), jnp.zeros((6, 2)), z, obs, z, tk,
+                    jnp.zeros((6, 2)), lam_dp)
+    got = float(A.costate_loss(critics, batch, 2.5))
+    lab = np.asarray(tk) >= 0
+    want = 0.0
+    for i in range(2):
+        c = jax.tree_util.tree_map(lambda a: a[i], critics)
+        lam = A.LAMBDA_UNIT_CNY_PER_KWH * (1 + np.asarray(A.mlp(c, obs))[:, 0])
+        want += np.mean((lam[lab] - np.asarray(lam_dp)[lab]) ** 2)
+    assert got == pytest.approx(2.5 * want, rel=1e-5)
+    # The critic loss adds it with the teacher's labels (the Hamiltonian's terms given).
+    terms = (jnp.asarray(rng.normal(0, 1, (6, 3)), jnp.float32),
+             jnp.asarray(rng.normal(0, 1, (6, 3)), jnp.float32))
+    y = jnp.asarray(rng.normal(0, 1, 6), jnp.float32)
+    with_lam, _ = A.critic_loss(critics, replace(cfg, costate_weight=2.5), batch, y,
+                                terms=terms)
+    without, _ = A.critic_loss(critics, cfg, batch, y, terms=terms)
+    assert float(with_lam) - float(without) == pytest.approx(got, rel=1e-4)
+
+
+def test_costate_labels_are_dps_slope_at_the_teachers_engine_state(veh):
+    """With costate_weight > 0 the teacher's labelling also stores DP's co-state: minus the slope
+    of DP's cost-to-go in battery energy after the step (a central difference over one SOC cell,
+    by hand here from the potential's table), at the engine state the teacher's action leaves;
+    positive, and a fuel-kWh's worth (0.3-3 CNY/kWh) near the SOC floor. Refused where
+    there is no co-state or no teacher; the default buffer keeps no co-state."""
+    cfg = A.configure(A.Config(), **HAM, costate_weight=1.0, cycle="nedc", repeat=1,
+                      trip_ends=1, trip_start_max=0.0)
+    p = E.make_env_params(veh, phev_ems.load_cycle("nedc"), cfg.env)
+    socs = jnp.asarray([0.35, 0.45, 0.55, 0.65], jnp.float32)
+    ts = jnp.asarray([100, 300, 600, 900], jnp.int32)
+    s0, _ = E.reset(p, jax.random.PRNGKey(0))
+    states = jax.vmap(lambda t, soc: s0._replace(t=t, soc=soc))(ts, socs)
+    pending = jax.tree_util.tree_map(lambda a: a[None], states)        # (1 step, 4 envs)
+    buf = A.init_buffer(cfg)._replace(ptr=jnp.int32(4), size=jnp.int32(4))
+    buf = jax.jit(lambda b, q: A.label_pending(cfg, p, b, q))(buf, pending)
+    k = np.asarray(buf.teacher_k[:4])
+    lam = np.asarray(buf.teacher_lam[:4])
+    grid = np.asarray(p.potential_soc, float)
+    d = grid[1] - grid[0]
+    for i in range(4):
+        row = np.asarray(p.potential_cny[0, int(ts[i]) + 1, A.ENGINE_ON_OF_MODE[k[i]]], float)
+        slope = (np.interp(float(socs[i]) + d, grid, row)
+                 - np.interp(float(socs[i]) - d, grid, row)) / (2 * d * veh.battery.energy_kwh)
+        assert lam[i] == pytest.approx(-slope, rel=1e-3, abs=1e-4)
+    # Near the floor a kWh saves fuel later (a fuel-kWh's worth); from 0.55 the battery can
+    # finish this short trip, and a kWh more is worth only what the trip's end credits.
+    assert 0.3 < lam[0] < 3.0 and np.all(lam > 0.05) and lam[0] > lam[3], lam
+    with pytest.raises(phev_ems.InputError, match="costate_weight > 0 needs"):
+        A.configure(A.Config(), costate_weight=1.0).validate()
+    with pytest.raises(phev_ems.InputError, match="costate_weight > 0 needs"):
+        A.configure(A.Config(), **HAM, costate_weight=1.0, teacher_weight=0.0).validate()
+    with pytest.raises(phev_ems.InputError, match="costate_weight must be a number >= 0"):
+        A.configure(A.Config(), **HAM, costate_weight=-1.0).validate()
+    assert A.init_buffer(A.configure(A.Config(), **HAM)).teacher_lam is None
