@@ -22,7 +22,6 @@ class Batch(NamedTuple):
     done: jax.Array     # (B,) 1.0 at the episode's last step
     teacher_k: jax.Array = None   # (B,) int32: the DP teacher's discrete action (None: no teacher)
     teacher_x: jax.Array = None   # (B, 2): the teacher's parameters (that of teacher_k used)
-    teacher_lam: jax.Array = None  # (B,): DP's co-state [CNY/kWh] (Config.costate_weight > 0)
 
 
 class Buffer(NamedTuple):
@@ -36,7 +35,6 @@ class Buffer(NamedTuple):
     size: jax.Array
     teacher_k: jax.Array = None   # the teacher's labels (Config.teacher_weight > 0), else None
     teacher_x: jax.Array = None
-    teacher_lam: jax.Array = None  # DP's co-state (Config.costate_weight > 0), else None
 
 
 def init_buffer(cfg) -> Buffer:
@@ -45,8 +43,6 @@ def init_buffer(cfg) -> Buffer:
     n = cfg.buffer_size
     z = lambda *s: jnp.zeros((n, *s), jnp.float32)  # noqa: E731
     labels = (jnp.zeros((n,), jnp.int32), z(PARAM_DIM)) if getattr(cfg, "teacher", False) else ()
-    if getattr(cfg, "costate_teacher", False):
-        labels = labels + (z(),)
     return Buffer(z(cfg.obs_dim), jnp.zeros((n,), jnp.int32), z(PARAM_DIM), z(), z(cfg.obs_dim),
                   z(), jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32), *labels)
 
@@ -62,8 +58,6 @@ def buffer_add(b: Buffer, obs, k, x, r, next_obs, done) -> Buffer:
 def buffer_sample(b: Buffer, key, batch_size: int) -> Batch:
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(b.size, 1))
     labels = () if b.teacher_k is None else (b.teacher_k[idx], b.teacher_x[idx])
-    if b.teacher_lam is not None:
-        labels = labels + (b.teacher_lam[idx],)
     return Batch(b.obs[idx], b.k[idx], b.x[idx], b.reward[idx], b.next_obs[idx], b.done[idx],
                  *labels)
 
@@ -101,8 +95,6 @@ def buffer_add_many(b: Buffer, obs, k, x, r, next_obs, done, labels=None) -> Buf
     i = (b.ptr + jnp.arange(m)) % n
     kept = () if labels is None else (b.teacher_k.at[i].set(labels[0]),
                                       b.teacher_x.at[i].set(labels[1]))
-    if labels is not None and b.teacher_lam is not None:   # set with the teacher's labels
-        kept = kept + (b.teacher_lam,)
     return Buffer(b.obs.at[i].set(obs), b.k.at[i].set(k), b.x.at[i].set(x),
                   b.reward.at[i].set(r), b.next_obs.at[i].set(next_obs),
                   b.done.at[i].set(done), (b.ptr + m) % n, jnp.minimum(b.size + m, n), *kept)

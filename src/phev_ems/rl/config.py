@@ -204,12 +204,6 @@ class Config:
     (pdqn_td3.hamiltonian_q). Needs an
     observation of the trip family (it holds the engine's state), no minimum on-time and one
     network per critic (not mp-dqn). Measured in stop 35 (docs/pdqn_td3.md)."""
-    costate_weight: float = 0.0
-    """With the Hamiltonian critic and the DP teacher: the weight of a squared error of each
-    critic's co-state lambda(s) [CNY/kWh] against DP's (minus the slope of DP's cost-to-go of
-    the training cycle in battery energy, after the step, at the engine state of the teacher's
-    action: env.dp_costate), on the teacher's labelled transitions (0: off; training only, like
-    the teacher). Measured in stop 36 (docs/pdqn_td3.md)."""
 
     def validate(self):
         if self.algo not in ALGOS:
@@ -256,13 +250,6 @@ class Config:
             if self.algo == "mp-dqn":
                 raise InputError("critic_form 'hamiltonian' is one network per critic: not "
                                  "with algo mp-dqn")
-        cw = self.costate_weight
-        if isinstance(cw, bool) or not isinstance(cw, (int, float)) or not (
-                math.isfinite(cw) and cw >= 0):
-            raise InputError(f"costate_weight must be a number >= 0, got {cw!r}")
-        if cw > 0 and (self.critic_form != "hamiltonian" or not self.teacher):
-            raise InputError("costate_weight > 0 needs critic_form 'hamiltonian' (a critic with a "
-                             "co-state) and the DP teacher (teacher_weight > 0, shaping 'dp')")
         if self.policy_networks not in POLICY_NETWORKS:
             raise InputError(f"unknown policy_networks {self.policy_networks!r} (available: "
                              f"{', '.join(POLICY_NETWORKS)})")
@@ -275,11 +262,6 @@ class Config:
         1) and one-step targets. Elsewhere (the paper's settings, the unshaped reward) there is
         no teacher, whatever the weight (``teacher_problem`` says why)."""
         return self.teacher_weight > 0 and self.teacher_problem() is None
-
-    @property
-    def costate_teacher(self) -> bool:
-        """Whether the buffer keeps DP's co-state with the teacher's labels (costate_weight)."""
-        return self.costate_weight > 0 and self.teacher
 
     def teacher_problem(self) -> str | None:
         """Why the DP teacher cannot serve these settings, or None."""

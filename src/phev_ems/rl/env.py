@@ -454,19 +454,6 @@ def potential(p: EnvParams, t, engine_on, soc, end=0):
     return row[i] + (u - i) * (row[i + 1] - row[i])
 
 
-def dp_costate(p: EnvParams, t, engine_on, soc, end=0):
-    """DP's co-state [CNY/kWh]: minus the slope of its cost-to-go V(t, engine state, SOC) in the
-    battery's energy, a central difference over one SOC grid cell each side of ``soc`` (held
-    inside the grid)."""
-    grid = p.potential_soc
-    ds = (grid[-1] - grid[0]) / (grid.shape[0] - 1)
-    lo = jnp.clip(soc - ds, grid[0], grid[-1])
-    hi = jnp.clip(soc + ds, grid[0], grid[-1])
-    slope = (potential(p, t, engine_on, hi, end) - potential(p, t, engine_on, lo, end)) / (
-        (hi - lo) * p.vehicle.battery.energy_kwh)
-    return -slope
-
-
 def trip_distance_m(speed_mps, dt_s):
     """Distance driven before each step [m]: ``n_steps + 1`` values from 0 to the trip's total
     (the step-mean speeds times the step, i.e. the cycle's trapezoid distance)."""

@@ -285,19 +285,7 @@ def critic_loss(critics, cfg: Config, batch: Batch, y, model=None, terms=None):
     if _taught(cfg, batch):
         loss = loss + teacher_margin_loss(q, batch.teacher_k, cfg.teacher_weight,
                                           cfg.teacher_switch_margin)
-    if cfg.costate_teacher and batch is not None and batch.teacher_lam is not None:
-        loss = loss + costate_loss(critics, batch, cfg.costate_weight)
     return loss, jnp.mean(q_taken)
-
-
-def costate_loss(critics, batch: Batch, weight: float):
-    """``weight`` x the mean over the labelled samples of (lambda_i(s) - lambda_DP)^2 [(CNY/kWh)^2],
-    summed over the Hamiltonian critics i (:func:`hamiltonian_q`'s lambda; ``teacher_lam``:
-    DP's co-state, :func:`label_pending`)."""
-    lam = LAMBDA_UNIT_CNY_PER_KWH * (1.0 + jax.vmap(lambda c: mlp(c, batch.obs))(critics)[..., 0])
-    labelled = (batch.teacher_k >= 0).astype(jnp.float32)
-    err = jnp.sum(labelled[None] * (lam - batch.teacher_lam[None]) ** 2)
-    return weight * err / jnp.maximum(jnp.sum(labelled), 1.0)
 
 
 def actor_loss(actor, critics, cfg: Config, obs, model=None):
@@ -548,14 +536,7 @@ def label_pending(cfg: Config, params: E.EnvParams, buf: Buffer, pending: E.EnvS
     k, x = jax.vmap(lambda s: E.teacher_action(params, s, cfg.teacher_points))(flat)
     cap = buf.obs.shape[0]
     i = (buf.ptr - k.shape[0] + jnp.arange(k.shape[0])) % cap
-    buf = buf._replace(teacher_k=buf.teacher_k.at[i].set(k), teacher_x=buf.teacher_x.at[i].set(x))
-    if buf.teacher_lam is None:
-        return buf
-    # DP's co-state after the step, at the engine state of the teacher's action.
-    on = jnp.asarray(ENGINE_ON_OF_MODE, jnp.int32)[k]
-    lam = jax.vmap(lambda s, e: E.dp_costate(p=params, t=s.t + 1, engine_on=e, soc=s.soc,
-                                             end=s.end))(flat, on)
-    return buf._replace(teacher_lam=buf.teacher_lam.at[i].set(lam))
+    return buf._replace(teacher_k=buf.teacher_k.at[i].set(k), teacher_x=buf.teacher_x.at[i].set(x))
 
 
 def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
