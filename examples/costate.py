@@ -111,7 +111,7 @@ def main():
                   f"{np.mean(lam_dp):.2f} CNY/kWh, mean |difference| {gaps[-1]:.2f}")
         ax.set_title(f"{args.repeat}x{args.cycle.upper()} from SOC0 {soc0}: mean |agent - DP| "
                      f"{np.mean(gaps):.2f} CNY/kWh")
-        ax.set_ylabel("worth of a kWh [CNY/kWh]")
+        ax.set_ylabel("a kWh's worth [CNY/kWh]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=3)
     np.atleast_1d(axes)[-1].set_xlabel("distance driven [km]")
