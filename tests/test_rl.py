@@ -258,15 +258,15 @@ def test_mean_critic_is_the_mean_of_the_critics(seed, n, hidden, modes):
     want = np.mean([_np_mlp([{k: v[i].astype(np.float64) for k, v in layer.items()}
                              for layer in critics], x.astype(np.float64)) for i in range(n)],
                    axis=0)
-    merged = A.mean_critic(jax.tree_util.tree_map(jnp.asarray, critics))
+    stacked = jax.tree_util.tree_map(jnp.asarray, critics)
+    merged = A.mean_critic(stacked)
     got = np.asarray(A.mlp(merged, x))
     assert got.shape == want.shape == (17, modes)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     if n == 1:
         assert all(np.array_equal(a, b) for a, b in zip(
             jax.tree_util.tree_leaves(merged),
-            jax.tree_util.tree_leaves(A.first_critic(jax.tree_util.tree_map(jnp.asarray,
-                                                                            critics)))))
+            jax.tree_util.tree_leaves(A.first_critic(stacked))))
 
 
 def test_policy_critic_first_or_mean(tmp_path):
