@@ -220,7 +220,9 @@ def add_commands(sub):
                         "energy per remaining km, engine on before the step), paper (speed, "
                         "demand torque, SOC), history (trip plus the mean speeds of the last "
                         "60 and 300 s), runs (trip plus the engine's time on since its last "
-                        "start) or demand (trip plus the mean wheel demand of the last 5 s); "
+                        "start), demand (trip plus the mean wheel demand of the last 5 s) or "
+                        "range (trip plus the trip's electric consumption so far and the "
+                        "electric range left per remaining km); "
                         "default: the Config's (trip)")
     t.add_argument("--shaping", default=None, choices=SHAPINGS,
                    help="training reward: dp (minus DP's advantage of the action on the "

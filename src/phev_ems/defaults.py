@@ -51,13 +51,16 @@ SOC_POINTS = 241
 
 ALGOS = ("pdqn-td3", "pdqn", "mp-dqn")
 """Agents of :mod:`phev_ems.rl`: PDQN-TD3 and its ablations."""
-OBSERVATIONS = ("paper", "trip", "history", "runs", "demand")
+OBSERVATIONS = ("paper", "trip", "history", "runs", "demand", "range")
 """Observations of the RL environment: ``paper`` (speed, demand torque, SOC), eq. (24);
 ``trip``: the same plus what a navigation system knows of the trip and whether the engine ran
 on the previous step (:func:`phev_ems.rl.env.observe_trip`); ``history``: ``trip`` plus the
 mean speeds of the last minute and five minutes driven (:func:`phev_ems.rl.env.observe_history`);
 ``runs``: ``trip`` plus how long the engine has run since its last start
-(:func:`phev_ems.rl.env.observe_runs`); never the future speed trace."""
+(:func:`phev_ems.rl.env.observe_runs`); ``demand``: ``trip`` plus the mean wheel demand of the
+last seconds (:func:`phev_ems.rl.env.observe_demand`); ``range``: ``trip`` plus the trip's
+electric consumption so far and the electric range left per remaining km
+(:func:`phev_ems.rl.env.observe_range`); never the future speed trace."""
 SHAPINGS = ("none", "dp")
 """Reward shapings of the RL environment (``EnvConfig.shaping``): ``none``, or ``dp``, minus
 DP's advantage of the action on the training cycle (potential-based shaping with DP's

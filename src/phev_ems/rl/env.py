@@ -77,6 +77,14 @@ MAX_JITTER_COPIES = 7
 """Most jittered copies of EnvConfig.jitter_copies (each costs trip_ends DP solves)."""
 MIN_REMAINING_KM = 1.0
 """Floor of the remaining distance in the energy per remaining km [km] (finite at the end)."""
+RANGE_PRIOR_KM = 2.0
+"""The ``range`` observation's electric consumption so far starts from RANGE_PRIOR_KWH_PER_KM
+as if driven over this distance [km]: a trip's first metres say little of its consumption."""
+RANGE_PRIOR_KWH_PER_KM = 0.15
+"""Prior of the ``range`` observation's electric consumption [kWh/km] (a compact PHEV's, ~15
+kWh/100 km; the built-in car's EV figure on WLTC is close)."""
+RANGE_RATIO_MAX = 4.0
+"""Clip of the ``range`` observation's electric range per remaining distance [-]."""
 
 
 @jax.tree_util.register_dataclass
@@ -126,6 +134,10 @@ class EnvParams:
     demand_sum_nms: jax.Array = None
     """The wheel demand torque summed over the steps before each step, times the step [N m s],
     n_steps + 1 values (the ``demand`` observation's past mean)."""
+    ev_energy_sum_j: jax.Array = None
+    """The battery energy an all-electric drive of the cycle needs, summed over the steps before
+    each step [J] (n_steps + 1 values; regeneration negative): the ``range`` observation's
+    electric consumption so far (:func:`ev_consumption_kwh_per_km`)."""
     trip_begin_steps: jax.Array = None
     """First step of the copy of the cycle each trip end belongs to (EnvConfig.jitter_copies:
     the copies lie one after the other along the step axis; int32, like trip_end_steps); None:
@@ -190,7 +202,8 @@ class EnvConfig:
     plus the mean speeds of the last 60 and 300 s driven; :func:`observe_history`) or ``runs``
     (``trip`` plus the engine's time on since its last start; :func:`observe_runs`) or
     ``demand`` (``trip`` plus the mean wheel demand torque of the last 5 s;
-    :func:`observe_demand`)."""
+    :func:`observe_demand`) or ``range`` (``trip`` plus the trip's electric consumption so far
+    and the electric range left per remaining km; :func:`observe_range`)."""
     trip_gain: float = 0.0
     """Trip-based electricity weight of the reward (:func:`trip_electricity_weight`): the weight
     falls by this much per kWh/km of battery energy above equivalence_soc_low per remaining km;
@@ -344,6 +357,7 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
                      float(s.trip_start_max), pot, pot_soc, jnp.asarray(all_ends, jnp.int32),
                      float(s.charge_band),
                      f(trip_distance_m(ca.demand_torque_nm, ca.dt_s)),  # the same running sum
+                     f(trip_distance_m(ev.battery_power_w, ca.dt_s)),
                      begins, len(cycles), float(s.reserve_soc), burst_reserve)
 
 
@@ -603,9 +617,39 @@ def observe_demand(trip_obs, past_demand_nm):
     return jnp.clip(o, DEMAND_OBS_LOW, DEMAND_OBS_HIGH)
 
 
+RANGE_OBS_LOW = np.concatenate([TRIP_OBS_LOW, np.array([0.0, -1.0], np.float32)])
+RANGE_OBS_HIGH = np.concatenate([TRIP_OBS_HIGH, np.array([3.0, RANGE_RATIO_MAX], np.float32)])
+
+
+def ev_consumption_kwh_per_km(ev_energy_j, distance_m):
+    """Electric consumption of the trip so far [kWh/km], a trip computer's average: the battery
+    energy an all-electric drive of the steps driven needed, ``ev_energy_j`` [J], over the
+    distance driven, ``distance_m`` [m], starting from RANGE_PRIOR_KWH_PER_KM as if driven over
+    RANGE_PRIOR_KM; never below 0.01 kWh/km (a trip of downhill regeneration)."""
+    kwh = jnp.asarray(ev_energy_j, jnp.float32) / 3.6e6 + RANGE_PRIOR_KWH_PER_KM * RANGE_PRIOR_KM
+    km = jnp.asarray(distance_m, jnp.float32) / 1000.0 + RANGE_PRIOR_KM
+    return jnp.maximum(kwh / km, 0.01)
+
+
+def observe_range(trip_obs, veh: Vehicle, soc, distance_m, trip_m, ev_energy_j):
+    """Range observation: :func:`observe_trip`'s seven plus the trip's electric consumption so
+    far (:func:`ev_consumption_kwh_per_km`) / ENERGY_PER_KM_SCALE_KWH, and the electric range
+    left at that consumption per remaining km of the trip (the battery energy above SOC_LOW
+    per remaining km over the consumption; above 1 the battery covers the rest of the trip
+    driven as so far), clipped to [RANGE_OBS_LOW, RANGE_OBS_HIGH]. What a car's range display
+    and its navigation system know; never the future speed trace."""
+    c = ev_consumption_kwh_per_km(ev_energy_j, distance_m)
+    ratio = battery_energy_per_km(veh, jnp.asarray(soc, jnp.float32),
+                                  jnp.asarray(distance_m, jnp.float32),
+                                  jnp.asarray(trip_m, jnp.float32), SOC_LOW) / c
+    extra = jnp.stack([c / ENERGY_PER_KM_SCALE_KWH, ratio], axis=-1)
+    o = jnp.concatenate([trip_obs, jnp.broadcast_to(extra, trip_obs.shape[:-1] + (2,))], axis=-1)
+    return jnp.clip(o, RANGE_OBS_LOW, RANGE_OBS_HIGH)
+
+
 OBS_BOUNDS = {"paper": (OBS_LOW, OBS_HIGH), "trip": (TRIP_OBS_LOW, TRIP_OBS_HIGH),
               "history": (HISTORY_OBS_LOW, HISTORY_OBS_HIGH), "runs": (RUNS_OBS_LOW, RUNS_OBS_HIGH),
-              "demand": (DEMAND_OBS_LOW, DEMAND_OBS_HIGH)}
+              "demand": (DEMAND_OBS_LOW, DEMAND_OBS_HIGH), "range": (RANGE_OBS_LOW, RANGE_OBS_HIGH)}
 """Low and high clip bounds of each observation (OBSERVATIONS), one value per input."""
 
 
@@ -616,13 +660,17 @@ def obs_dim(observation: str) -> int:
 
 def _obs_at(p: EnvParams, t, soc, engine_on=False, d0=0.0, end=0, t0=0, engine_on_s=0.0):
     i = jnp.minimum(t, p.n_steps - 1)
-    if p.observation in ("trip", "history", "runs", "demand"):
+    if p.observation in ("trip", "history", "runs", "demand", "range"):
         o = observe_trip(p.vehicle, p.speed_mps[i], p.demand_torque_nm[i], soc,
                          p.distance_m[t] - d0, p.distance_m[end_step(p, end)] - d0, engine_on)
         if p.observation == "trip":
             return o
         if p.observation == "runs":
             return observe_runs(o, engine_on_s)
+        if p.observation == "range":
+            return observe_range(o, p.vehicle, soc, p.distance_m[t] - d0,
+                                 p.distance_m[end_step(p, end)] - d0,
+                                 p.ev_energy_sum_j[t] - p.ev_energy_sum_j[t0])
         if p.observation == "demand":   # the window mean of a running sum, as for speeds
             return observe_demand(o, past_mean_speed_mps(p.demand_sum_nms, i, t0,
                                                          DEMAND_WINDOW_S, p.dt_s))
@@ -840,7 +888,7 @@ class DMiEnv(gym.Env):
     ``vehicle=None`` (built-in DM-i, or a Vehicle, or a TOML path), ``reward_scale=10``,
     ``equivalence_factor=1.0``, ``equivalence_soc=(0.31, 0.8)``, ``trip_gain=0.0`` and
     ``floor_gain=0.0`` (the electricity weight), ``observation="paper"``, ``"trip"``,
-    ``"history"``, ``"runs"`` or ``"demand"``,
+    ``"history"``, ``"runs"``, ``"demand"`` or ``"range"``,
     ``min_on_s=0.0`` (minimum engine on-time [s]), ``shaping="none"`` or ``"dp"``,
     ``charge_band=0.0`` (the charging hysteresis [-], :func:`~phev_ems.rl.actions.keep_charging`),
     ``reserve_soc=0.01`` (the charge reserve above the floor [-], EnvConfig; 0: none),

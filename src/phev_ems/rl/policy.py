@@ -16,6 +16,7 @@ from ..strategies.base import (
     Action,
     Observation,
     Strategy,
+    ev_battery_power,
     strategy_dataclass,
     trip_distances_m,
 )
@@ -36,6 +37,7 @@ from .env import (
     observe,
     observe_demand,
     observe_history,
+    observe_range,
     observe_runs,
     observe_trip,
     past_mean_speed_mps,
@@ -101,6 +103,9 @@ class PolicyStrategy(Strategy):
                                       jnp.cumsum(obs.demand_torque_nm * obs.dt_s)])
             prep["past_demand_nm"] = past_mean_speed_mps(summed, t, 0, DEMAND_WINDOW_S,
                                                          obs.dt_s)
+        if self.observation == "range":   # the all-electric drive's energy before each step
+            step_j = ev_battery_power(veh, obs) * obs.dt_s
+            prep["ev_energy_j"] = jnp.cumsum(step_j) - step_j
         return prep
 
     def act(self, veh, state, obs: Observation):
@@ -108,7 +113,7 @@ class PolicyStrategy(Strategy):
         on_s = jnp.where(on, state[0], 0.0)   # the engine's time on to the previous step [s]
         burst = (burst_seen(veh, state[1], obs.wheel_speed_rad_per_s, obs.demand_torque_nm)
                  if self.burst_reserve_soc > 0 else state[1])
-        if self.observation in ("trip", "history", "runs", "demand"):
+        if self.observation in ("trip", "history", "runs", "demand", "range"):
             o = observe_trip(veh, obs.speed_mps, obs.demand_torque_nm, obs.soc,
                              obs.prep["distance_m"], obs.prep["trip_m"], obs.engine_on)
             if self.observation == "history":
@@ -117,6 +122,9 @@ class PolicyStrategy(Strategy):
                 o = observe_runs(o, on_s)
             elif self.observation == "demand":
                 o = observe_demand(o, obs.prep["past_demand_nm"])
+            elif self.observation == "range":
+                o = observe_range(o, veh, obs.soc, obs.prep["distance_m"], obs.prep["trip_m"],
+                                  obs.prep["ev_energy_j"])
         else:
             o = observe(obs.speed_mps, obs.demand_torque_nm, obs.soc)
         x = actor_apply(self.actor, o, self.bound)
