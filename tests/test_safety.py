@@ -364,3 +364,63 @@ def test_learning_curve_says_one_seed_and_marks_missed_demand(tmp_path, monkeypa
     labels = [t.get_text() for ax in figs[0][1] for t in ax.get_legend().get_texts()]
     assert any("(mean of 1 seed)" in t for t in labels), labels
     assert any("demand missed, not a valid result" in t for t in labels), labels
+
+
+_POOL_SCRIPT = '''
+import os, sys, time
+from phev_ems.runner import run_jobs
+
+def work(path):
+    with open(path + ".tmp", "w") as f:
+        f.write(str(os.getpid()))
+    os.replace(path + ".tmp", path)
+    time.sleep(120)
+
+if __name__ == "__main__":
+    run_jobs(work, [os.path.join(sys.argv[1], f"w{i}") for i in range(2)], backend="process",
+             max_concurrent=2)
+'''
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, gone but not yet reaped, does not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+def test_pool_workers_end_with_their_killed_parent(tmp_path, sig):
+    """A process pool's parent (a sweep, a training of several seeds, compare) killed by
+    SIGTERM or SIGKILL takes its workers with it within seconds: none trains on, unseen, with
+    its job of 120 s. (Without runner.exit_with_parent both workers ran on.)"""
+    import signal
+
+    script = tmp_path / "pool.py"
+    script.write_text(_POOL_SCRIPT)
+    env = dict(os.environ, PHEV_EMS_JAX_CACHE="off")
+    parent = subprocess.Popen([sys.executable, str(script), str(tmp_path)], env=env)
+    try:
+        files = [tmp_path / "w0", tmp_path / "w1"]
+        deadline = time.monotonic() + 120
+        while not all(f.exists() for f in files):
+            assert parent.poll() is None and time.monotonic() < deadline, "workers never started"
+            time.sleep(0.2)
+        workers = [int(f.read_text()) for f in files]
+        assert all(_alive(w) for w in workers) and parent.pid not in workers
+        parent.send_signal(getattr(signal, sig))
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 15
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(_alive(w) for w in workers)
+    finally:
+        parent.kill()
+        for f in tmp_path.glob("w?"):
+            try:
+                os.kill(int(f.read_text()), signal.SIGKILL)
+            except (ProcessLookupError, ValueError):
+                pass

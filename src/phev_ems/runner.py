@@ -21,6 +21,7 @@ import importlib.util
 import os
 import socket
 import sys
+import threading
 import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -98,9 +99,31 @@ def enable_compile_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+ORPHAN_POLL_S = 1.0
+"""How often a worker process checks that the process that started it is still there [s]."""
+
+
+def exit_with_parent() -> None:
+    """In a worker process: end it (``os._exit``) once the process that started it has gone.
+    A ``phev-ems sweep``, ``train`` or ``compare`` stopped by SIGTERM or SIGKILL exits without
+    shutting its pool down, and its workers would otherwise train on, unseen, for as long as
+    their jobs last. What they finished is kept: checkpoints and trial files are written
+    atomically, and ``--resume`` continues from them."""
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(ORPHAN_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def background_worker_init() -> None:
     """Initializer of a worker process that should only use the CPU others leave idle: the
-    lowest scheduling priority (nice 19), and the compilation cache."""
+    lowest scheduling priority (nice 19), and the compilation cache; it ends with its parent
+    (:func:`exit_with_parent`)."""
+    exit_with_parent()
     try:
         os.nice(19)
     except (AttributeError, OSError):
@@ -122,8 +145,10 @@ _worker_cpu: int | None = None
 
 def _pinned_worker_init(counter, cpus) -> None:
     """Initializer of a process-backend worker: take the next CPU of ``cpus`` (None: none) by
-    the shared ``counter``, and turn on the compilation cache."""
+    the shared ``counter``, and turn on the compilation cache; the worker ends with its parent
+    (:func:`exit_with_parent`)."""
     global _worker_cpu
+    exit_with_parent()
     if cpus:
         with counter.get_lock():
             i = counter.value
