@@ -226,8 +226,10 @@ def add_commands(sub):
                         "default: the Config's (trip)")
     t.add_argument("--shaping", default=None, choices=SHAPINGS,
                    help="training reward: dp (minus DP's advantage of the action on the "
-                        "training cycle: potential-based shaping with DP's cost-to-go) or none "
-                        "(this project's ECMS-style reward); default: the Config's (dp)")
+                        "training cycle: potential-based shaping with DP's cost-to-go), causal "
+                        "(the same with DP's cost-to-go averaged over the training trips at the "
+                        "same remaining distance: a potential of what the agent observes) or "
+                        "none (this project's ECMS-style reward); default: the Config's (dp)")
     t.add_argument("--charge-band", type=float, default=None, metavar="SOC",
                    help="charging hysteresis: a running engine below the charge reserve plus "
                         "this much SOC keeps charging at its most efficient series power (0: "
@@ -244,8 +246,8 @@ def add_commands(sub):
     t.add_argument("--teacher-weight", type=float, default=None, metavar="W",
                    help="weight of the DP teacher's losses (a margin on the critics, a squared "
                         "error on the actor, from DP's best action of a grid at each visited "
-                        "state of the training cycle; needs shaping dp; 0: off); default: the "
-                        "Config's")
+                        "state of the training cycle; needs shaping dp or causal; 0: off); "
+                        "default: the Config's")
     t.add_argument("--critic-form", choices=CRITIC_FORMS, default=None,
                    help="the critics: mlp (a network of the state and parameters per discrete "
                         "action) or hamiltonian (the step's cost and the battery energy it adds "

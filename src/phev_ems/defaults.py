@@ -61,10 +61,12 @@ mean speeds of the last minute and five minutes driven (:func:`phev_ems.rl.env.o
 last seconds (:func:`phev_ems.rl.env.observe_demand`); ``range``: ``trip`` plus the trip's
 electric consumption so far and the electric range left per remaining km
 (:func:`phev_ems.rl.env.observe_range`); never the future speed trace."""
-SHAPINGS = ("none", "dp")
-"""Reward shapings of the RL environment (``EnvConfig.shaping``): ``none``, or ``dp``, minus
+SHAPINGS = ("none", "dp", "causal")
+"""Reward shapings of the RL environment (``EnvConfig.shaping``): ``none``; ``dp``, minus
 DP's advantage of the action on the training cycle (potential-based shaping with DP's
-cost-to-go; :func:`phev_ems.rl.env.potential`)."""
+cost-to-go; :func:`phev_ems.rl.env.potential`); ``causal``, the same with DP's cost-to-go
+averaged over the training trips at the same remaining distance, a potential of what the agent
+observes (:func:`phev_ems.rl.env.causal_potential`)."""
 CRITIC_FORMS = ("mlp", "hamiltonian")
 """What the agent's critics are (rl.config.Config.critic_form; see rl.pdqn_td3.hamiltonian_q)."""
 TRAIN_STEPS = 172_800

@@ -265,8 +265,9 @@ class Config:
 
     def teacher_problem(self) -> str | None:
         """Why the DP teacher cannot serve these settings, or None."""
-        if self.env.shaping != "dp":
-            return "the DP teacher needs shaping 'dp' (DP's cost-to-go of the training cycle)"
+        if self.env.shaping == "none":
+            return ("the DP teacher needs shaping 'dp' or 'causal' (DP's cost-to-go of the "
+                    "training cycle)")
         if self.action_modes != 3:
             return "the DP teacher needs action_modes 3 (EV, series, clutch engaged)"
         if self.n_envs == 1 or self.n_step > 1:

@@ -75,6 +75,9 @@ MAX_TRIP_ENDS = 24
 """Most trip ends of EnvConfig.trip_ends (each costs a DP solve with shaping ``dp``)."""
 MAX_JITTER_COPIES = 7
 """Most jittered copies of EnvConfig.jitter_copies (each costs trip_ends DP solves)."""
+CAUSAL_DR_M = 250.0
+"""Remaining-distance spacing of shaping ``causal``'s potential [m] (:func:`causal_potential`;
+a step of the cycles drives at most ~40 m)."""
 MIN_REMAINING_KM = 1.0
 """Floor of the remaining distance in the energy per remaining km [km] (finite at the end)."""
 RANGE_PRIOR_KM = 2.0
@@ -123,7 +126,9 @@ class EnvParams:
     potential_cny: jax.Array = None
     """Shaping ``dp``: DP's cost-to-go [CNY] (trip ends, n_steps + 1, 2, soc points) by trip end
     (``trip_end_steps``), step, engine state before the step (0 off, 1 on) and SOC
-    (:func:`potential`); None: no shaping."""
+    (:func:`potential`); shaping ``causal``: its average over the training trips (remaining
+    distance points, 2, soc points) by remaining distance (``potential_dr_m`` apart), engine
+    state and SOC (:func:`causal_potential`); None: no shaping."""
     potential_soc: jax.Array = None
     """The SOC grid of ``potential_cny`` [-]."""
     trip_end_steps: jax.Array = None
@@ -150,6 +155,9 @@ class EnvParams:
     burst_reserve_soc: float = field(default=0.0, metadata=dict(static=True))
     """The charge reserve once the trip has asked for a burst [-] (EnvConfig.burst_reserve_soc;
     0: none, and 0 where no step of the cycle asks for one: :func:`make_env_params`)."""
+    potential_dr_m: float = 0.0
+    """Shaping ``causal``: the remaining-distance spacing of ``potential_cny``'s rows [m]
+    (CAUSAL_DR_M; 0: shaping ``dp`` or none)."""
 
     @property
     def n_steps(self) -> int:
@@ -263,7 +271,10 @@ class EnvConfig:
     for every other (:func:`potential`). The return of an episode is still minus its corrected
     cost, shifted by V at its start (which no action changes). DP sees the training cycle only;
     the observation stays causal, and no other cycle is ever solved. The electricity weight,
-    its trip and floor terms and the EV baseline are then not used."""
+    its trip and floor terms and the EV baseline are then not used. ``causal``: the same with V
+    DP's cost-to-go averaged over the states the training visits at the same remaining
+    distance (:func:`causal_potential`): a function of what the agent observes (the remaining
+    distance, the engine's state and SOC), not of the step, which it does not."""
 
     def validate(self) -> "EnvConfig":
         lo, hi = check_soc0(self.soc0_low), check_soc0(self.soc0_high)
@@ -349,6 +360,11 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
     all_ends = [c * n + e for c in range(len(cycles)) for e in ends]
     begins = (None if len(cycles) == 1 else
               jnp.asarray([c * n for c in range(len(cycles)) for _ in ends], jnp.int32))
+    dr = 0.0
+    if s.shaping == "causal":
+        pot = causal_potential(pot, dist, all_ends, [c * n for c in range(len(cycles))
+                                                     for _ in ends], float(s.trip_start_max))
+        dr = CAUSAL_DR_M
     return EnvParams(f(ca.speed_mps), f(ca.accel_mps2), f(ca.wheel_speed_rad_per_s),
                      f(ca.demand_torque_nm), f(base), float(s.soc0_low), float(s.soc0_high),
                      float(s.reward_scale), ef, float(s.equivalence_soc_low),
@@ -358,7 +374,54 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
                      float(s.charge_band),
                      f(trip_distance_m(ca.demand_torque_nm, ca.dt_s)),  # the same running sum
                      f(trip_distance_m(ev.battery_power_w, ca.dt_s)),
-                     begins, len(cycles), float(s.reserve_soc), burst_reserve)
+                     begins, len(cycles), float(s.reserve_soc), burst_reserve, dr)
+
+
+def causal_potential(values_cny, distance_m, ends, begins, trip_start_max: float,
+                     dr_m: float = CAUSAL_DR_M):
+    """Shaping ``causal``'s potential: DP's cost-to-go ``values_cny`` [CNY] (trip ends,
+    steps + 1, 2, S; :func:`dp_potential`, each end's steps from its copy's first) averaged
+    over the states the training visits at the same remaining distance, on a grid of
+    remaining distances ``dr_m`` apart [m]: (R, 2, S), by remaining distance, engine state
+    before the step and SOC.
+
+    DP's own potential is a function of the step, which the agent does not observe (its trips
+    start anywhere and end at one of several points). This one is a function of what it does
+    observe: the remaining distance (the trip's distance minus the distance driven), the
+    engine's state and SOC. Each (end k, step t) state counts as often as the training visits
+    it: an episode ends at each end equally often and starts at a step drawn uniformly from
+    the first ``trip_start_max`` of its part of the cycle, so step t of end k is visited with
+    probability (min(t - b_k, L_k) + 1) / (L_k + 1), L_k = floor(trip_start_max (E_k - b_k)).
+    A state's remaining distance r (``distance_m`` [m], n_steps + 1 values) is spread on the two
+    grid points around it (linear weights). The point r = 0 is DP's terminal value (every end
+    has the same: the end-of-trip accounting), so an episode's shaped return is still minus its
+    corrected cost, shifted by the potential at its start."""
+    v = np.asarray(values_cny, np.float64)
+    dist = np.asarray(distance_m, np.float64)
+    r_max = max(dist[e] - dist[b] for e, b in zip(ends, begins))
+    n_r = int(np.floor(r_max / dr_m)) + 2   # the last point beyond the longest trip
+    num = np.zeros((n_r,) + v.shape[2:])
+    den = np.zeros(n_r)
+    for k, (e, b) in enumerate(zip(ends, begins)):
+        t = np.arange(b, e + 1)
+        last = int(np.floor(trip_start_max * (e - b)))
+        w = (np.minimum(t - b, last) + 1.0) / (last + 1.0)
+        u = (dist[e] - dist[t]) / dr_m
+        j = np.minimum(np.floor(u).astype(int), n_r - 2)
+        f = u - j
+        rows = v[k, t - b]
+        for jj, ww in ((j, w * (1.0 - f)), (j + 1, w * f)):
+            np.add.at(num, jj, ww[:, None, None] * rows)
+            np.add.at(den, jj, ww)
+    seen = den > 0
+    out = num[seen] / den[seen][:, None, None]
+    out[0] = np.mean([v[k, e - b] for k, (e, b) in enumerate(zip(ends, begins))], axis=0)
+    r = np.arange(n_r)
+    full = np.empty_like(num)          # a grid point no state came near: between its neighbours
+    for i in range(v.shape[2]):
+        for m in range(v.shape[3]):
+            full[:, i, m] = np.interp(r, r[seen], out[:, i, m])
+    return jnp.asarray(full, jnp.float32)
 
 
 def dp_potential(vehicle: Vehicle, cycle, ends=None, file=None):
@@ -462,9 +525,17 @@ def potential(p: EnvParams, t, engine_on, soc, end=0):
     ds = (grid[-1] - grid[0]) / (grid.shape[0] - 1)
     u = jnp.clip((soc - grid[0]) / ds, 0.0, grid.shape[0] - 1.0)
     i = jnp.minimum(jnp.floor(u).astype(jnp.int32), grid.shape[0] - 2)
+    e = jnp.asarray(engine_on, jnp.int32)
+    if p.potential_cny.ndim == 3:           # shaping "causal": by the remaining distance
+        pot = p.potential_cny
+        ur = jnp.clip((p.distance_m[end_step(p, end)] - p.distance_m[t]) / p.potential_dr_m,
+                      0.0, pot.shape[0] - 1.0)
+        j = jnp.minimum(jnp.floor(ur).astype(jnp.int32), pot.shape[0] - 2)
+        row = pot[j, e] + (ur - j) * (pot[j + 1, e] - pot[j, e])
+        return row[i] + (u - i) * (row[i + 1] - row[i])
     if p.trip_begin_steps is not None:      # the copy's own steps
         t = t - p.trip_begin_steps[end]
-    row = p.potential_cny[end, t, jnp.asarray(engine_on, jnp.int32)]
+    row = p.potential_cny[end, t, e]
     return row[i] + (u - i) * (row[i + 1] - row[i])
 
 
@@ -874,7 +945,8 @@ class DMiEnv(gym.Env):
     corrected cost, engine starts included): minus DP's advantage of the action, potential-based
     shaping whose episode return is still minus the corrected cost (shifted by V at the start).
     The weight w, its trip and floor terms and b_t are then not used. Solving DP on the cycle
-    takes a few seconds when the environment is made.
+    takes a few seconds when the environment is made. ``shaping="causal"``: the same with V
+    averaged over the cycle's states at the same remaining distance (engine state and SOC).
 
     ## Starting State
     Step 0 of the cycle, SOC0 drawn uniformly from ``soc0_range`` (or fixed by ``soc0``); with
@@ -889,7 +961,7 @@ class DMiEnv(gym.Env):
     ``equivalence_factor=1.0``, ``equivalence_soc=(0.31, 0.8)``, ``trip_gain=0.0`` and
     ``floor_gain=0.0`` (the electricity weight), ``observation="paper"``, ``"trip"``,
     ``"history"``, ``"runs"``, ``"demand"`` or ``"range"``,
-    ``min_on_s=0.0`` (minimum engine on-time [s]), ``shaping="none"`` or ``"dp"``,
+    ``min_on_s=0.0`` (minimum engine on-time [s]), ``shaping="none"``, ``"dp"`` or ``"causal"``,
     ``charge_band=0.0`` (the charging hysteresis [-], :func:`~phev_ems.rl.actions.keep_charging`),
     ``reserve_soc=0.01`` (the charge reserve above the floor [-], EnvConfig; 0: none),
     ``burst_reserve_soc=0.0`` (the reserve once the trip has asked for a burst [-], EnvConfig),
