@@ -19,14 +19,15 @@ FILE_SECONDS = {
     "test_rl.py": 300, "test_sweep.py": 225, "test_hamiltonian.py": 120, "test_rl_training.py": 90,
     "test_dp_rivals.py": 85,
     "test_dp.py": 70, "test_ecms.py": 55, "test_compare.py": 50, "test_safety.py": 50,
-    "test_range_observation.py": 35,
+    "test_range_observation.py": 35, "test_causal_shaping.py": 33,
     "test_simulate.py": 32, "test_noisy_driving.py": 28, "test_plugins.py": 28,
     "test_teacher.py": 25,
 }
 """About how long each of the slow test files takes (seconds, summed over its tests, on 2
 cores with 2 workers, measured with ``--durations=0`` in stop 33; test_ecms.py alone in stop 34,
 with its tests at a 0.1 s step; test_hamiltonian.py in stop 35; test_range_observation.py and
-test_safety.py's pool tests in stop 37; the others take under 15 s)."""
+test_safety.py's pool tests in stop 37; test_causal_shaping.py in stop 38; the others take under
+15 s)."""
 
 
 def pytest_configure(config):
