@@ -130,3 +130,20 @@ def test_causal_spec_is_the_defaults_but_the_shaping():
     assert A.Config().env.shaping == "dp"
     assert spec.seeds == (0, 1, 2, 3, 4) and spec.eval_soc0 == (0.8, 0.3)
     assert spec.eval_cycles == (("wltc", 3), ("nedc", 5), ("cltc", 3), ("udds", 2), ("hwfet", 2))
+
+
+def test_the_gymnasium_env_takes_causal_shaping():
+    """``DMiEnv(shaping="causal")`` passes Gymnasium's checker, and its rewards are minus the
+    causal advantage (a finite number on every step)."""
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("phev_ems/DMi-v0", cycle="nedc", repeat=1, observation="trip",
+                   shaping="causal")
+    check_env(env.unwrapped, skip_render_check=True)
+    assert env.unwrapped.params.potential_cny.ndim == 3
+    env.reset(seed=0)
+    rewards = [env.step((1, np.array([0.0, 0.3], np.float32)))[1] for _ in range(50)]
+    assert np.all(np.isfinite(rewards))
+    with pytest.raises(phev_ems.InputError, match="unknown shaping"):
+        gym.make("phev_ems/DMi-v0", cycle="nedc", repeat=1, shaping="causall")
