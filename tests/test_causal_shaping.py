@@ -107,7 +107,7 @@ def test_the_teacher_serves_causal_shaping_and_not_none(params):
     _, p = params
     assert A.configure(A.Config(), shaping="causal").validate().teacher
     s, _ = E.reset(p, jax.random.PRNGKey(0), 0.5)
-    k, x = E.teacher_action(p, s, 5)
+    k, x, r = E.teacher_action(p, s, 5)
     assert int(k) in (0, 1, 2) and np.all(np.abs(np.asarray(x)) <= 1.0)
     cfg = A.configure(A.Config(), shaping="none").validate()
     assert not cfg.teacher and "'causal'" in cfg.teacher_problem()

@@ -99,7 +99,7 @@ def test_teacher_labels_stored_with_each_transition(veh):
     assert cfg.teacher and (cfg.chunk_steps // cfg.n_envs) % cfg.teacher_every  # a short group
     p = env_params_of(cfg, veh, phev_ems.load_cycle("nedc"))
     ts0 = A.init_train_state(cfg, p)
-    k0, x0 = jax.jit(jax.vmap(lambda s: E.teacher_action(p, s, cfg.teacher_points)))(
+    k0, x0, r0 = jax.jit(jax.vmap(lambda s: E.teacher_action(p, s, cfg.teacher_points)))(
         ts0.env_state)
     ts, m = A.train_chunk_jit(cfg, p, ts0, cfg.chunk_steps)
     b = ts.buffer
@@ -109,10 +109,15 @@ def test_teacher_labels_stored_with_each_transition(veh):
     np.testing.assert_array_equal(np.asarray(b.teacher_x[:4]), np.asarray(x0))
     labels = np.asarray(b.teacher_k[:n])
     assert labels.min() >= 0                                # all labelled (-1: not)
+    np.testing.assert_array_equal(np.asarray(b.teacher_r[:4]), np.asarray(r0))
+    r = np.asarray(b.teacher_r[:n])     # the label's own action scores the best of the three
+    assert r.shape == (n, 3) and np.isfinite(r).all()
+    np.testing.assert_allclose(r[np.arange(n), labels], r.max(axis=1))
     assert {0, 1} <= set(np.unique(labels).tolist()) <= {0, 1, 2}
     assert np.isfinite(np.asarray(m["loss_actor"])[-1]).all()
     plain = A.init_train_state(replace(cfg, teacher_weight=0.0), p)
     assert plain.buffer.teacher_k is None and plain.buffer.teacher_x is None
+    assert plain.buffer.teacher_r is None
 
 
 def test_cli_train_flags_reach_the_config(tmp_path, monkeypatch):
@@ -128,6 +133,7 @@ def test_cli_train_flags_reach_the_config(tmp_path, monkeypatch):
                  "--steps", "100", "--teacher-weight", "0", "--reserve-soc", "0.01",
                  "--charge-band", "0.02", "--shaping", "none", "--jitter-copies", "2",
                  "--jitter-mps", "0.2", "--burst-reserve-soc", "0.02",
+                 "--teacher-advantage-weight", "0.5",
                  "--out", str(tmp_path / "run"), "--json"]) == 0
     assert main(["train", "--critic-form", "hamiltonian", "--steps", "100",
                  "--out", str(tmp_path / "ham"), "--json"]) == 0
@@ -139,6 +145,7 @@ def test_cli_train_flags_reach_the_config(tmp_path, monkeypatch):
         ("paper", 0.01, 0.02, "none", 2, 0.2, 0.02)
     assert (cfg.teacher_weight, cfg.total_steps, cfg.env.cycle, cfg.env.repeat) == \
         (0.0, 100, "nedc", 1)
+    assert (cfg.teacher_advantage_weight, ham.teacher_advantage_weight) == (0.5, 0.3)
     assert A.Config().env.observation == "trip" and E.EnvConfig().observation == "paper"
     assert A.Config().env.reserve_soc == 0.0 and E.EnvConfig().reserve_soc == 0.01
     assert A.Config().env.burst_reserve_soc == 0.01 and E.EnvConfig().burst_reserve_soc == 0.0

@@ -26,7 +26,7 @@ def _teacher_run(p, soc0):
     s, _ = E.reset(p, jax.random.PRNGKey(0), soc0)
 
     def body(s, _):
-        k, x = E.teacher_action(p, s, 21)
+        k, x, _ = E.teacher_action(p, s, 21)
         s2, _, _, _, info = E.step(p, s, *A.to_env_action(3, k, x))
         return s2, (info["engine_torque_nm"], info["clutch"], k)
 
@@ -114,3 +114,30 @@ def test_no_teacher_where_it_cannot_serve(veh, change, why):
         replace(A.Config(), teacher_weight=-1.0).validate()
     with pytest.raises(phev_ems.InputError, match="teacher_points must be >= 1"):
         replace(A.Config(), teacher_points=0).validate()
+
+
+def test_advantage_loss_regresses_on_the_teachers_differences():
+    """teacher_advantage_loss: zero where the critics' differences to the teacher's action equal
+    the teacher's (whatever their level), the squared error of the differences otherwise (summed
+    over actions and critics, averaged over the labelled samples; unlabelled ones ignored), and
+    over two identical states with different labels its minimum is the mean of their
+    advantages, not either label's."""
+    r = jnp.asarray([[0.0, -0.4, -1.0], [-0.2, 0.0, -0.5], [9.0, 9.0, 9.0]], jnp.float32)
+    k = jnp.asarray([0, 1, -1], jnp.int32)
+    q_fit = jnp.stack([r + 5.0, r - 2.0])            # (2 critics, B, K): any level per critic
+    q_fit = q_fit.at[:, 2].set(jnp.asarray([1.0, -3.0, 7.0]))   # the unlabelled sample: anything
+    assert float(A.teacher_advantage_loss(q_fit, k, r, 2.0)) == pytest.approx(0.0, abs=1e-6)
+    q = q_fit.at[0, 0, 2].add(0.3)                     # critic 1, sample 0, action 2 off by 0.3
+    assert float(A.teacher_advantage_loss(q, k, r, 2.0)) == pytest.approx(2.0 * 0.09 / 2,
+                                                                          rel=1e-5)
+    # Two samples of one state, two actions: the teacher says A (B 0.3 worse) and B (A 0.1
+    # worse). One critic value per action: the loss's minimum over Q(B) - Q(A) is the mean
+    # advantage, (-0.3 + 0.1) / 2 = -0.1 (A ranked first, by 0.1), where a ranking of either
+    # label would put it at +-0.05 or beyond.
+    r2 = jnp.asarray([[0.0, -0.3], [-0.1, 0.0]], jnp.float32)
+    k2 = jnp.asarray([0, 1], jnp.int32)
+    d = np.linspace(-0.5, 0.5, 1001)
+    losses = [float(A.teacher_advantage_loss(
+        jnp.broadcast_to(jnp.asarray([0.0, float(v)], jnp.float32), (1, 2, 2)), k2, r2, 1.0))
+        for v in d]
+    assert d[int(np.argmin(losses))] == pytest.approx(-0.1, abs=1e-3)

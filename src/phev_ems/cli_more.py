@@ -71,7 +71,9 @@ def _cmd_train(args) -> int:
     flags = dict(observation=args.observation, shaping=args.shaping,
                  charge_band=args.charge_band, reserve_soc=args.reserve_soc,
                  burst_reserve_soc=args.burst_reserve_soc,
-                 teacher_weight=args.teacher_weight, jitter_copies=args.jitter_copies,
+                 teacher_weight=args.teacher_weight,
+                 teacher_advantage_weight=args.teacher_advantage_weight,
+                 jitter_copies=args.jitter_copies,
                  jitter_mps=args.jitter_mps, total_steps=args.steps,
                  critic_form=args.critic_form)
     extra = {k: v for k, v in flags.items() if v is not None}
@@ -248,6 +250,10 @@ def add_commands(sub):
                         "error on the actor, from DP's best action of a grid at each visited "
                         "state of the training cycle; needs shaping dp or causal; 0: off); "
                         "default: the Config's")
+    t.add_argument("--teacher-advantage-weight", type=float, default=None, metavar="F",
+                   help="weight of the critics' regression on the DP teacher's advantages "
+                        "between the discrete actions, as a fraction of the teacher's weight "
+                        "(0: off); default: the Config's (0.3)")
     t.add_argument("--critic-form", choices=CRITIC_FORMS, default=None,
                    help="the critics: mlp (a network of the state and parameters per discrete "
                         "action) or hamiltonian (the step's cost and the battery energy it adds "

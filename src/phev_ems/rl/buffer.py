@@ -22,6 +22,7 @@ class Batch(NamedTuple):
     done: jax.Array     # (B,) 1.0 at the episode's last step
     teacher_k: jax.Array = None   # (B,) int32: the DP teacher's discrete action (None: no teacher)
     teacher_x: jax.Array = None   # (B, 2): the teacher's parameters (that of teacher_k used)
+    teacher_r: jax.Array = None   # (B, K): the teacher's best shaped reward of each discrete action
 
 
 class Buffer(NamedTuple):
@@ -35,6 +36,7 @@ class Buffer(NamedTuple):
     size: jax.Array
     teacher_k: jax.Array = None   # the teacher's labels (Config.teacher_weight > 0), else None
     teacher_x: jax.Array = None
+    teacher_r: jax.Array = None
 
 
 def init_buffer(cfg) -> Buffer:
@@ -42,7 +44,8 @@ def init_buffer(cfg) -> Buffer:
     the teacher's labels with ``cfg.teacher``)."""
     n = cfg.buffer_size
     z = lambda *s: jnp.zeros((n, *s), jnp.float32)  # noqa: E731
-    labels = (jnp.zeros((n,), jnp.int32), z(PARAM_DIM)) if getattr(cfg, "teacher", False) else ()
+    labels = ((jnp.zeros((n,), jnp.int32), z(PARAM_DIM), z(cfg.action_modes))
+              if getattr(cfg, "teacher", False) else ())
     return Buffer(z(cfg.obs_dim), jnp.zeros((n,), jnp.int32), z(PARAM_DIM), z(), z(cfg.obs_dim),
                   z(), jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32), *labels)
 
@@ -57,7 +60,8 @@ def buffer_add(b: Buffer, obs, k, x, r, next_obs, done) -> Buffer:
 
 def buffer_sample(b: Buffer, key, batch_size: int) -> Batch:
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(b.size, 1))
-    labels = () if b.teacher_k is None else (b.teacher_k[idx], b.teacher_x[idx])
+    labels = () if b.teacher_k is None else (b.teacher_k[idx], b.teacher_x[idx],
+                                             b.teacher_r[idx])
     return Batch(b.obs[idx], b.k[idx], b.x[idx], b.reward[idx], b.next_obs[idx], b.done[idx],
                  *labels)
 
@@ -89,12 +93,13 @@ def buffer_sample_nstep(b: Buffer, key, batch_size: int, n: int, n_envs: int, ga
 
 def buffer_add_many(b: Buffer, obs, k, x, r, next_obs, done, labels=None) -> Buffer:
     """Add a batch of transitions (leading axis) at the ring buffer's pointer (``labels``: the
-    teacher's (k, x) of each, for a buffer that keeps them)."""
+    teacher's (k, x, r) of each, for a buffer that keeps them)."""
     m = obs.shape[0]
     n = b.obs.shape[0]
     i = (b.ptr + jnp.arange(m)) % n
     kept = () if labels is None else (b.teacher_k.at[i].set(labels[0]),
-                                      b.teacher_x.at[i].set(labels[1]))
+                                      b.teacher_x.at[i].set(labels[1]),
+                                      b.teacher_r.at[i].set(labels[2]))
     return Buffer(b.obs.at[i].set(obs), b.k.at[i].set(k), b.x.at[i].set(x),
                   b.reward.at[i].set(r), b.next_obs.at[i].set(next_obs),
                   b.done.at[i].set(done), (b.ptr + m) % n, jnp.minimum(b.size + m, n), *kept)

@@ -166,6 +166,15 @@ class Config:
     pdqn_td3.teacher_margin_loss, teacher_bc_loss). Only with the settings it can serve
     (``teacher``): with shaping ``none``, the paper's 2 actions or one environment there is no
     teacher."""
+    teacher_advantage_weight: float = 0.3
+    """Weight of the critics' regression on the teacher's advantages, as a fraction of
+    ``teacher_weight`` (0: off, the defaults until stop 38): the squared error of Q(s, k, x) -
+    Q(s, k*, x) against the teacher's r_k - r_k*, r the best shaped reward of each discrete
+    action at the state (pdqn_td3.teacher_advantage_loss). Where the agent cannot tell states
+    apart that the clairvoyant teacher labels differently, the margin loss follows the label
+    given most often and this one their mean advantage. Measured in stop 38 (docs/pdqn_td3.md):
+    10 seeds, the ten cases of issue #12 2.42 % against 2.59 (3xWLTC alike); 1 was no better
+    than 0."""
     teacher_switch_margin: float | None = None
     """The teacher's margin [reward units] for a discrete action whose engine state (on or off)
     differs from the teacher's action's, so that the critics learn the start and stop
@@ -230,6 +239,10 @@ class Config:
             raise InputError(f"action_modes must be 2 or 3, got {self.action_modes}")
         if self.teacher_weight < 0:
             raise InputError(f"teacher_weight must be >= 0, got {self.teacher_weight}")
+        w = self.teacher_advantage_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w)
+                                                                          and w >= 0):
+            raise InputError(f"teacher_advantage_weight must be a number >= 0, got {w!r}")
         m = self.teacher_switch_margin
         if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float))
                               or not (math.isfinite(m) and m >= 0)):

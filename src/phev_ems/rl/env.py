@@ -860,10 +860,12 @@ def step(p: EnvParams, s: EnvState, k, x):
 
 
 def teacher_action(p: EnvParams, s: EnvState, points: int):
-    """The DP teacher's action at state ``s`` in the agent's 3-action space: (k, x) with k 0 EV,
-    1 series, 2 clutch engaged and x the 2 parameters (:func:`~phev_ems.rl.actions.to_env_action`),
-    the one of highest shaped reward (minus DP's advantage and the penalties, :func:`step`) among
-    EV, series on ``points`` levels of x_0 in [-1, 1] and clutched on ``points`` of x_1. Needs
+    """The DP teacher's action at state ``s`` in the agent's 3-action space: (k, x, r) with k 0
+    EV, 1 series, 2 clutch engaged and x the 2 parameters (:func:`~phev_ems.rl.actions.
+    to_env_action`), the one of highest shaped reward (minus DP's advantage and the penalties,
+    :func:`step`) among EV, series on ``points`` levels of x_0 in [-1, 1] and clutched on
+    ``points`` of x_1; r (3,) is the highest shaped reward of each discrete action (EV, the best
+    series level, the best clutched one) [reward units], r[k] the label's own. Needs
     shaping ``dp``: DP's cost-to-go of the training cycle, so the teacher exists in training
     only. On 3xWLTC, acting with it gives 0.9 % above DP at 21 points (docs/pdqn_td3.md,
     "DP teacher")."""
@@ -878,7 +880,9 @@ def teacher_action(p: EnvParams, s: EnvState, points: int):
     k_env, x_env = to_env_action(3, ks, xs)
     rewards = jax.vmap(lambda k, x: step(p, s, k, x)[2])(k_env, x_env)
     best = jnp.argmax(rewards)
-    return ks[best], xs[best]
+    per_action = jnp.stack([rewards[0], jnp.max(rewards[1:1 + points]),
+                            jnp.max(rewards[1 + points:])])
+    return ks[best], xs[best], per_action
 
 
 # --------------------------------------------------------------------------- Gymnasium wrapper

@@ -12,8 +12,10 @@ updates (paper Sections 3-4, Algorithm 1, Table 2). Readable top to bottom; pure
   -sum_k Q_1(s, k, x(s)) (mean over the batch) and the targets move by soft updates (tau).
 * ``teacher_weight`` > 0 (3 by default; 0 off): DP's best action of a grid at each visited state
   (env.teacher_action, training only) labels each transition; the critics add a large-margin
-  loss ranking its discrete action first (:func:`teacher_margin_loss`) and the actor a squared
-  error to its parameter (:func:`teacher_bc_loss`).
+  loss ranking its discrete action first (:func:`teacher_margin_loss`) and a squared error of
+  their differences between actions against the teacher's (:func:`teacher_advantage_loss`,
+  ``teacher_advantage_weight``), and the actor a squared error to its parameter
+  (:func:`teacher_bc_loss`).
 * ``critic_form="hamiltonian"`` (an option): Q_k(s, x) = b_k(s) - priced_k(s, x) +
   lambda(s) added_k(s, x), the step's cost and the battery energy it adds from the common step
   (:func:`step_model`), only the co-state lambda and b_k learned (:func:`hamiltonian_q`).
@@ -261,6 +263,25 @@ def teacher_margin_loss(q, teacher_k, weight: float, switch_margin: float | None
     return weight * jnp.sum(viol) / jnp.maximum(jnp.sum(labelled), 1)
 
 
+def teacher_advantage_loss(q, teacher_k, teacher_r, weight: float):
+    """``weight`` x the mean over the labelled samples (k* >= 0) of the squared error of the
+    critics' differences to the teacher's action, Q_i(s, k, x) - Q_i(s, k*, x), against the
+    teacher's, r_k - r_k* (``teacher_r`` (B, K): the best shaped reward of each discrete action
+    at the state, env.teacher_action), summed over the actions and the critics.
+
+    The large-margin loss ranks the teacher's action first wherever it labels one. The teacher
+    knows the training cycle's future and the agent does not: states the agent cannot tell
+    apart get different labels, and a ranking loss then follows the label given most often.
+    This one regresses on the teacher's advantages themselves, so over such states it learns
+    their mean, which ranks the actions by their expected worth and also says by how much."""
+    labelled = (teacher_k >= 0).astype(jnp.float32)
+    tk = jnp.maximum(teacher_k, 0)
+    dq = q - jnp.take_along_axis(q, tk[None, :, None], axis=-1)
+    dr = teacher_r - jnp.take_along_axis(teacher_r, tk[:, None], axis=-1)
+    err = jnp.sum((dq - dr[None]) ** 2, axis=-1) * labelled[None]
+    return weight * jnp.sum(err) / jnp.maximum(jnp.sum(labelled), 1.0)
+
+
 def teacher_bc_loss(p, teacher_k, teacher_x, weight: float, n_modes: int):
     """``weight`` x the mean squared error of the actor's parameters ``p`` (B, 2) against the
     teacher's, on the parameter the teacher's action uses (MODE_PARAMS: series x_0, clutched
@@ -278,13 +299,18 @@ def _taught(cfg: Config, batch: Batch | None) -> bool:
 
 def critic_loss(critics, cfg: Config, batch: Batch, y, model=None, terms=None):
     """Sum over critics of the mean squared TD error of the taken discrete action (plus, with
-    the teacher, :func:`teacher_margin_loss` on the same forward pass)."""
+    the teacher, :func:`teacher_margin_loss` and, with ``teacher_advantage_weight`` > 0,
+    :func:`teacher_advantage_loss` on the same forward pass)."""
     q = critics_apply(critics, batch.obs, batch.x, cfg.multipass, model, terms)  # (n, B, 2)
     q_taken = jnp.take_along_axis(q, batch.k[None, :, None], axis=-1)[..., 0]  # (n, B)
     loss = jnp.sum(jnp.mean((q_taken - y[None]) ** 2, axis=-1))
     if _taught(cfg, batch):
         loss = loss + teacher_margin_loss(q, batch.teacher_k, cfg.teacher_weight,
                                           cfg.teacher_switch_margin)
+        if cfg.teacher_advantage_weight > 0:
+            loss = loss + teacher_advantage_loss(
+                q, batch.teacher_k, batch.teacher_r,
+                cfg.teacher_weight * cfg.teacher_advantage_weight)
     return loss, jnp.mean(q_taken)
 
 
@@ -533,10 +559,11 @@ def label_pending(cfg: Config, params: E.EnvParams, buf: Buffer, pending: E.EnvS
     their states ``pending`` (leading axes: step, environment), written into the buffer where
     :func:`~phev_ems.rl.buffer.buffer_add_many` stored them (the newest slots, step-major)."""
     flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), pending)
-    k, x = jax.vmap(lambda s: E.teacher_action(params, s, cfg.teacher_points))(flat)
+    k, x, r = jax.vmap(lambda s: E.teacher_action(params, s, cfg.teacher_points))(flat)
     cap = buf.obs.shape[0]
     i = (buf.ptr - k.shape[0] + jnp.arange(k.shape[0])) % cap
-    return buf._replace(teacher_k=buf.teacher_k.at[i].set(k), teacher_x=buf.teacher_x.at[i].set(x))
+    return buf._replace(teacher_k=buf.teacher_k.at[i].set(k), teacher_x=buf.teacher_x.at[i].set(x),
+                        teacher_r=buf.teacher_r.at[i].set(r))
 
 
 def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: int):
@@ -557,7 +584,8 @@ def train_chunk_vec(cfg: Config, params: E.EnvParams, ts: TrainState, n_steps: i
         ka, xa = to_env_action(cfg.action_modes, k, x)
         es, obs2, r, done, info = jax.vmap(lambda s, kk, xx: E.step(params, s, kk, xx))(
             ts.env_state, ka, xa)
-        unlabelled = (jnp.full((m,), -1, jnp.int32), jnp.zeros((m, PARAM_DIM), jnp.float32))
+        unlabelled = (jnp.full((m,), -1, jnp.int32), jnp.zeros((m, PARAM_DIM), jnp.float32),
+                      jnp.zeros((m, cfg.action_modes), jnp.float32))
         buf = buffer_add_many(ts.buffer, ts.obs, k, x, r, obs2, done.astype(jnp.float32),
                               unlabelled if cfg.teacher else None)
         if cfg.teacher:   # the states of this group of steps, labelled after its last
