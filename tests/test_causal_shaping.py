@@ -114,8 +114,9 @@ def test_the_teacher_serves_causal_shaping_and_not_none(params):
 
 
 def test_causal_spec_is_the_defaults_but_the_shaping():
-    """docs/pdqn_td3.md's "Stop 38" rows: today's defaults with shaping ``causal``, at three
-    horizons and without the teacher, on the issue's five cycles."""
+    """docs/pdqn_td3.md's "Stop 38" rows: the defaults of the stop's start (no advantage
+    regression) with shaping ``causal``, at three horizons and without the teacher, on the
+    issue's five cycles."""
     from pathlib import Path
 
     from phev_ems.overrides import apply_overrides
@@ -125,7 +126,8 @@ def test_causal_spec_is_the_defaults_but_the_shaping():
     got = {v.name: v.config for v in spec.variants}
     want = {"causal": {}, "causal-g08": dict(gamma=0.8), "causal-g095": dict(gamma=0.95),
             "causal-g095-t0": dict(gamma=0.95, teacher_weight=0.0)}
-    assert got == {k: apply_overrides(A.Config(), dict(shaping="causal", **v))
+    assert got == {k: apply_overrides(A.Config(), dict(shaping="causal",
+                                                       teacher_advantage_weight=0.0, **v))
                    for k, v in want.items()}
     assert A.Config().env.shaping == "dp"
     assert spec.seeds == (0, 1, 2, 3, 4) and spec.eval_soc0 == (0.8, 0.3)
