@@ -141,3 +141,11 @@ def test_advantage_loss_regresses_on_the_teachers_differences():
         jnp.broadcast_to(jnp.asarray([0.0, float(v)], jnp.float32), (1, 2, 2)), k2, r2, 1.0))
         for v in d]
     assert d[int(np.argmin(losses))] == pytest.approx(-0.1, abs=1e-3)
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), True, "0.3"])
+def test_a_bad_advantage_weight_is_refused(bad):
+    """Config.teacher_advantage_weight must be a finite number >= 0 (0: off)."""
+    with pytest.raises(phev_ems.InputError, match="teacher_advantage_weight"):
+        A.configure(A.Config(), teacher_advantage_weight=bad).validate()
+    assert A.configure(A.Config(), teacher_advantage_weight=0).validate().teacher
