@@ -358,12 +358,11 @@ def make_env_params(vehicle: Vehicle, cycle: DriveCycle, settings: EnvConfig | N
     # The copies one after the other: copy c's ends (and the trips that end there) lie in its
     # own steps c n .. (c + 1) n, the cycle's own first (end 0: the cycle's end).
     all_ends = [c * n + e for c in range(len(cycles)) for e in ends]
-    begins = (None if len(cycles) == 1 else
-              jnp.asarray([c * n for c in range(len(cycles)) for _ in ends], jnp.int32))
+    all_begins = [c * n for c in range(len(cycles)) for _ in ends]
+    begins = None if len(cycles) == 1 else jnp.asarray(all_begins, jnp.int32)
     dr = 0.0
     if s.shaping == "causal":
-        pot = causal_potential(pot, dist, all_ends, [c * n for c in range(len(cycles))
-                                                     for _ in ends], float(s.trip_start_max))
+        pot = causal_potential(pot, dist, all_ends, all_begins, float(s.trip_start_max))
         dr = CAUSAL_DR_M
     return EnvParams(f(ca.speed_mps), f(ca.accel_mps2), f(ca.wheel_speed_rad_per_s),
                      f(ca.demand_torque_nm), f(base), float(s.soc0_low), float(s.soc0_high),
@@ -526,16 +525,14 @@ def potential(p: EnvParams, t, engine_on, soc, end=0):
     u = jnp.clip((soc - grid[0]) / ds, 0.0, grid.shape[0] - 1.0)
     i = jnp.minimum(jnp.floor(u).astype(jnp.int32), grid.shape[0] - 2)
     e = jnp.asarray(engine_on, jnp.int32)
-    if p.potential_cny.ndim == 3:           # shaping "causal": by the remaining distance
-        pot = p.potential_cny
+    pot = p.potential_cny
+    if pot.ndim == 3:                       # shaping "causal": by the remaining distance
         ur = jnp.clip((p.distance_m[end_step(p, end)] - p.distance_m[t]) / p.potential_dr_m,
                       0.0, pot.shape[0] - 1.0)
         j = jnp.minimum(jnp.floor(ur).astype(jnp.int32), pot.shape[0] - 2)
         row = pot[j, e] + (ur - j) * (pot[j + 1, e] - pot[j, e])
-        return row[i] + (u - i) * (row[i + 1] - row[i])
-    if p.trip_begin_steps is not None:      # the copy's own steps
-        t = t - p.trip_begin_steps[end]
-    row = p.potential_cny[end, t, e]
+    else:                                   # shaping "dp": by the step, in the copy's own steps
+        row = pot[end, t if p.trip_begin_steps is None else t - p.trip_begin_steps[end], e]
     return row[i] + (u - i) * (row[i + 1] - row[i])
 
 
@@ -866,11 +863,11 @@ def teacher_action(p: EnvParams, s: EnvState, points: int):
     :func:`step`) among EV, series on ``points`` levels of x_0 in [-1, 1] and clutched on
     ``points`` of x_1; r (3,) is the highest shaped reward of each discrete action (EV, the best
     series level, the best clutched one) [reward units], r[k] the label's own. Needs
-    shaping ``dp``: DP's cost-to-go of the training cycle, so the teacher exists in training
-    only. On 3xWLTC, acting with it gives 0.9 % above DP at 21 points (docs/pdqn_td3.md,
+    shaping ``dp`` or ``causal``: DP's cost-to-go of the training cycle, so the teacher exists
+    in training only. On 3xWLTC, acting with it gives 0.9 % above DP at 21 points (docs/pdqn_td3.md,
     "DP teacher")."""
     if p.potential_cny is None:
-        raise InputError("the DP teacher needs shaping 'dp' (DP's cost-to-go)")
+        raise InputError("the DP teacher needs shaping 'dp' or 'causal' (DP's cost-to-go)")
     grid = jnp.linspace(-1.0, 1.0, points, dtype=jnp.float32)
     zeros = jnp.zeros_like(grid)
     ks = jnp.concatenate([jnp.zeros(1, jnp.int32), jnp.full(points, 1, jnp.int32),
