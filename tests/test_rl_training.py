@@ -133,7 +133,7 @@ def test_cli_train_flags_reach_the_config(tmp_path, monkeypatch):
                  "--steps", "100", "--teacher-weight", "0", "--reserve-soc", "0.01",
                  "--charge-band", "0.02", "--shaping", "none", "--jitter-copies", "2",
                  "--jitter-mps", "0.2", "--burst-reserve-soc", "0.02",
-                 "--teacher-advantage-weight", "0.5",
+                 "--teacher-advantage-weight", "0.5", "--teacher-bc-weight", "2.5",
                  "--out", str(tmp_path / "run"), "--json"]) == 0
     assert main(["train", "--critic-form", "hamiltonian", "--steps", "100",
                  "--out", str(tmp_path / "ham"), "--json"]) == 0
@@ -146,6 +146,7 @@ def test_cli_train_flags_reach_the_config(tmp_path, monkeypatch):
     assert (cfg.teacher_weight, cfg.total_steps, cfg.env.cycle, cfg.env.repeat) == \
         (0.0, 100, "nedc", 1)
     assert (cfg.teacher_advantage_weight, ham.teacher_advantage_weight) == (0.5, 0.3)
+    assert (cfg.teacher_bc_weight, ham.teacher_bc_weight) == (2.5, A.Config().teacher_bc_weight)
     assert A.Config().env.observation == "trip" and E.EnvConfig().observation == "paper"
     assert A.Config().env.reserve_soc == 0.0 and E.EnvConfig().reserve_soc == 0.01
     assert A.Config().env.burst_reserve_soc == 0.01 and E.EnvConfig().burst_reserve_soc == 0.0

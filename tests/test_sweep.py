@@ -283,7 +283,8 @@ def test_resume_reads_an_option_turned_on_since_at_its_off_value(tmp_path):
     and is refused with the variant at today's default."""
     from phev_ems.sweep import TURNED_ON, _check_out
 
-    assert TURNED_ON == {"teacher_weight": 0.0, "teacher_advantage_weight": 0.0}
+    assert TURNED_ON == {"teacher_weight": 0.0, "teacher_advantage_weight": 0.0,
+                         "teacher_bc_weight": 1.0}
     assert Config().teacher_weight > 0 and Config().teacher_advantage_weight > 0
     off = _started_before(tmp_path, "teacher_weight = 0.0", "teacher_weight")
     _check_out(off, tmp_path, resume=True)

@@ -149,3 +149,40 @@ def test_a_bad_advantage_weight_is_refused(bad):
     with pytest.raises(phev_ems.InputError, match="teacher_advantage_weight"):
         A.configure(A.Config(), teacher_advantage_weight=bad).validate()
     assert A.configure(A.Config(), teacher_advantage_weight=0).validate().teacher
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), True, "3"])
+def test_a_bad_bc_weight_is_refused(bad):
+    """Config.teacher_bc_weight must be a finite number >= 0 (0: the actor ignores the
+    teacher)."""
+    with pytest.raises(phev_ems.InputError, match="teacher_bc_weight"):
+        A.configure(A.Config(), teacher_bc_weight=bad).validate()
+    assert A.configure(A.Config(), teacher_bc_weight=0).validate().teacher
+
+
+def test_the_bc_weight_scales_the_actors_pull_to_the_teacher():
+    """actor_loss_and_grad: the actor's loss is minus its critic's value plus teacher_weight x
+    teacher_bc_weight x the squared error to the teacher's parameter (teacher_bc_loss), so
+    the loss grows by that error times the added weight, and at 0 it is the critic's alone."""
+    from phev_ems.rl.buffer import Batch
+
+    cfg = A.Config()
+    agent = A.init_agent(cfg, jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    n = 16
+    obs = jnp.asarray(rng.uniform(0.0, 1.0, (n, cfg.obs_dim)), jnp.float32)
+    k = jnp.asarray(rng.integers(-1, 3, n), jnp.int32)
+    tx = jnp.asarray(rng.uniform(-1.0, 1.0, (n, 2)), jnp.float32)
+    batch = Batch(obs, jnp.zeros(n, jnp.int32), jnp.zeros((n, 2), jnp.float32),
+                  jnp.zeros(n), obs, jnp.zeros(n), teacher_k=k, teacher_x=tx,
+                  teacher_r=jnp.zeros((n, 3), jnp.float32))
+    p = A.mlp(agent.actor, obs)       # the unclipped parameters (inverting gradients)
+    bc1 = float(A.teacher_bc_loss(p, k, tx, 1.0, cfg.action_modes))
+    assert bc1 > 0.01
+    losses = {w: float(A.actor_loss_and_grad(agent.actor, agent.critics,
+                                             replace(cfg, teacher_bc_weight=w), obs, batch)[0])
+              for w in (0.0, 1.0, 4.0)}
+    plain = float(A.actor_loss_and_grad(agent.actor, agent.critics, cfg, obs, None)[0])
+    assert losses[0.0] == pytest.approx(plain, abs=1e-6)
+    for w in (1.0, 4.0):
+        assert losses[w] - plain == pytest.approx(cfg.teacher_weight * w * bc1, rel=1e-4)

@@ -73,6 +73,7 @@ def _cmd_train(args) -> int:
                  burst_reserve_soc=args.burst_reserve_soc,
                  teacher_weight=args.teacher_weight,
                  teacher_advantage_weight=args.teacher_advantage_weight,
+                 teacher_bc_weight=args.teacher_bc_weight,
                  jitter_copies=args.jitter_copies,
                  jitter_mps=args.jitter_mps, total_steps=args.steps,
                  critic_form=args.critic_form)
@@ -254,6 +255,9 @@ def add_commands(sub):
                    help="weight of the critics' regression on the DP teacher's advantages "
                         "between the discrete actions, as a fraction of the teacher's weight "
                         "(0: off); default: the Config's (0.3)")
+    t.add_argument("--teacher-bc-weight", type=float, default=None, metavar="F",
+                   help="weight of the actor's squared error to the DP teacher's parameter, as "
+                        "a multiple of the teacher's weight (0: off); default: the Config's")
     t.add_argument("--critic-form", choices=CRITIC_FORMS, default=None,
                    help="the critics: mlp (a network of the state and parameters per discrete "
                         "action) or hamiltonian (the step's cost and the battery energy it adds "

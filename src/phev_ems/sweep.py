@@ -284,13 +284,13 @@ def baselines(spec: Spec, veh, out: Path, progress: bool = True) -> dict:
     return cache
 
 
-TURNED_ON = {"teacher_weight": 0.0, "teacher_advantage_weight": 0.0}
-"""Options added off and turned on by default later, with their off value: a trial that
-started before they existed ran without them (the DP teacher, on since stop 22; its advantage
-regression, on since stop 38)."""
+TURNED_ON = {"teacher_weight": 0.0, "teacher_advantage_weight": 0.0, "teacher_bc_weight": 1.0}
+"""Options added after trials that ran without them, with the value those trials had: the DP
+teacher, added off and on since stop 22; its advantage regression, on since stop 38; the
+actor's share of its weight (teacher_bc_weight), 1 before stop 39."""
 
 IDLE_WHEN_OFF = {"teacher_weight": ("teacher_points", "teacher_every",
-                                    "teacher_advantage_weight")}
+                                    "teacher_advantage_weight", "teacher_bc_weight")}
 """Options that change nothing while the option they serve is 0 (off): a trial with the
 teacher off is the same trial whatever its grid and batch settings (their defaults changed
 in stop 23)."""

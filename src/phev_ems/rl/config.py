@@ -175,6 +175,10 @@ class Config:
     given most often and this one their mean advantage. Measured in stop 38 (docs/pdqn_td3.md):
     10 seeds, the ten cases of issue #12 2.42 % against 2.59 (3xWLTC alike); 1 was no better
     than 0."""
+    teacher_bc_weight: float = 1.0
+    """Weight of the actor's squared error to the teacher's parameter, as a multiple of
+    ``teacher_weight`` (pdqn_td3.teacher_bc_loss; 1: the defaults until stop 39, the margin's
+    weight; 0: the actor follows the critics alone)."""
     teacher_switch_margin: float | None = None
     """The teacher's margin [reward units] for a discrete action whose engine state (on or off)
     differs from the teacher's action's, so that the critics learn the start and stop
@@ -243,6 +247,10 @@ class Config:
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w)
                                                                           and w >= 0):
             raise InputError(f"teacher_advantage_weight must be a number >= 0, got {w!r}")
+        w = self.teacher_bc_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w)
+                                                                          and w >= 0):
+            raise InputError(f"teacher_bc_weight must be a number >= 0, got {w!r}")
         m = self.teacher_switch_margin
         if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float))
                               or not (math.isfinite(m) and m >= 0)):

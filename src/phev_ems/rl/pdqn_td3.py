@@ -15,7 +15,7 @@ updates (paper Sections 3-4, Algorithm 1, Table 2). Readable top to bottom; pure
   loss ranking its discrete action first (:func:`teacher_margin_loss`) and a squared error of
   their differences between actions against the teacher's (:func:`teacher_advantage_loss`,
   ``teacher_advantage_weight``), and the actor a squared error to its parameter
-  (:func:`teacher_bc_loss`).
+  (:func:`teacher_bc_loss`, ``teacher_bc_weight``).
 * ``critic_form="hamiltonian"`` (an option): Q_k(s, x) = b_k(s) - priced_k(s, x) +
   lambda(s) added_k(s, x), the step's cost and the battery energy it adds from the common step
   (:func:`step_model`), only the co-state lambda and b_k learned (:func:`hamiltonian_q`).
@@ -335,7 +335,7 @@ def actor_loss_and_grad(actor, critics, cfg: Config, obs, batch: Batch | None = 
 
     With the teacher (``batch`` holds its labels), :func:`teacher_bc_loss` of the parameters p
     (unclipped with inverting gradients, tanh's output otherwise) is added, its gradient to p
-    taken unscaled by the inverting factor."""
+    taken unscaled by the inverting factor, times ``teacher_weight`` x ``teacher_bc_weight``."""
     teach = _taught(cfg, batch)
     if cfg.bound == "tanh" and cfg.actor_grad == "all" and not teach:
         return jax.value_and_grad(actor_loss)(actor, critics, cfg, obs, model)
@@ -360,8 +360,9 @@ def actor_loss_and_grad(actor, critics, cfg: Config, obs, batch: Batch | None = 
         dq > 0, (1.0 - p) * 0.5, (p + 1.0) * 0.5) / n
     loss = -q / n
     if teach:
-        bc, d_bc = jax.value_and_grad(teacher_bc_loss)(p, batch.teacher_k, batch.teacher_x,
-                                                       cfg.teacher_weight, cfg.action_modes)
+        bc, d_bc = jax.value_and_grad(teacher_bc_loss)(
+            p, batch.teacher_k, batch.teacher_x, cfg.teacher_weight * cfg.teacher_bc_weight,
+            cfg.action_modes)
         cot, loss = cot + d_bc, loss + bc
     (grads,) = vjp(cot)
     return loss, grads
