@@ -243,14 +243,11 @@ class Config:
             raise InputError(f"action_modes must be 2 or 3, got {self.action_modes}")
         if self.teacher_weight < 0:
             raise InputError(f"teacher_weight must be >= 0, got {self.teacher_weight}")
-        w = self.teacher_advantage_weight
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w)
-                                                                          and w >= 0):
-            raise InputError(f"teacher_advantage_weight must be a number >= 0, got {w!r}")
-        w = self.teacher_bc_weight
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w)
-                                                                          and w >= 0):
-            raise InputError(f"teacher_bc_weight must be a number >= 0, got {w!r}")
+        for name in ("teacher_advantage_weight", "teacher_bc_weight"):
+            w = getattr(self, name)
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w)
+                                                                              and w >= 0):
+                raise InputError(f"{name} must be a number >= 0, got {w!r}")
         m = self.teacher_switch_margin
         if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float))
                               or not (math.isfinite(m) and m >= 0)):
