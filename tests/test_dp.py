@@ -252,3 +252,18 @@ def test_dp_refines_its_grid_when_its_replay_disagrees(veh):
     assert fine.result.summary["cost_corrected_cny"] <= rival
     with pytest.raises(phev_ems.InputError, match="refine_above_pct"):
         solve_dp(veh, cyc, soc0, config=DPConfig(refine_above_pct=0.0))
+
+
+def test_dp_refines_a_replay_error_of_a_fraction_of_a_percent(veh):
+    """The self-check asks for 0.1 %: on 2xUDDS from SOC0 0.3 the default 241-point grid
+    replays 0.2 % from its own value (below the 1 % of the check until stop 40), so DP solves
+    again on 481 points and keeps the cheaper replay; from 0.8 the grid agrees and is kept."""
+    cyc = phev_ems.load_cycle("udds", 2)
+    coarse = solve_dp_each(veh, cyc, (0.3, 0.8), config=DPConfig(refine_above_pct=None))
+    err = [c.result.summary["dp_replay_error_pct"] for c in coarse]
+    assert 0.1 < err[0] < 1.0 and err[1] < 0.1, err
+    fine = solve_dp_each(veh, cyc, (0.3, 0.8))
+    assert fine[0].soc_grid.size > 241 and fine[1].soc_grid.size == 241
+    key = "cost_corrected_cny"
+    assert fine[0].result.summary[key] <= coarse[0].result.summary[key]
+    assert fine[1].result.summary[key] == coarse[1].result.summary[key]

@@ -335,7 +335,7 @@ def solve_dp_each(vehicle: Vehicle, cycle: DriveCycle, soc0s, config: DPConfig |
     for soc0 in soc0s:
         soc0 = check_soc0(soc0)
         term = cfg.validate(soc0)
-        sol = solve(cfg, soc0, term)
+        sol = best = solve(cfg, soc0, term)
         limit = cfg.refine_above_pct
         fine = cfg
         while (limit is not None and sol.result.summary["dp_replay_error_pct"] > limit
@@ -343,10 +343,18 @@ def solve_dp_each(vehicle: Vehicle, cycle: DriveCycle, soc0s, config: DPConfig |
             fine = replace(fine, soc_points=2 * fine.soc_points - 1)
             try:
                 sol = solve(fine, soc0, term)
-            except InputError:      # the finer grid would not fit in memory: keep this one
+            except InputError:      # the finer grid would not fit in memory: keep the best
                 break
-        out.append(sol)
+            if _objective_cny(sol.result.summary, cfg) < _objective_cny(best.result.summary, cfg):
+                best = sol
+        out.append(best)
     return out
+
+
+def _objective_cny(summary: dict, cfg: DPConfig) -> float:
+    """A run's cost on the objective DP minimizes [CNY] (``cfg.objective``). Every grid's replay
+    is a sequence of actions the car can drive, so the cheapest is the closest to the optimum."""
+    return summary["cost_corrected_cny"] if cfg.objective == "corrected" else summary["cost_cny"]
 
 
 def cost_to_go(vehicle: Vehicle, cycle: DriveCycle, config: DPConfig | None = None,
@@ -462,7 +470,7 @@ def _replay(vehicle, cycle, soc0, torque, clutch, dp_cost, t_start, cfg) -> SimR
     ``dp_replay_error_pct`` (the replay's cost of that objective relative to it)."""
     res = simulate(vehicle, cycle, ActionSequence.from_arrays(torque, clutch, name="dp"), soc0)
     s = res.summary
-    replayed = s["cost_corrected_cny"] if cfg.objective == "corrected" else s["cost_cny"]
+    replayed = _objective_cny(s, cfg)
     s["wall_s"] = time.perf_counter() - t_start
     s["dp_cost_cny"] = dp_cost
     s["dp_replay_error_pct"] = abs(replayed - dp_cost) / max(abs(dp_cost), 1e-9) * 100
