@@ -20,20 +20,6 @@ def veh():
     return phev_ems.load_vehicle()
 
 
-def _teacher_run(p, soc0):
-    """The teacher acting on the whole cycle from ``soc0``: (engine torque [N m], clutch,
-    discrete labels) of every step."""
-    s, _ = E.reset(p, jax.random.PRNGKey(0), soc0)
-
-    def body(s, _):
-        k, x, _ = E.teacher_action(p, s, 21)
-        s2, _, _, _, info = E.step(p, s, *A.to_env_action(3, k, x))
-        return s2, (info["engine_torque_nm"], info["clutch"], k)
-
-    _, out = jax.jit(lambda s: jax.lax.scan(body, s, None, length=p.n_steps))(s)
-    return [np.asarray(a) for a in out]
-
-
 def test_teacher_acts_close_to_dp_and_never_beats_it(veh):
     """Acting with the teacher (DP's cost-to-go, the best of 43 of the agent's actions per step)
     and replaying its actions through the common simulator costs no less than DP (DP is the
@@ -42,7 +28,7 @@ def test_teacher_acts_close_to_dp_and_never_beats_it(veh):
     cyc = phev_ems.load_cycle("wltc")
     p = E.make_env_params(veh, cyc, E.EnvConfig(shaping="dp", observation="trip"))
     soc0 = 0.32
-    torque, clutch, k = _teacher_run(p, soc0)
+    torque, clutch, k = E.teacher_drive(p, soc0, 21)
     res = phev_ems.simulate(veh, cyc, ActionSequence.from_arrays(torque, clutch), soc0)
     dp = phev_ems.solve_dp(veh, cyc, soc0).result.summary["cost_corrected_cny"]
     cost = res.summary["cost_corrected_cny"]
@@ -186,3 +172,37 @@ def test_the_bc_weight_scales_the_actors_pull_to_the_teacher():
     assert losses[0.0] == pytest.approx(plain, abs=1e-6)
     for w in (1.0, 4.0):
         assert losses[w] - plain == pytest.approx(cfg.teacher_weight * w * bc1, rel=1e-4)
+
+
+def _example(name):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    ex = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ex)
+    return ex
+
+
+def test_teacher_ceiling_example(veh):
+    """examples/teacher_ceiling.py on the first 600 s of NEDC from SOC0 0.3: the teacher's
+    replayed cost is DP's or more (0.15 %: DP's grid and replay tolerance) and within 5 % of
+    it (3.9 % measured: on a short urban trip at the SOC floor the agent's rules, the charging
+    hysteresis and the reserve, cost more than on whole cycles), with no demand missed; its
+    table row carries the numbers; bad case names are refused."""
+    from phev_ems.cycles import cycle_head
+
+    ex = _example("teacher_ceiling")
+    cyc = cycle_head(phev_ems.load_cycle("nedc"), 600)
+    row = ex.ceiling_row(veh, cyc, 0.3, points=11)
+    assert -0.15 <= row["gap_pct"] <= 5.0, row
+    assert row["gap_pct"] == pytest.approx((row["teacher"] / row["dp"] - 1) * 100)
+    assert row["shortfall_s"] == 0 and row["starts"] >= 1
+    text = ex.table({(cyc.label, 0.3): row}, 11)
+    assert f"| {cyc.label} | 0.3 | {row['dp']:.3f} | {row['teacher']:.3f} |" in text
+    assert f"mean gap {row['gap_pct']:.2f} %" in text
+    assert ex.parse_case("udds:2") == ("udds", 2) and ex.parse_case("wltc") == ("wltc", 1)
+    for bad in ("udds:x", "udds:0"):
+        with pytest.raises(SystemExit, match="--cycles"):
+            ex.parse_case(bad)

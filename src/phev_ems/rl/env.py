@@ -864,8 +864,9 @@ def teacher_action(p: EnvParams, s: EnvState, points: int):
     ``points`` of x_1; r (3,) is the highest shaped reward of each discrete action (EV, the best
     series level, the best clutched one) [reward units], r[k] the label's own. Needs
     shaping ``dp`` or ``causal``: DP's cost-to-go of the training cycle, so the teacher exists
-    in training only. On 3xWLTC, acting with it gives 0.9 % above DP at 21 points (docs/pdqn_td3.md,
-    "DP teacher")."""
+    in training only. Acting with it (:func:`teacher_drive`) costs 0.23 % above DP on 3xWLTC
+    and at most 0.73 % on the ten cases of issue #12 at 11 points
+    (docs/results/teacher_ceiling.md)."""
     if p.potential_cny is None:
         raise InputError("the DP teacher needs shaping 'dp' or 'causal' (DP's cost-to-go)")
     grid = jnp.linspace(-1.0, 1.0, points, dtype=jnp.float32)
@@ -880,6 +881,25 @@ def teacher_action(p: EnvParams, s: EnvState, points: int):
     per_action = jnp.stack([rewards[0], jnp.max(rewards[1:1 + points]),
                             jnp.max(rewards[1 + points:])])
     return ks[best], xs[best], per_action
+
+
+def teacher_drive(p: EnvParams, soc0: float, points: int = 11):
+    """The DP teacher (:func:`teacher_action`) driving an episode of ``p`` from its first step
+    (:func:`reset` with PRNG key 0: with ``trip_ends`` 1 and ``trip_start_max`` 0 the whole
+    cycle) at SOC0 ``soc0``: the engine torque request [N m], clutch (0/1) and discrete action
+    of every step, as NumPy arrays. Replayed through the simulator
+    (:class:`~phev_ems.strategies.replay.ActionSequence`), this is the clairvoyant teacher's
+    cost in the agent's own action space: a floor for the trained agent
+    (examples/teacher_ceiling.py)."""
+    s, _ = reset(p, jax.random.PRNGKey(0), soc0)
+
+    def body(s, _):
+        k, x, _ = teacher_action(p, s, points)
+        s, _, _, _, info = step(p, s, *to_env_action(3, k, x))
+        return s, (info["engine_torque_nm"], info["clutch"], k)
+
+    _, out = jax.jit(lambda s: jax.lax.scan(body, s, None, length=p.n_steps))(s)
+    return tuple(np.asarray(a) for a in out)
 
 
 # --------------------------------------------------------------------------- Gymnasium wrapper
