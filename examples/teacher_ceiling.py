@@ -50,11 +50,12 @@ def teacher_actions(veh, cyc, soc0: float, points: int = 11, settings=None):
     return torque, clutch
 
 
-def ceiling_row(veh, cyc, soc0: float, points: int = 11) -> dict:
+def ceiling_row(veh, cyc, soc0: float, points: int = 11, settings=None) -> dict:
     """{"dp": CNY, "teacher": CNY, "gap_pct", "starts", "dp_starts", "shortfall_s"} on one case:
-    the teacher's actions replayed through the simulator against the default DP."""
+    the teacher's actions replayed through the simulator against the default DP
+    (``settings``: as for :func:`teacher_actions`)."""
     dp = phev_ems.solve_dp(veh, cyc, soc0, config=DPConfig()).result.summary
-    actions = ActionSequence.from_arrays(*teacher_actions(veh, cyc, soc0, points))
+    actions = ActionSequence.from_arrays(*teacher_actions(veh, cyc, soc0, points, settings))
     run = phev_ems.simulate(veh, cyc, actions, soc0).summary
     return dict(dp=dp[KEY], teacher=run[KEY], gap_pct=(run[KEY] - dp[KEY]) / dp[KEY] * 100.0,
                 starts=run["engine_starts"], dp_starts=dp["engine_starts"],

@@ -110,9 +110,10 @@ def test_start_cost_zero_gives_the_model_without_starts(veh):
     """start_fuel_g = 0: DP's controls and every number equal the model that charges nothing."""
     cyc = phev_ems.load_cycle("nedc")
     v0 = replace(veh, engine=replace(veh.engine, start_fuel_g=0.0))
-    a = solve_dp(v0, cyc, 0.4).result
+    one = DPConfig(refine_above_pct=None)   # the grid's self-check may refine one and not both
+    a = solve_dp(v0, cyc, 0.4, config=one).result
     programs = _program_counts()
-    b = solve_dp(veh, cyc, 0.4).result
+    b = solve_dp(veh, cyc, 0.4, config=one).result
     # The start's fuel is traced in every compiled program: nothing compiled again for it.
     assert _program_counts() == programs
     assert a.summary["engine_starts"] > b.summary["engine_starts"] > 0
@@ -178,7 +179,7 @@ def test_solve_dp_each_shares_the_backward_pass_and_gives_solve_dps_solutions(
     import phev_ems.dp.solver as S
 
     cyc = phev_ems.load_cycle("nedc")
-    cfg = DPConfig(soc_points=61, torque_points=31, terminal=terminal)
+    cfg = DPConfig(soc_points=61, torque_points=31, terminal=terminal, refine_above_pct=None)
     soc0s = (0.8, 0.5, 0.35)
     alone = [solve_dp(veh, cyc, s, config=cfg) for s in soc0s]
     calls = []
@@ -223,7 +224,7 @@ def test_cli_simulate_dp_json(capsys):
     from phev_ems.cli import main
 
     assert main(["simulate", "--strategy", "dp", "--cycle", "nedc", "--soc0", "0.5",
-                 "--soc-points", "41", "--json"]) == 0
+                 "--soc-points", "241", "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
     assert {"dp_cost_cny", "dp_replay_error_pct", "cost_cny"} <= set(s)
 

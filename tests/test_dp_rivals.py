@@ -32,7 +32,8 @@ def _rivals(seed: int):
 def _assert_dp_never_beaten(veh, cyc, soc0, seed=0):
     """DP's replay is no dearer than any rival on the corrected cost (its objective) and the
     paper's DP no dearer on the raw cost; every rival meets the demand in the same window."""
-    dp = solve_dp(veh, cyc, soc0).result.summary
+    dp_sol = solve_dp(veh, cyc, soc0)
+    dp = dp_sol.result.summary
     dp_raw = solve_dp(veh, cyc, soc0, config=DPConfig(objective="raw")).result.summary
     compared = 0
     for r in _rivals(seed):
@@ -44,7 +45,11 @@ def _assert_dp_never_beaten(veh, cyc, soc0, seed=0):
         assert dp["cost_corrected_cny"] <= s["cost_corrected_cny"] + 1e-6, (r, s, dp)
         assert dp_raw["cost_cny"] <= s["cost_cny"] + 1e-6, (r, s, dp_raw)
     assert compared >= 5 and dp["shortfall_s"] == 0
-    assert dp["cost_cny"] <= dp_raw["cost_cny"] * 1.002   # DP ends at the floor: raw ~ paper DP
+    # DP ends at the floor: its raw cost is the paper's DP's, on the same grid (a finer grid's
+    # paper DP is up to ~0.2 % cheaper: on 1xWLTC from 0.3, 241 points are 0.18 % above 961).
+    raw_same_grid = solve_dp(veh, cyc, soc0, config=DPConfig(
+        objective="raw", soc_points=dp_sol.soc_grid.size, refine_above_pct=None)).result.summary
+    assert dp["cost_cny"] <= raw_same_grid["cost_cny"] * 1.002
 
 
 @pytest.mark.slow

@@ -186,21 +186,21 @@ def _example(name):
 
 
 def test_teacher_ceiling_example(veh):
-    """examples/teacher_ceiling.py on the first 600 s of NEDC from SOC0 0.3: the teacher's
-    replayed cost is DP's or more (0.15 %: DP's grid and replay tolerance) and within 5 % of
-    it (3.9 % measured: on a short urban trip at the SOC floor the agent's rules, the charging
-    hysteresis and the reserve, cost more than on whole cycles), with no demand missed; its
-    table row carries the numbers; bad case names are refused."""
-    from phev_ems.cycles import cycle_head
-
+    """examples/teacher_ceiling.py on the case of the test above (WLTC from SOC0 0.32, 21
+    points, its environment: the compiled programs are shared): the row is the teacher's
+    replayed cost against DP's, DP's or more (0.1 %: DP's replay tolerance) and within 3 %, with
+    no demand missed; its table row carries the numbers; bad case names are refused."""
     ex = _example("teacher_ceiling")
-    cyc = cycle_head(phev_ems.load_cycle("nedc"), 600)
-    row = ex.ceiling_row(veh, cyc, 0.3, points=11)
-    assert -0.15 <= row["gap_pct"] <= 5.0, row
+    cyc = phev_ems.load_cycle("wltc")
+    row = ex.ceiling_row(veh, cyc, 0.32, points=21,
+                         settings=E.EnvConfig(shaping="dp", observation="trip"))
+    dp = phev_ems.solve_dp(veh, cyc, 0.32).result.summary
+    assert row["dp"] == dp["cost_corrected_cny"] and row["dp_starts"] == dp["engine_starts"]
+    assert -0.1 <= row["gap_pct"] <= 3.0, row
     assert row["gap_pct"] == pytest.approx((row["teacher"] / row["dp"] - 1) * 100)
     assert row["shortfall_s"] == 0 and row["starts"] >= 1
-    text = ex.table({(cyc.label, 0.3): row}, 11)
-    assert f"| {cyc.label} | 0.3 | {row['dp']:.3f} | {row['teacher']:.3f} |" in text
+    text = ex.table({(cyc.label, 0.32): row}, 21)
+    assert f"| {cyc.label} | 0.32 | {row['dp']:.3f} | {row['teacher']:.3f} |" in text
     assert f"mean gap {row['gap_pct']:.2f} %" in text
     assert ex.parse_case("udds:2") == ("udds", 2) and ex.parse_case("wltc") == ("wltc", 1)
     for bad in ("udds:x", "udds:0"):

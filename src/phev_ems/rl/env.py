@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import NamedTuple
 
@@ -892,14 +893,18 @@ def teacher_drive(p: EnvParams, soc0: float, points: int = 11):
     cost in the agent's own action space: a floor for the trained agent
     (examples/teacher_ceiling.py)."""
     s, _ = reset(p, jax.random.PRNGKey(0), soc0)
+    return tuple(np.asarray(a) for a in _teacher_scan(p, s, points))
 
+
+@partial(jax.jit, static_argnums=2)
+def _teacher_scan(p: EnvParams, s: EnvState, points: int):
+    """:func:`teacher_drive`'s episode, compiled once per environment shape and ``points``."""
     def body(s, _):
         k, x, _ = teacher_action(p, s, points)
         s, _, _, _, info = step(p, s, *to_env_action(3, k, x))
         return s, (info["engine_torque_nm"], info["clutch"], k)
 
-    _, out = jax.jit(lambda s: jax.lax.scan(body, s, None, length=p.n_steps))(s)
-    return tuple(np.asarray(a) for a in out)
+    return jax.lax.scan(body, s, None, length=p.n_steps)[1]
 
 
 # --------------------------------------------------------------------------- Gymnasium wrapper
