@@ -146,8 +146,8 @@ def _program_counts() -> list[int]:
 def test_replay_error_small_and_shrinking_bounds_hold(veh):
     cyc = phev_ems.load_cycle("wltc", repeat=3)
     errs = []
-    for ns in (61, 241):
-        sol = solve_dp(veh, cyc, 0.8, soc_points=ns)
+    for ns in (61, 241):    # each grid's own replay error: no self-check's refinement
+        sol = solve_dp(veh, cyc, 0.8, config=DPConfig(soc_points=ns, refine_above_pct=None))
         s = sol.result.summary
         errs.append(s["dp_replay_error_pct"])
         assert s["shortfall_s"] == 0

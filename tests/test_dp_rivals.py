@@ -2,6 +2,8 @@
 meets the demand in the same SOC window is cheaper than DP on DP's objective (its own file, so
 that the test processes share the DP tests evenly)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from conftest import generated_cycle
@@ -31,10 +33,14 @@ def _rivals(seed: int):
 
 def _assert_dp_never_beaten(veh, cyc, soc0, seed=0):
     """DP's replay is no dearer than any rival on the corrected cost (its objective) and the
-    paper's DP no dearer on the raw cost; every rival meets the demand in the same window."""
-    dp_sol = solve_dp(veh, cyc, soc0)
+    paper's DP no dearer on the raw cost; every rival meets the demand in the same window.
+    Checked with the grid's self-check at 1 % (the default until stop 40): the default's 0.1 %
+    solves the same grids and more and keeps the cheapest replay, so it is never dearer, and
+    the coarser DP is the harder test (and the quicker one)."""
+    lenient = DPConfig(refine_above_pct=1.0)
+    dp_sol = solve_dp(veh, cyc, soc0, config=lenient)
     dp = dp_sol.result.summary
-    dp_raw = solve_dp(veh, cyc, soc0, config=DPConfig(objective="raw")).result.summary
+    dp_raw = solve_dp(veh, cyc, soc0, config=replace(lenient, objective="raw")).result.summary
     compared = 0
     for r in _rivals(seed):
         s = phev_ems.simulate(veh, cyc, r, soc0).summary
