@@ -50,8 +50,9 @@ class DPConfig:
     error at 61 points)."""
     refine_above_pct: float | None = 0.1
     """Self-check of the grid: when the replayed cost differs from DP's own backward value by
-    more than this [%], DP is solved again with twice the SOC resolution (2 n - 1 points), up to
-    MAX_REFINED_SOC_POINTS, and the cheapest replay of the grids solved is kept. On short
+    more than this [%], DP is solved again with twice the SOC resolution (2 n - 1 points), at
+    most twice (MAX_REFINEMENTS) and up to MAX_REFINED_SOC_POINTS, and the cheapest replay of
+    the grids solved is kept. On short
     aggressive cycles 241 points can be far too coarse (a 12 km generated cycle: 46 % replay
     error at 241, 0.1 % at 481), and a coarse DP is then beaten by causal strategies. On logged
     real-world drives a replay error of 0.2-0.7 % at 241 points came with a replay 0.2-0.7 %

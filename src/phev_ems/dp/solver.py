@@ -296,6 +296,9 @@ def _check_memory(n_steps: int, cfg: DPConfig):
 
 MAX_REFINED_SOC_POINTS = 961
 """Finest SOC grid the self-check of DPConfig.refine_above_pct goes to (241 -> 481 -> 961)."""
+MAX_REFINEMENTS = 2
+"""Most doublings of the given SOC grid by the self-check (241 -> 481 -> 961; a coarse grid
+asked for on purpose, e.g. 31 points for a quick study, goes to 121 at most)."""
 
 
 def solve_dp(vehicle: Vehicle, cycle: DriveCycle, soc0: float, soc_points: int | None = None,
@@ -338,8 +341,10 @@ def solve_dp_each(vehicle: Vehicle, cycle: DriveCycle, soc0s, config: DPConfig |
         sol = best = solve(cfg, soc0, term)
         limit = cfg.refine_above_pct
         fine = cfg
-        while (limit is not None and sol.result.summary["dp_replay_error_pct"] > limit
-               and 2 * fine.soc_points - 1 <= MAX_REFINED_SOC_POINTS):
+        for _ in range(MAX_REFINEMENTS if limit is not None else 0):
+            if (sol.result.summary["dp_replay_error_pct"] <= limit
+                    or 2 * fine.soc_points - 1 > MAX_REFINED_SOC_POINTS):
+                break
             fine = replace(fine, soc_points=2 * fine.soc_points - 1)
             try:
                 sol = solve(fine, soc0, term)
