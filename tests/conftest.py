@@ -339,3 +339,15 @@ def bursty_cycle():
                         np.linspace(60, 100, 11)[1:], np.full(10, 100.0),
                         np.linspace(100, 0, 21)[1:], np.zeros(5)])
     return phev_ems.cycles.cycle_from_arrays("bursty", np.arange(v.size, dtype=float), v)
+
+
+def load_example(name: str):
+    """The module of ``examples/NAME.py`` (the examples are scripts, not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

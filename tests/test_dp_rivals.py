@@ -40,7 +40,8 @@ def _assert_dp_never_beaten(veh, cyc, soc0, seed=0):
     lenient = DPConfig(refine_above_pct=1.0)
     dp_sol = solve_dp(veh, cyc, soc0, config=lenient)
     dp = dp_sol.result.summary
-    dp_raw = solve_dp(veh, cyc, soc0, config=replace(lenient, objective="raw")).result.summary
+    raw_sol = solve_dp(veh, cyc, soc0, config=replace(lenient, objective="raw"))
+    dp_raw = raw_sol.result.summary
     compared = 0
     for r in _rivals(seed):
         s = phev_ems.simulate(veh, cyc, r, soc0).summary
@@ -53,8 +54,10 @@ def _assert_dp_never_beaten(veh, cyc, soc0, seed=0):
     assert compared >= 5 and dp["shortfall_s"] == 0
     # DP ends at the floor: its raw cost is the paper's DP's, on the same grid (a finer grid's
     # paper DP is up to ~0.2 % cheaper: on 1xWLTC from 0.3, 241 points are 0.18 % above 961).
-    raw_same_grid = solve_dp(veh, cyc, soc0, config=DPConfig(
-        objective="raw", soc_points=dp_sol.soc_grid.size, refine_above_pct=None)).result.summary
+    n = dp_sol.soc_grid.size
+    raw_same_grid = dp_raw if raw_sol.soc_grid.size == n else solve_dp(
+        veh, cyc, soc0, config=DPConfig(objective="raw", soc_points=n,
+                                        refine_above_pct=None)).result.summary
     assert dp["cost_cny"] <= raw_same_grid["cost_cny"] * 1.002
 
 

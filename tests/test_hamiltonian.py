@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import load_example
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
@@ -213,14 +214,9 @@ def test_costate_example_draws_the_agents_and_dps(veh, nedc_params, tmp_path, mo
     LAMBDA_UNIT (1 + out_0) at the states its drive visits, DP's is positive and about a
     fuel-kWh's worth (0.3-3 CNY/kWh) from SOC0 0.3, and the figure is written; a policy of the
     paper's critic form is refused clearly."""
-    import importlib.util
     import sys
-    from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "examples" / "costate.py"
-    spec = importlib.util.spec_from_file_location("costate", path)
-    ex = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ex)
+    ex = load_example("costate")
     cfg, p = nedc_params
     ag = A.init_agent(cfg, jax.random.PRNGKey(7))
     pol = PolicyStrategy(ag.actor, A.mean_critic(ag.critics), observation="trip",

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import load_example
 
 import phev_ems
 from phev_ems.rl import env as E
@@ -174,23 +175,12 @@ def test_the_bc_weight_scales_the_actors_pull_to_the_teacher():
         assert losses[w] - plain == pytest.approx(cfg.teacher_weight * w * bc1, rel=1e-4)
 
 
-def _example(name):
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    ex = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ex)
-    return ex
-
-
 def test_teacher_ceiling_example(veh):
     """examples/teacher_ceiling.py on the case of the test above (WLTC from SOC0 0.32, 21
     points, its environment: the compiled programs are shared): the row is the teacher's
     replayed cost against DP's, DP's or more (0.1 %: DP's replay tolerance) and within 3 %, with
     no demand missed; its table row carries the numbers; bad case names are refused."""
-    ex = _example("teacher_ceiling")
+    ex = load_example("teacher_ceiling")
     cyc = phev_ems.load_cycle("wltc")
     row = ex.ceiling_row(veh, cyc, 0.32, points=21,
                          settings=E.EnvConfig(shaping="dp", observation="trip"))

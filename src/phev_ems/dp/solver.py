@@ -341,8 +341,8 @@ def solve_dp_each(vehicle: Vehicle, cycle: DriveCycle, soc0s, config: DPConfig |
         sol = best = solve(cfg, soc0, term)
         limit = cfg.refine_above_pct
         fine = cfg
-        for _ in range(MAX_REFINEMENTS if limit is not None else 0):
-            if (sol.result.summary["dp_replay_error_pct"] <= limit
+        for _ in range(MAX_REFINEMENTS):
+            if (limit is None or sol.result.summary["dp_replay_error_pct"] <= limit
                     or 2 * fine.soc_points - 1 > MAX_REFINED_SOC_POINTS):
                 break
             fine = replace(fine, soc_points=2 * fine.soc_points - 1)
