@@ -236,21 +236,35 @@ def test_dp_grid_too_large_for_memory_is_refused_up_front(veh):
 
 
 
-def test_dp_refines_its_grid_when_its_replay_disagrees(veh):
-    """The grid self-check: on a short aggressive generated cycle 241 SOC points leave a large
-    replay error (the replayed cost far from DP's backward value), and a causal strategy beats
-    that DP; with the check (default) DP solves again on 481 points, agrees with its replay, and
-    is no dearer than ECMS-trip. On 3xWLTC the default grid already agrees (no refinement)."""
+def test_a_floor_the_battery_cannot_drive_from_is_a_bound_of_the_feasible_interval(veh):
+    """On a short aggressive generated cycle the battery at its floor cannot give what some
+    steps ask beyond the engine-generator: below some SOC no control is feasible at all. The
+    feasible interval's lower bound is that SOC (the lowest from which some feasible control
+    lands in the next step's interval), not the window's floor. Until stop 41 the bound stayed
+    on the floor with the value BIG, and the interpolation blended that wall into the grid's
+    first cells: 241 points replayed 46 % from DP's value here and a causal ECMS-trip beat that
+    DP. Now 241 points agree with their replay within 0.5 % and beat ECMS-trip."""
+    import phev_ems.dp.solver as S
+    from phev_ems.dp.boundary import _reaches
+
     seed = 2
     cyc = generated_cycle(seed)
     soc0 = float(np.random.default_rng(seed).uniform(0.3, 0.9))
-    coarse = solve_dp(veh, cyc, soc0, config=DPConfig(refine_above_pct=None))
-    assert coarse.soc_grid.size == 241 and coarse.result.summary["dp_replay_error_pct"] > 10
+    cfg = DPConfig(refine_above_pct=None).resolved(veh)
+    sol = solve_dp(veh, cyc, soc0, config=cfg)
+    s = sol.result.summary
+    assert sol.soc_grid.size == 241 and s["dp_replay_error_pct"] < 0.5 and s["shortfall_s"] == 0
     rival = phev_ems.simulate(veh, cyc, "ecms-trip", soc0).summary["cost_corrected_cny"]
-    assert rival < coarse.result.summary["cost_corrected_cny"]
-    fine = solve_dp(veh, cyc, soc0)
-    assert fine.soc_grid.size == 481 and fine.result.summary["dp_replay_error_pct"] < 1.0
-    assert fine.result.summary["cost_corrected_cny"] <= rival
+    assert s["cost_corrected_cny"] < rival
+    lo, hi = sol.soc_lower, sol.soc_upper
+    k = int(np.argmax(lo))
+    assert lo[k] > veh.battery.soc_min + 1e-4
+    table = S._cycle_table_of(veh, cyc, cfg)[0]
+    row = type(table)(*(t[k] for t in table))
+    dt = float(cyc.time_s[1] - cyc.time_s[0])
+    base = veh.without_start_fuel
+    assert bool(_reaches(base, jnp.float32(lo[k]), lo[k + 1], hi[k + 1], row, dt))
+    assert not bool(_reaches(base, jnp.float32(lo[k] - 1e-4), lo[k + 1], hi[k + 1], row, dt))
     with pytest.raises(phev_ems.InputError, match="refine_above_pct"):
         solve_dp(veh, cyc, soc0, config=DPConfig(refine_above_pct=0.0))
 

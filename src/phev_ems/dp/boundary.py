@@ -11,6 +11,30 @@ from ..powertrain.controls import ControlTable, at_soc, battery_request_w
 from .problem import EDGE_TOL, SOC_TOL
 
 
+BISECTIONS = 24
+"""Bisection steps for a lower bound set by the battery's power rather than by the SOC it can
+reach: the window (0.6 wide) to 4e-8 [-]."""
+
+
+def _reaches(veh, s, lo1, hi1, table: ControlTable, dt_s):
+    """Whether some control is feasible at SOC ``s`` (scalar) and lands in [lo1, hi1]."""
+    a = at_soc(veh, table, jnp.reshape(s, (1, 1)), dt_s)
+    nxt = a.batt.soc_next[0]
+    return jnp.any(a.feasible[0] & (nxt >= lo1 - SOC_TOL) & (nxt <= hi1 + SOC_TOL))
+
+
+def _lowest_reaching(veh, below, above, lo1, hi1, table: ControlTable, dt_s):
+    """Bisection for the lowest SOC from which :func:`_reaches` holds, between ``below`` (where
+    it does not) and ``above`` (where it does); returns a SOC where it holds, within
+    (above - below) / 2**BISECTIONS of the edge."""
+    def body(_, ab):
+        a, b = ab
+        m = 0.5 * (a + b)
+        ok = _reaches(veh, m, lo1, hi1, table, dt_s)
+        return jnp.where(ok, a, m), jnp.where(ok, m, b)
+    return jax.lax.fori_loop(0, BISECTIONS, body, (below, above))[1]
+
+
 def bounds_newton(veh, lo1, hi1, s_lo, s_hi, table: ControlTable, dt_s, window):
     """One Newton step, from ``s_lo`` / ``s_hi``, for the feasible SOC interval [lo, hi] of a step
     given that of the next step, [lo1, hi1].
@@ -18,8 +42,18 @@ def bounds_newton(veh, lo1, hi1, s_lo, s_hi, table: ControlTable, dt_s, window):
     ``lo`` solves ``max_u soc_next(lo, u) = lo1`` (the most-charging feasible control) and ``hi``
     solves ``min_u soc_next(hi, u) = hi1`` (the most-discharging one), with unit slope:
     d soc_next / d soc = 1 - O(1e-4), so one step from ``lo1`` / ``hi1`` is off by ~3e-7 (on the
-    safe side) and a second one by float32 rounding. Both are clipped to the window. Where no
-    control is feasible at the start point the bound stays there; its value is then BIG.
+    safe side) and a second one by float32 rounding. Both are clipped to the window.
+
+    The lower bound can also be set by the battery's power: below some SOC its voltage is too
+    low for the power a demand beyond the engine-generator needs, and no control is feasible at
+    all (an aggressive trip started near the floor). There the unit-slope step does not apply
+    (or lands where nothing is feasible), and ``lo`` is found by bisection between that point and
+    the upper edge (:func:`_lowest_reaching`): the lowest SOC from which some feasible control
+    lands in [lo1, hi1]. Until stop 41 ``lo`` stayed on the infeasible point, with the value BIG,
+    and the interpolation blended that wall into the grid's first cells as a huge but finite
+    cost (replays 3-9 % from DP's value at 241 points on US06 or NREL13 from SOC0 0.3). Where no
+    control is feasible even at the upper edge, the interval is empty: the bound stays and its
+    value is BIG.
     """
     s = jnp.stack([s_lo, s_hi])[:, None]
     a = at_soc(veh, table, s, dt_s)
@@ -30,6 +64,10 @@ def bounds_newton(veh, lo1, hi1, s_lo, s_hi, table: ControlTable, dt_s, window):
     hi = jnp.where(jnp.isfinite(down), s_hi + (hi1 - down), s_hi)
     lo = jnp.clip(lo, window[0], window[1]).astype(jnp.float32)
     hi = jnp.clip(hi, window[0], window[1]).astype(jnp.float32)
+    top = jnp.float32(window[1])
+    lo = jax.lax.cond(
+        _reaches(veh, lo, lo1, hi1, table, dt_s) | ~_reaches(veh, top, lo1, hi1, table, dt_s),
+        lambda: lo, lambda: _lowest_reaching(veh, lo, top, lo1, hi1, table, dt_s))
     return lo, hi
 
 

@@ -52,10 +52,9 @@ class DPConfig:
     """Self-check of the grid: when the replayed cost differs from DP's own backward value by
     more than this [%], DP is solved again with twice the SOC resolution (2 n - 1 points), at
     most twice (MAX_REFINEMENTS) and up to MAX_REFINED_SOC_POINTS, and the cheapest replay of
-    the grids solved is kept. On short aggressive cycles 241 points can be far too coarse (a
-    12 km generated cycle: 46 % replay error at 241, 0.1 % at 481), and a coarse DP is then
-    beaten by causal strategies. On logged real-world drives a replay error of 0.2-0.7 % at 241
-    points came with a replay 0.2-0.7 % dearer than the 481- or 961-point one
+    the grids solved is kept. On logged real-world drives a replay error of 0.2-1.3 % at 241
+    points came with a replay 0.2-0.8 % dearer than the 481- or 961-point one: the forward pass
+    settles near the SOC floor where the quadratic correction of the cost-to-go undershoots
     (docs/results/dp_convergence.md, "Logged drives"), so the check asks for the 0.1 % the
     standard cycles meet at 241 points (until stop 40: 1 %).
     None: solve on the given grid only (the grid study)."""
