@@ -8,6 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import generated_cycle
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
 import phev_ems
@@ -282,3 +284,35 @@ def test_dp_refines_a_replay_error_of_a_fraction_of_a_percent(veh):
     key = "cost_corrected_cny"
     assert fine[0].result.summary[key] <= coarse[0].result.summary[key]
     assert fine[1].result.summary[key] == coarse[1].result.summary[key]
+
+
+@settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), soc0=st.floats(0.3, 0.45))
+def test_every_bound_is_the_edge_of_what_can_reach_the_next_step(veh, seed, soc0):
+    """On random aggressive trips (some with bursts beyond the engine-generator at the floor),
+    every step's bounds are the edges of its feasible interval: from each, some feasible control
+    lands in the next step's interval, and from 1e-5 beyond a bound that lies inside the window
+    none does (the boundary-line method's Newton steps and, where the battery's power sets the
+    lower bound, its bisection). Until stop 41 a floor from which no control was feasible stayed
+    the lower bound."""
+    import phev_ems.dp.solver as S
+    from phev_ems.dp.boundary import _reaches
+
+    cyc = generated_cycle(seed, 600)
+    cfg = DPConfig(soc_points=61, torque_points=31, refine_above_pct=None).resolved(veh)
+    try:
+        sol = solve_dp(veh, cyc, soc0, config=cfg)
+    except phev_ems.InputError:     # no feasible solution from this SOC0: nothing to check
+        return
+    table = S._cycle_table_of(veh, cyc, cfg)[0]
+    base, dt = veh.without_start_fuel, float(cyc.time_s[1] - cyc.time_s[0])
+    lo, hi = np.asarray(sol.soc_lower, np.float32), np.asarray(sol.soc_upper, np.float32)
+    reach = jax.jit(jax.vmap(lambda s, a, b, row: _reaches(base, s, a, b, row, dt)))
+    k = np.arange(lo.size - 1)
+    for bound, eps, inside in ((lo, -1e-5, lo > cfg.soc_low + 1e-6),
+                               (hi, 1e-5, hi < cfg.soc_high - 1e-6)):
+        at = np.asarray(reach(jnp.asarray(bound[k]), lo[k + 1], hi[k + 1], table))
+        beyond = np.asarray(reach(jnp.asarray(bound[k] + eps, jnp.float32), lo[k + 1],
+                                  hi[k + 1], table))
+        assert at.all(), k[~at]
+        assert not (beyond & inside[k]).any(), k[beyond & inside[k]]

@@ -10,7 +10,6 @@ from ..powertrain.battery import battery, power_limits
 from ..powertrain.controls import ControlTable, at_soc, battery_request_w
 from .problem import EDGE_TOL, SOC_TOL
 
-
 BISECTIONS = 24
 """Bisection steps for a lower bound set by the battery's power rather than by the SOC it can
 reach: the window (0.6 wide) to 4e-8 [-]."""
