@@ -50,10 +50,9 @@ def bounds_newton(veh, lo1, hi1, s_lo, s_hi, table: ControlTable, dt_s, window):
     the upper edge (:func:`_lowest_reaching`): the lowest SOC from which some feasible control
     lands in [lo1, hi1]. Until stop 41 ``lo`` stayed on the infeasible point, with the value BIG,
     and the interpolation blended that wall into the grid's first cells as a huge but finite
-    cost (replays 2-9 % from DP's value at 241 points on US06, NREL13 and CMAP days from SOC0
-    0.3). Where no
-    control is feasible even at the upper edge, the interval is empty: the bound stays and its
-    value is BIG.
+    cost (replays 2-9 % from DP's value at 241 points on US06, NREL13 and CMAP days, mostly
+    from SOC0 0.3). Where no control is feasible even at the upper edge, the interval is empty:
+    the bound stays and its value is BIG.
     """
     s = jnp.stack([s_lo, s_hi])[:, None]
     a = at_soc(veh, table, s, dt_s)
