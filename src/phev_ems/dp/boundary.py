@@ -64,9 +64,12 @@ def bounds_newton(veh, lo1, hi1, s_lo, s_hi, table: ControlTable, dt_s, window):
     lo = jnp.clip(lo, window[0], window[1]).astype(jnp.float32)
     hi = jnp.clip(hi, window[0], window[1]).astype(jnp.float32)
     top = jnp.float32(window[1])
-    lo = jax.lax.cond(
-        _reaches(veh, lo, lo1, hi1, table, dt_s) | ~_reaches(veh, top, lo1, hi1, table, dt_s),
-        lambda: lo, lambda: _lowest_reaching(veh, lo, top, lo1, hi1, table, dt_s))
+
+    def search():   # only where lo is not feasible (rare): the top's check, then the bisection
+        return jax.lax.cond(_reaches(veh, top, lo1, hi1, table, dt_s),
+                            lambda: _lowest_reaching(veh, lo, top, lo1, hi1, table, dt_s),
+                            lambda: lo)
+    lo = jax.lax.cond(_reaches(veh, lo, lo1, hi1, table, dt_s), lambda: lo, search)
     return lo, hi
 
 
